@@ -1,0 +1,7 @@
+"""``python -m cbfmix`` is the ``cbfmix`` command."""
+
+import sys
+
+from cbfmix.cli import main
+
+sys.exit(main())

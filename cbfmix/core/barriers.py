@@ -1,0 +1,65 @@
+"""Barrier families: each a small vectorised pure function giving value and gradient.
+
+Every function returns ``h`` (the plain barrier value) and the gradient blocks with respect to
+the positions it depends on. The CBF condition for single integrators p' = u is
+``grad(h)^T u >= -alpha h``; the row builder (:mod:`cbfmix.core.rows`) turns these into rows
+``A u + b >= 0``. Positions in [m]; h in [m^2] for distance barriers and [m] for walls.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Family codes, in the order rows are stacked.
+CM, OA, ARENA, WEDGE, OBSTACLE, EXTRA = range(6)
+FAMILY_NAMES = ("cm", "oa", "arena", "wedge", "obstacle", "extra")
+ARENA_WALLS = ("x_max", "x_min", "y_max", "y_min")
+WEDGE_SIDES = ("upper", "lower")
+
+
+def communication(pi: np.ndarray, pj: np.ndarray, radius: float):
+    """CM: h = r^2 - |p_i - p_j|^2; returns (h, dh/dp_i, dh/dp_j). Arrays (..., 2)."""
+    d = pi - pj
+    h = radius * radius - np.einsum("...k,...k->...", d, d)
+    return h, -2.0 * d, 2.0 * d
+
+
+def collision(pi: np.ndarray, pj: np.ndarray, radius: float):
+    """OA: h = |p_i - p_j|^2 - r^2; returns (h, dh/dp_i, dh/dp_j)."""
+    d = pi - pj
+    h = np.einsum("...k,...k->...", d, d) - radius * radius
+    return h, 2.0 * d, -2.0 * d
+
+
+def arena(p: np.ndarray, x_min: float, x_max: float, y_min: float, y_max: float):
+    """Walls on the robot centre: h = (x_max - x, x - x_min, y_max - y, y - y_min).
+
+    Returns h (N, 4) and the constant gradients (4, 2).
+    """
+    h = np.stack([x_max - p[:, 0], p[:, 0] - x_min, y_max - p[:, 1], p[:, 1] - y_min], axis=1)
+    g = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
+    return h, g
+
+
+def wedge(p: np.ndarray, slope: float, offset: float):
+    """Wedge: h_upper = c - k x - y, h_lower = y - k x + c. Returns h (N, 2), gradients (2, 2)."""
+    k, c = slope, offset
+    h = np.stack([c - k * p[:, 0] - p[:, 1], p[:, 1] - k * p[:, 0] + c], axis=1)
+    g = np.array([[-k, -1.0], [-k, 1.0]])
+    return h, g
+
+
+def disk(p: np.ndarray, center: np.ndarray, radius: float):
+    """Static obstacle or extra agent: h = |p - c|^2 - r^2; returns (h (N,), dh/dp (N, 2))."""
+    d = p - center
+    return np.einsum("...k,...k->...", d, d) - radius * radius, 2.0 * d
+
+
+def extra_robust_term(p: np.ndarray, pe: np.ndarray, max_speed: np.ndarray) -> np.ndarray:
+    """Worst case of -dh/dp_e^T v_e over |v_x| <= v_x_max, |v_y| <= v_y_max: 2(|dx| vx + |dy| vy).
+
+    This is subtracted from alpha*h. It is NOT the thesis's signed form (which lets a human
+    moving towards the lower left hit a robot).
+    """
+    d = np.abs(p - pe)
+    return 2.0 * (d @ np.asarray(max_speed, dtype=float))

@@ -1,0 +1,801 @@
+"""Scenario schema v1: load a YAML experiment file, validate it whole, explain every error.
+
+A scenario is validated once, at load, into frozen objects that every command receives
+explicitly. Nothing runs on a half-valid file: :func:`load_scenario` either returns a complete
+:class:`Scenario` or raises :class:`ScenarioError` listing every problem as
+``file: field.path: what is wrong``. Robots are numbered 1..N in files and records and indexed
+0..N-1 in code. Units: [m], [m/s], [rad], [Hz], [s].
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from cbfmix.errors import CbfmixError
+
+SCHEMA_VERSION = 1
+SAME_SPOT_M = 1e-6
+METHODS = ("centralized", "half", "consensus", "dual", "admm")
+
+
+class ScenarioError(CbfmixError):
+    """A scenario file is unreadable or invalid; ``problems`` lists ``(field_path, message)``."""
+
+    def __init__(self, source: str, problems: list[tuple[str, str]]):
+        self.source = source
+        self.problems = list(problems)
+        lines = [f"{source}: {path}: {msg}" if path else f"{source}: {msg}" for path, msg in problems]
+        super().__init__("\n".join(lines))
+
+
+# --------------------------------------------------------------------------- frozen objects
+
+
+def _frozen(a: Any, dtype: Any = float) -> np.ndarray:
+    arr = np.array(a, dtype=dtype)
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True)
+class VelocityScript:
+    """Piecewise-constant velocity legs: the velocity of the last leg whose ``t`` has passed.
+
+    Before the first leg the velocity is zero. A leg applies from its time on (``t >= leg.t``).
+    """
+
+    times: np.ndarray  # (K,) [s], strictly increasing
+    velocities: np.ndarray  # (K, 2) [m/s]
+
+    @staticmethod
+    def empty() -> VelocityScript:
+        return VelocityScript(_frozen(np.zeros(0)), _frozen(np.zeros((0, 2))))
+
+    def at(self, t: float) -> np.ndarray:
+        """Velocity [m/s] commanded at time ``t`` [s] (a fresh array)."""
+        k = int(np.searchsorted(self.times, t + 1e-12, side="right")) - 1
+        if k < 0:
+            return np.zeros(2)
+        return self.velocities[k].copy()
+
+    @property
+    def max_abs(self) -> np.ndarray:
+        """Largest |v_x| and |v_y| over all legs [m/s]."""
+        if len(self.times) == 0:
+            return np.zeros(2)
+        return np.abs(self.velocities).max(axis=0)
+
+
+@dataclass(frozen=True)
+class Keyboard:
+    """Terminal teleop rates, as the thesis's key_teleop: arrows/WASD give +-rates [m/s]."""
+
+    forward: float = 0.5
+    backward: float = 0.5
+    lateral: float = 0.5
+    hold_s: float = 0.4
+    rate_hz: float = 50.0
+
+
+@dataclass(frozen=True)
+class Human:
+    """The human-driven robot: u_ref = gain * u_human + nominal_gain * u_nom."""
+
+    robot: int  # 0-based index
+    gain: float = 1.0
+    nominal_gain: float = 1.0
+    priority: float = 1.0
+    script: VelocityScript = field(default_factory=VelocityScript.empty)
+    keyboard: Keyboard | None = None
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    center: np.ndarray  # (2,) [m]
+    radius: float  # [m]
+
+
+@dataclass(frozen=True)
+class ExtraAgent:
+    """A human-controlled agent the team must avoid; it is not in the QP."""
+
+    start: np.ndarray  # (2,) [m]
+    radius: float  # [m]
+    max_speed: np.ndarray  # (2,) bound on |v_x|, |v_y| [m/s]
+    script: VelocityScript
+
+
+@dataclass(frozen=True)
+class Arena:
+    x_min: float
+    x_max: float
+    y_min: float
+    y_max: float
+
+
+@dataclass(frozen=True)
+class Wedge:
+    slope: float  # k
+    offset: float  # c
+
+
+@dataclass(frozen=True)
+class Safety:
+    alpha: float
+    cm_radius: float | None = None
+    oa_radius: float | None = None
+    oa_pairs: str = "edges"  # "edges" | "all"
+    arena: Arena | None = None
+    wedge: Wedge | None = None
+    obstacles: tuple[Obstacle, ...] = ()
+    max_speed: float | None = None
+    tolerance: float = 0.01
+    margin: float = 0.0
+
+
+@dataclass(frozen=True)
+class Actuator:
+    """Optional plant model beyond p' = u (opt-in): acceleration limit and velocity noise."""
+
+    accel_limit: float | None = None  # [m/s^2]
+    noise_std: float = 0.0  # [m/s], white noise on the achieved velocity per sim step
+
+
+@dataclass(frozen=True)
+class Control:
+    rate_hz: float
+    method: str = "centralized"
+    options: dict = field(default_factory=dict)  # method-specific parameters, validated later
+
+
+@dataclass(frozen=True)
+class Sim:
+    rate_hz: float
+    duration_s: float
+    seed: int = 0
+    actuator: Actuator = field(default_factory=Actuator)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    source: str
+    start: np.ndarray  # (N, 2)
+    start_yaw: np.ndarray  # (N,)
+    shape: np.ndarray  # (N, 2) desired formation p_d
+    edges: np.ndarray  # (E, 2) 0-based, each row i < j, sorted
+    formation_gain: float
+    safety: Safety
+    human: Human | None
+    extras: tuple[ExtraAgent, ...]
+    control: Control
+    sim: Sim
+    description: str = ""
+    mocap: dict = field(default_factory=dict)  # optional mocap model (noise, latency, dropouts)
+
+    @property
+    def n(self) -> int:
+        return int(self.start.shape[0])
+
+    @property
+    def substeps(self) -> int:
+        """Sim steps per control tick."""
+        return int(round(self.sim.rate_hz / self.control.rate_hz))
+
+    @property
+    def steps(self) -> int:
+        """Control ticks in a run of ``sim.duration_s``."""
+        return int(round(self.sim.duration_s * self.control.rate_hz))
+
+    def neighbours(self, i: int) -> list[int]:
+        out = [int(b) for a, b in self.edges if a == i] + [int(a) for a, b in self.edges if b == i]
+        return sorted(out)
+
+    def weights(self) -> np.ndarray:
+        """QP weight per robot: the human robot's priority, 1 for the others."""
+        w = np.ones(self.n)
+        if self.human is not None:
+            w[self.human.robot] = self.human.priority
+        return w
+
+
+# --------------------------------------------------------------------------- validation
+
+
+class _Checker:
+    """Collects problems with their field paths; helpers return None on failure."""
+
+    def __init__(self) -> None:
+        self.problems: list[tuple[str, str]] = []
+
+    def err(self, path: str, msg: str) -> None:
+        self.problems.append((path, msg))
+
+    def mapping(
+        self, v: Any, path: str, allowed: set[str], required: set[str] = frozenset()
+    ) -> dict | None:
+        if not isinstance(v, dict):
+            self.err(path, f"must be a mapping, got {_kind(v)}")
+            return None
+        for k in v:
+            if k not in allowed:
+                self.err(_join(path, str(k)), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        for k in sorted(required):
+            if k not in v:
+                self.err(_join(path, k), "is required")
+        return v
+
+    def number(
+        self,
+        v: Any,
+        path: str,
+        *,
+        positive: bool = False,
+        nonneg: bool = False,
+        integer: bool = False,
+    ) -> float | None:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            self.err(path, f"must be a number, got {_kind(v)}")
+            return None
+        x = float(v)
+        if not math.isfinite(x):
+            self.err(path, f"must be finite, got {v}")
+            return None
+        if integer and (not float(x).is_integer()):
+            self.err(path, f"must be an integer, got {v}")
+            return None
+        if positive and x <= 0:
+            self.err(path, f"must be > 0, got {v}")
+            return None
+        if nonneg and x < 0:
+            self.err(path, f"must be >= 0, got {v}")
+            return None
+        return x
+
+    def vector(self, v: Any, path: str, length: int = 2) -> np.ndarray | None:
+        if not isinstance(v, (list, tuple)) or len(v) != length:
+            self.err(path, f"must be a list of {length} numbers, got {_kind(v)}")
+            return None
+        vals = [self.number(x, f"{path}[{k}]") for k, x in enumerate(v)]
+        if any(x is None for x in vals):
+            return None
+        return np.array(vals, dtype=float)
+
+    def points(self, v: Any, path: str, n: int | None = None) -> np.ndarray | None:
+        if not isinstance(v, (list, tuple)) or len(v) == 0:
+            self.err(path, f"must be a non-empty list of [x, y] points, got {_kind(v)}")
+            return None
+        if n is not None and len(v) != n:
+            self.err(path, f"must have {n} points (one per robot), got {len(v)}")
+            return None
+        rows = [self.vector(p, f"{path}[{k}]") for k, p in enumerate(v)]
+        if any(r is None for r in rows):
+            return None
+        return np.array(rows, dtype=float)
+
+    def script(self, v: Any, path: str) -> VelocityScript | None:
+        if v is None:
+            return VelocityScript.empty()
+        if not isinstance(v, list):
+            self.err(path, f"must be a list of {{t, v}} legs, got {_kind(v)}")
+            return None
+        times: list[float] = []
+        vels: list[np.ndarray] = []
+        ok = True
+        for k, leg in enumerate(v):
+            p = f"{path}[{k}]"
+            leg = self.mapping(leg, p, {"t", "v"}, {"t", "v"})
+            if leg is None or "t" not in leg or "v" not in leg:
+                ok = False
+                continue
+            t = self.number(leg["t"], f"{p}.t", nonneg=True)
+            vel = self.vector(leg["v"], f"{p}.v")
+            if t is None or vel is None:
+                ok = False
+                continue
+            if times and t <= times[-1]:
+                self.err(f"{p}.t", f"script times must be strictly increasing ({t} after {times[-1]})")
+                ok = False
+            times.append(t)
+            vels.append(vel)
+        if not ok:
+            return None
+        return VelocityScript(_frozen(times), _frozen(np.reshape(vels, (-1, 2))))
+
+
+def _kind(v: Any) -> str:
+    if v is None:
+        return "nothing"
+    if isinstance(v, bool):
+        return f"boolean {v}"
+    if isinstance(v, (int, float)):
+        return f"number {v}"
+    if isinstance(v, str):
+        return f"string {v!r}"
+    if isinstance(v, dict):
+        return "a mapping"
+    if isinstance(v, (list, tuple)):
+        return f"a list of {len(v)}"
+    return type(v).__name__
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+TOP_KEYS = {
+    "name", "description", "robots", "formation", "safety", "human", "extra_agents",
+    "control", "sim", "mocap",
+}  # fmt: skip
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; raise :class:`ScenarioError` naming every problem."""
+    source = str(path)
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ScenarioError(source, [("", f"cannot read file: {exc.strerror or exc}")]) from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ScenarioError(source, [("", f"YAML syntax error{where}: {problem}")]) from None
+    return parse_scenario(data, source)
+
+
+def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
+    """Validate an already-parsed mapping (for example from YAML) into a :class:`Scenario`."""
+    c = _Checker()
+    scn = _parse(c, data, source)
+    if c.problems or scn is None:
+        raise ScenarioError(source, c.problems or [("", "invalid scenario")])
+    return scn
+
+
+def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C901 - one schema
+    top = c.mapping(
+        data,
+        "",
+        TOP_KEYS,
+        {"name", "robots", "formation", "safety", "control", "sim"},
+    )
+    if top is None:
+        return None
+
+    name = top.get("name")
+    if "name" in top and (not isinstance(name, str) or not name.strip()):
+        c.err("name", f"must be a non-empty string, got {_kind(name)}")
+    description = top.get("description", "")
+    if not isinstance(description, str):
+        c.err("description", f"must be a string, got {_kind(description)}")
+        description = ""
+
+    # robots ------------------------------------------------------------------
+    start = yaw = None
+    n = None
+    robots = top.get("robots")
+    if robots is not None and c.mapping(robots, "robots", {"start", "start_yaw"}, {"start"}):
+        if "start" in robots:
+            start = c.points(robots["start"], "robots.start")
+            if start is not None:
+                n = start.shape[0]
+        if "start_yaw" in robots and n is not None:
+            yv = robots["start_yaw"]
+            if not isinstance(yv, list) or len(yv) != n:
+                c.err("robots.start_yaw", f"must be a list of {n} angles (one per robot), got {_kind(yv)}")
+            else:
+                vals = [c.number(x, f"robots.start_yaw[{k}]") for k, x in enumerate(yv)]
+                if all(x is not None for x in vals):
+                    yaw = np.array(vals)
+        elif n is not None:
+            yaw = np.zeros(n)
+
+    # formation ---------------------------------------------------------------
+    shape = edges = None
+    fgain = 1.0
+    form = top.get("formation")
+    if form is not None and c.mapping(form, "formation", {"shape", "edges", "gain"}, {"shape", "edges"}):
+        if "shape" in form:
+            shape = c.points(form["shape"], "formation.shape", n)
+        if "gain" in form:
+            g = c.number(form["gain"], "formation.gain", nonneg=True)
+            fgain = g if g is not None else fgain
+        if "edges" in form:
+            edges = _parse_edges(c, form["edges"], "formation.edges", n)
+
+    # safety ------------------------------------------------------------------
+    safety = None
+    saf = top.get("safety")
+    if saf is not None:
+        safety = _parse_safety(c, saf, n)
+
+    # human -------------------------------------------------------------------
+    human = None
+    if "human" in top and top["human"] is not None:
+        human = _parse_human(c, top["human"], n)
+
+    # extra agents ------------------------------------------------------------
+    extras: list[ExtraAgent] = []
+    ex = top.get("extra_agents")
+    if ex is not None:
+        if not isinstance(ex, list):
+            c.err("extra_agents", f"must be a list of agents, got {_kind(ex)}")
+        else:
+            for k, e in enumerate(ex):
+                a = _parse_extra(c, e, f"extra_agents[{k}]")
+                if a is not None:
+                    extras.append(a)
+
+    # control and sim ---------------------------------------------------------
+    control = sim = None
+    ctl = top.get("control")
+    if ctl is not None and c.mapping(
+        ctl, "control", {"rate_hz", "method", "iterations", "tol", "rho", "certify", "options"},
+        {"rate_hz"},
+    ):  # fmt: skip
+        rate = c.number(ctl.get("rate_hz"), "control.rate_hz", positive=True) if "rate_hz" in ctl else None
+        method = ctl.get("method", "centralized")
+        if method not in METHODS:
+            c.err("control.method", f"must be one of {', '.join(METHODS)}, got {_kind(method)}")
+            method = None
+        opts: dict = {}
+        if "iterations" in ctl:
+            it = c.number(ctl["iterations"], "control.iterations", positive=True, integer=True)
+            if it is not None:
+                opts["iterations"] = int(it)
+        if "tol" in ctl:
+            tol = c.number(ctl["tol"], "control.tol", positive=True)
+            if tol is not None:
+                opts["tol"] = tol
+        if "rho" in ctl:
+            rho = c.number(ctl["rho"], "control.rho", positive=True)
+            if rho is not None:
+                opts["rho"] = rho
+        if "certify" in ctl:
+            if not isinstance(ctl["certify"], bool):
+                c.err("control.certify", f"must be true or false, got {_kind(ctl['certify'])}")
+            else:
+                opts["certify"] = ctl["certify"]
+        if "options" in ctl:
+            if not isinstance(ctl["options"], dict):
+                c.err("control.options", f"must be a mapping, got {_kind(ctl['options'])}")
+            else:
+                opts.update(ctl["options"])
+        if rate is not None and method is not None:
+            control = Control(rate_hz=rate, method=method, options=opts)
+
+    simd = top.get("sim")
+    if simd is not None and c.mapping(
+        simd, "sim", {"rate_hz", "duration_s", "seed", "actuator"}, {"rate_hz", "duration_s"}
+    ):
+        srate = c.number(simd.get("rate_hz"), "sim.rate_hz", positive=True) if "rate_hz" in simd else None
+        dur = (
+            c.number(simd.get("duration_s"), "sim.duration_s", positive=True)
+            if "duration_s" in simd
+            else None
+        )
+        seed = 0
+        if "seed" in simd:
+            s = c.number(simd["seed"], "sim.seed", nonneg=True, integer=True)
+            seed = int(s) if s is not None else 0
+        act = Actuator()
+        if "actuator" in simd:
+            act = _parse_actuator(c, simd["actuator"]) or act
+        if srate is not None and control is not None:
+            ratio = srate / control.rate_hz
+            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+                c.err(
+                    "sim.rate_hz",
+                    f"must be an integer multiple of control.rate_hz ({control.rate_hz}), got {srate}",
+                )
+        if srate is not None and dur is not None:
+            sim = Sim(rate_hz=srate, duration_s=dur, seed=seed, actuator=act)
+
+    mocap = top.get("mocap", {})
+    if mocap is None:
+        mocap = {}
+    if not isinstance(mocap, dict):
+        c.err("mocap", f"must be a mapping, got {_kind(mocap)}")
+        mocap = {}
+    else:
+        _check_mocap(c, mocap)
+
+    # cross-field checks --------------------------------------------------------
+    if start is not None and safety is not None:
+        _check_start(c, start, edges, safety, extras)
+
+    if c.problems:
+        return None
+    assert start is not None and yaw is not None and shape is not None and edges is not None
+    assert safety is not None and control is not None and sim is not None
+    return Scenario(
+        name=str(name).strip(),
+        source=source,
+        start=_frozen(start),
+        start_yaw=_frozen(yaw),
+        shape=_frozen(shape),
+        edges=_frozen(edges, dtype=np.int64).reshape(-1, 2),
+        formation_gain=float(fgain),
+        safety=safety,
+        human=human,
+        extras=tuple(extras),
+        control=control,
+        sim=sim,
+        description=description.strip(),
+        mocap=dict(mocap),
+    )
+
+
+def _parse_edges(c: _Checker, v: Any, path: str, n: int | None) -> np.ndarray | None:
+    if not isinstance(v, list):
+        c.err(path, f"must be a list of [i, j] robot pairs, got {_kind(v)}")
+        return None
+    out: list[tuple[int, int]] = []
+    seen: dict[tuple[int, int], int] = {}
+    ok = True
+    for k, e in enumerate(v):
+        p = f"{path}[{k}]"
+        if not isinstance(e, (list, tuple)) or len(e) != 2:
+            c.err(p, f"must be a pair [i, j] of robot numbers, got {_kind(e)}")
+            ok = False
+            continue
+        ij = []
+        for q, x in enumerate(e):
+            num = c.number(x, f"{p}[{q}]", integer=True)
+            if num is None:
+                ok = False
+                continue
+            if n is not None and not (1 <= num <= n):
+                c.err(f"{p}[{q}]", f"robot {int(num)} does not exist (robots are 1..{n})")
+                ok = False
+                continue
+            ij.append(int(num) - 1)
+        if len(ij) != 2:
+            continue
+        i, j = ij
+        if i == j:
+            c.err(p, f"self-loop: robot {i + 1} connected to itself")
+            ok = False
+            continue
+        key = (min(i, j), max(i, j))
+        if key in seen:
+            c.err(p, f"duplicate edge {key[0] + 1}-{key[1] + 1} (already {path}[{seen[key]}])")
+            ok = False
+            continue
+        seen[key] = k
+        out.append(key)
+    if not ok:
+        return None
+    return np.array(sorted(out), dtype=np.int64).reshape(-1, 2)
+
+
+def _radius_section(c: _Checker, v: Any, path: str, extra_keys: set[str]) -> dict | None:
+    d = c.mapping(v, path, {"radius"} | extra_keys, {"radius"})
+    if d is None or "radius" not in d:
+        return None
+    r = c.number(d["radius"], f"{path}.radius", positive=True)
+    if r is None:
+        return None
+    return {**d, "radius": r}
+
+
+def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
+    allowed = {
+        "alpha", "communication", "collision", "arena", "wedge", "obstacles", "max_speed",
+        "tolerance", "margin",
+    }  # fmt: skip
+    d = c.mapping(v, "safety", allowed, {"alpha"})
+    if d is None:
+        return None
+    n_before = len(c.problems)
+    alpha = c.number(d["alpha"], "safety.alpha", positive=True) if "alpha" in d else None
+    cm = oa = None
+    pairs = "edges"
+    if d.get("communication") is not None:
+        s = _radius_section(c, d["communication"], "safety.communication", set())
+        cm = s["radius"] if s else None
+    if d.get("collision") is not None:
+        s = _radius_section(c, d["collision"], "safety.collision", {"pairs"})
+        if s:
+            oa = s["radius"]
+            pairs = s.get("pairs", "edges")
+            if pairs not in ("edges", "all"):
+                c.err("safety.collision.pairs", f"must be 'edges' or 'all', got {_kind(pairs)}")
+    if cm is not None and oa is not None and cm <= oa:
+        c.err(
+            "safety.communication.radius",
+            f"must be strictly above the collision radius ({oa}), got {cm}",
+        )
+    arena = None
+    if d.get("arena") is not None:
+        a = c.mapping(d["arena"], "safety.arena", {"x", "y"}, {"x", "y"})
+        if a is not None and "x" in a and "y" in a:
+            xs = c.vector(a["x"], "safety.arena.x")
+            ys = c.vector(a["y"], "safety.arena.y")
+            for nm, lim in (("x", xs), ("y", ys)):
+                if lim is not None and lim[0] >= lim[1]:
+                    c.err(f"safety.arena.{nm}", f"min must be below max, got [{lim[0]}, {lim[1]}]")
+            if xs is not None and ys is not None and xs[0] < xs[1] and ys[0] < ys[1]:
+                arena = Arena(float(xs[0]), float(xs[1]), float(ys[0]), float(ys[1]))
+    wedge = None
+    if d.get("wedge") is not None:
+        w = c.mapping(d["wedge"], "safety.wedge", {"slope", "offset"}, {"slope", "offset"})
+        if w is not None and "slope" in w and "offset" in w:
+            k = c.number(w["slope"], "safety.wedge.slope")
+            off = c.number(w["offset"], "safety.wedge.offset", positive=True)
+            if k is not None and off is not None:
+                wedge = Wedge(k, off)
+    obstacles: list[Obstacle] = []
+    if d.get("obstacles") is not None:
+        if not isinstance(d["obstacles"], list):
+            c.err("safety.obstacles", f"must be a list of {{center, radius}}, got {_kind(d['obstacles'])}")
+        else:
+            for k, o in enumerate(d["obstacles"]):
+                p = f"safety.obstacles[{k}]"
+                s = _radius_section(c, o, p, {"center"})
+                if s is None:
+                    continue
+                if "center" not in s:
+                    c.err(f"{p}.center", "is required")
+                    continue
+                cen = c.vector(s["center"], f"{p}.center")
+                if cen is not None:
+                    obstacles.append(Obstacle(_frozen(cen), s["radius"]))
+    max_speed = None
+    if d.get("max_speed") is not None:
+        max_speed = c.number(d["max_speed"], "safety.max_speed", positive=True)
+    tol = 0.01
+    if "tolerance" in d:
+        t = c.number(d["tolerance"], "safety.tolerance", nonneg=True)
+        tol = t if t is not None else tol
+    margin = 0.0
+    if "margin" in d:
+        m = c.number(d["margin"], "safety.margin", nonneg=True)
+        margin = m if m is not None else margin
+    if alpha is None or len(c.problems) > n_before:
+        return None
+    return Safety(
+        alpha=alpha,
+        cm_radius=cm,
+        oa_radius=oa,
+        oa_pairs=pairs,
+        arena=arena,
+        wedge=wedge,
+        obstacles=tuple(obstacles),
+        max_speed=max_speed,
+        tolerance=tol,
+        margin=margin,
+    )
+
+
+def _parse_human(c: _Checker, v: Any, n: int | None) -> Human | None:
+    d = c.mapping(v, "human", {"robot", "gain", "nominal_gain", "priority", "input"}, {"robot"})
+    if d is None or "robot" not in d:
+        return None
+    n_before = len(c.problems)
+    robot = c.number(d["robot"], "human.robot", integer=True)
+    if robot is not None and n is not None and not (1 <= robot <= n):
+        c.err("human.robot", f"robot {int(robot)} does not exist (robots are 1..{n})")
+    gain = c.number(d.get("gain", 1.0), "human.gain")
+    ngain = c.number(d.get("nominal_gain", 1.0), "human.nominal_gain")
+    prio = c.number(d.get("priority", 1.0), "human.priority", positive=True)
+    script = VelocityScript.empty()
+    keyboard = None
+    inp = d.get("input")
+    if inp is not None and c.mapping(inp, "human.input", {"script", "keyboard"}):
+        if "script" in inp:
+            script = c.script(inp["script"], "human.input.script") or script
+        if "keyboard" in inp:
+            kb = c.mapping(
+                inp["keyboard"],
+                "human.input.keyboard",
+                {"forward", "backward", "lateral", "hold_s", "rate_hz"},
+            )
+            if kb is not None:
+                vals = {
+                    k: c.number(kb[k], f"human.input.keyboard.{k}", positive=True)
+                    for k in kb
+                    if k in {"forward", "backward", "lateral", "hold_s", "rate_hz"}
+                }
+                if all(x is not None for x in vals.values()):
+                    keyboard = Keyboard(**vals)
+    if len(c.problems) > n_before or robot is None:
+        return None
+    return Human(int(robot) - 1, gain, ngain, prio, script, keyboard)
+
+
+def _parse_extra(c: _Checker, v: Any, path: str) -> ExtraAgent | None:
+    d = c.mapping(v, path, {"start", "radius", "max_speed", "script"}, {"start", "radius", "max_speed"})
+    if d is None:
+        return None
+    n_before = len(c.problems)
+    start = c.vector(d["start"], f"{path}.start") if "start" in d else None
+    r = c.number(d["radius"], f"{path}.radius", positive=True) if "radius" in d else None
+    ms = None
+    if "max_speed" in d:
+        ms = c.vector(d["max_speed"], f"{path}.max_speed")
+        if ms is not None and (ms < 0).any():
+            c.err(f"{path}.max_speed", f"bounds must be >= 0, got {ms.tolist()}")
+    script = c.script(d.get("script"), f"{path}.script")
+    if script is not None and ms is not None and (script.max_abs > ms + 1e-12).any():
+        c.err(
+            f"{path}.script",
+            f"moves faster ({script.max_abs.tolist()}) than its max_speed bound {ms.tolist()}:"
+            " the robust barrier term would not hold",
+        )
+    if len(c.problems) > n_before or start is None or r is None or ms is None or script is None:
+        return None
+    return ExtraAgent(_frozen(start), r, _frozen(ms), script)
+
+
+def _parse_actuator(c: _Checker, v: Any) -> Actuator | None:
+    d = c.mapping(v, "sim.actuator", {"accel_limit", "noise_std"})
+    if d is None:
+        return None
+    acc = c.number(d["accel_limit"], "sim.actuator.accel_limit", positive=True) if "accel_limit" in d else None
+    noise = c.number(d.get("noise_std", 0.0), "sim.actuator.noise_std", nonneg=True)
+    return Actuator(acc, noise or 0.0)
+
+
+def _check_mocap(c: _Checker, d: dict) -> None:
+    allowed: dict[str, Callable[[Any, str], Any]] = {
+        "rate_hz": lambda x, p: c.number(x, p, positive=True),
+        "noise_std": lambda x, p: c.number(x, p, nonneg=True),
+        "latency_s": lambda x, p: c.number(x, p, nonneg=True),
+        "dropout": lambda x, p: c.number(x, p, nonneg=True),
+    }
+    for k, val in d.items():
+        if k not in allowed:
+            c.err(f"mocap.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        else:
+            allowed[k](val, f"mocap.{k}")
+    if isinstance(d.get("dropout"), (int, float)) and d["dropout"] >= 1:
+        c.err("mocap.dropout", f"must be a probability below 1, got {d['dropout']}")
+
+
+def _check_start(
+    c: _Checker,
+    start: np.ndarray,
+    edges: np.ndarray | None,
+    safety: Safety,
+    extras: list[ExtraAgent],
+) -> None:
+    n = start.shape[0]
+    if safety.oa_radius is not None:
+        if safety.oa_pairs == "all":
+            pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+        else:
+            pairs = [] if edges is None else [(int(a), int(b)) for a, b in edges]
+        for i, j in pairs:
+            if np.linalg.norm(start[i] - start[j]) < SAME_SPOT_M:
+                c.err(
+                    f"robots.start[{j}]",
+                    f"robots {i + 1} and {j + 1} start in the same spot while collision avoidance"
+                    " is on (the barrier would have no gradient)",
+                )
+    for k, ob in enumerate(safety.obstacles):
+        for i in range(n):
+            if np.linalg.norm(start[i] - ob.center) < SAME_SPOT_M:
+                c.err(
+                    f"robots.start[{i}]",
+                    f"robot {i + 1} starts at the centre of safety.obstacles[{k}]"
+                    " (the barrier would have no gradient)",
+                )
+    for k, ex in enumerate(extras):
+        for i in range(n):
+            if np.linalg.norm(start[i] - ex.start) < SAME_SPOT_M:
+                c.err(
+                    f"extra_agents[{k}].start",
+                    f"extra agent {k + 1} starts in the same spot as robot {i + 1}"
+                    " (the barrier would have no gradient)",
+                )

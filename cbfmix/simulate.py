@@ -1,0 +1,156 @@
+"""In-process simulation: controller and plant in one process, one record out.
+
+Every control tick (at ``control.rate_hz``): read the true positions, compute u_nom and the
+human blend, filter with the chosen method, log, then hold the command for ``substeps`` sim
+steps while extra agents follow their scripts. The first tick is at t = 0 before any motion.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cbfmix.core.centralized import CentralizedFilter
+from cbfmix.core.mixer import Mixer
+from cbfmix.core.rows import RowBuilder
+from cbfmix.record import Record
+from cbfmix.scenario import Scenario
+from cbfmix.sim.plant import Plant
+
+
+@dataclass
+class TickOutput:
+    u: np.ndarray  # (N, 2) applied command
+    status: np.ndarray  # (N,)
+    solve_time_s: float
+    extras: dict = field(default_factory=dict)  # per-method metrics (iterations, messages...)
+
+
+class CentralizedController:
+    """The reference method: one QP over the whole team."""
+
+    name = "centralized"
+
+    def __init__(self, scenario: Scenario, **_: object):
+        self.filter = CentralizedFilter(scenario)
+
+    def tick(self, k: int, p, extra_p, u_ref) -> TickOutput:
+        res = self.filter.step(p, extra_p, u_ref)
+        return TickOutput(res.u, res.status, res.solve_time_s, {"iterations": res.iterations})
+
+
+CONTROLLERS: dict[str, Callable[..., object]] = {"centralized": CentralizedController}
+
+
+def make_controller(scenario: Scenario, method: str, **options: object):
+    try:
+        factory = CONTROLLERS[method]
+    except KeyError:
+        known = ", ".join(sorted(CONTROLLERS))
+        raise ValueError(f"unknown method {method!r} (available: {known})") from None
+    return factory(scenario, **options)
+
+
+def geometry(scenario: Scenario) -> dict:
+    """What the plots draw: arena, wedge, obstacles, edges, radii (plain JSON types)."""
+    s = scenario.safety
+    return {
+        "arena": None if s.arena is None else [s.arena.x_min, s.arena.x_max, s.arena.y_min, s.arena.y_max],
+        "wedge": None if s.wedge is None else [s.wedge.slope, s.wedge.offset],
+        "obstacles": [[float(o.center[0]), float(o.center[1]), o.radius] for o in s.obstacles],
+        "edges": scenario.edges.tolist(),
+        "cm_radius": s.cm_radius,
+        "oa_radius": s.oa_radius,
+        "extra_radius": [e.radius for e in scenario.extras],
+        "human_robot": None if scenario.human is None else scenario.human.robot,
+        "shape": scenario.shape.tolist(),
+    }
+
+
+def simulate(
+    scenario: Scenario,
+    *,
+    method: str | None = None,
+    duration: float | None = None,
+    seed: int | None = None,
+    progress: bool | None = None,
+    controller: object | None = None,
+    **options: object,
+) -> Record:
+    """Run ``scenario`` closed-loop in this process and return its :class:`Record`."""
+    method = method or scenario.control.method
+    ctl = controller or make_controller(scenario, method, **options)
+    mixer = Mixer(scenario)
+    plant = Plant(scenario, seed=seed)
+    builder = RowBuilder(scenario)
+    rate = scenario.control.rate_hz
+    T = int(round((duration if duration is not None else scenario.sim.duration_s) * rate))
+    N, E, M = scenario.n, len(scenario.extras), builder.m
+    rec = {
+        "t": np.zeros(T), "p": np.zeros((T, N, 2)), "yaw": np.zeros((T, N)),
+        "u": np.zeros((T, N, 2)), "u_ref": np.zeros((T, N, 2)), "u_nom": np.zeros((T, N, 2)),
+        "human": np.zeros((T, 2)), "extra_p": np.zeros((T, E, 2)), "h": np.zeros((T, M)),
+        "status": np.zeros((T, N), dtype=np.int64), "solve": np.zeros(T),
+    }  # fmt: skip
+    extra_series: dict[str, list] = {}
+    show = sys.stderr.isatty() if progress is None else progress
+    human = scenario.human
+    t_wall = time.perf_counter()
+    for k in range(T):
+        t = k / rate
+        p = plant.p.copy()
+        ep = plant.extra_p.copy()
+        u_h = human.script.at(t) if human is not None else np.zeros(2)
+        u_nom = mixer.nominal(p)
+        u_ref = mixer.reference(u_nom, u_h if human is not None else None)
+        out = ctl.tick(k, p, ep if E else None, u_ref)
+        rec["t"][k] = t
+        rec["p"][k] = p
+        rec["yaw"][k] = plant.yaw
+        rec["u"][k] = out.u
+        rec["u_ref"][k] = u_ref
+        rec["u_nom"][k] = u_nom
+        rec["human"][k] = u_h
+        rec["extra_p"][k] = ep
+        rec["h"][k] = builder.values(p, ep if E else None)
+        rec["status"][k] = out.status
+        rec["solve"][k] = out.solve_time_s
+        for key, val in out.extras.items():
+            extra_series.setdefault(key, []).append(val)
+        for _ in range(scenario.substeps):
+            plant.step(out.u)
+        if show and (k % 25 == 0 or k == T - 1):
+            _progress(k + 1, T, t, time.perf_counter() - t_wall)
+    if show:
+        sys.stderr.write("\n")
+    extra_arrays = {}
+    for key, vals in extra_series.items():
+        try:
+            extra_arrays[key] = np.asarray(vals)
+        except ValueError:
+            continue
+    return Record(
+        scenario=scenario.name,
+        method=method,
+        rate_hz=rate,
+        tolerance=scenario.safety.tolerance,
+        t=rec["t"], p=rec["p"], yaw=rec["yaw"], u=rec["u"], u_ref=rec["u_ref"],
+        u_nom=rec["u_nom"], human=rec["human"], extra_p=rec["extra_p"], h=rec["h"],
+        h_names=list(builder.names), status=rec["status"], solve_time_s=rec["solve"],
+        extra_arrays=extra_arrays,
+        geometry=geometry(scenario),
+    )  # fmt: skip
+
+
+def _progress(k: int, total: int, t: float, wall: float) -> None:
+    width = 30
+    fill = int(width * k / max(total, 1))
+    sys.stderr.write(
+        f"\r[{'#' * fill}{'.' * (width - fill)}] {100 * k / max(total, 1):5.1f} %  t = {t:6.2f} s"
+        f"  ({wall:5.1f} s wall)"
+    )
+    sys.stderr.flush()
