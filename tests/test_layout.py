@@ -1,0 +1,34 @@
+"""Package layout: process folders map to cbfmix subpackages; the core stays pure."""
+
+import subprocess
+import sys
+
+
+def test_cbfmix_operator_and_stdlib_operator_side_by_side():
+    import operator
+
+    import cbfmix.operator
+
+    assert operator.add(2, 3) == 5, "the standard library's operator is untouched"
+    assert cbfmix.operator.__name__ == "cbfmix.operator"
+    assert cbfmix.operator.__file__ != operator.__file__ if hasattr(operator, "__file__") else True
+    assert hasattr(cbfmix.operator, "ScriptSource")
+
+
+def test_process_folders_are_subpackages():
+    import cbfmix.agent
+    import cbfmix.mocap_bridge
+    import cbfmix.sim
+
+    for mod, folder in ((cbfmix.agent, "agent"), (cbfmix.mocap_bridge, "mocap_bridge"), (cbfmix.sim, "sim")):
+        assert mod.__file__.replace("\\", "/").endswith(f"{folder}/__init__.py")
+
+
+def test_core_imports_no_transport_or_viewer():
+    code = (
+        "import sys, cbfmix.core.centralized, cbfmix.core.rows, cbfmix.core.mixer, cbfmix.simulate;"
+        "bad = [m for m in ('zenoh', 'rerun', 'matplotlib') if m in sys.modules];"
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr

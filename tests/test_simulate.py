@@ -1,0 +1,121 @@
+"""In-process simulation and run records: the trace/summary contract and the verdict rules."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cbfmix.cli import main
+from cbfmix.core.mixer import Mixer
+from cbfmix.record import load_trace, verdict
+from cbfmix.scenario import load_scenario, parse_scenario
+from cbfmix.simulate import simulate
+from cbfmix.sim.plant import Plant
+from tests.helpers import base_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+K5 = ROOT / "config" / "scenarios" / "k5_huil.yaml"
+
+
+@pytest.fixture(scope="module")
+def k5_record():
+    return simulate(load_scenario(K5), duration=8.0, progress=False)
+
+
+def test_trace_arrays_have_the_contract_shapes(k5_record):
+    r = k5_record
+    T, N, M = 400, 5, len(r.h_names)
+    assert r.t.shape == (T,) and r.t[0] == 0.0
+    assert r.p.shape == (T, N, 2) and r.yaw.shape == (T, N)
+    for a in (r.u, r.u_ref, r.u_nom):
+        assert a.shape == (T, N, 2)
+    assert r.human.shape == (T, 2) and r.extra_p.shape == (T, 0, 2)
+    assert r.h.shape == (T, M) and r.status.shape == (T, N)
+    np.testing.assert_allclose(r.p[0], load_scenario(K5).start)
+    np.testing.assert_allclose(np.diff(r.t), 1 / 50)
+
+
+def test_human_blend_and_pure_nominal_are_logged_separately(k5_record):
+    r = k5_record
+    scn = load_scenario(K5)
+    mix = Mixer(scn)
+    k = 300  # t = 6 s: the human pushes (0, -1)
+    np.testing.assert_allclose(r.human[k], [0, -1])
+    np.testing.assert_allclose(r.u_nom[k], mix.nominal(r.p[k]))
+    np.testing.assert_allclose(r.u_ref[k, 4], r.u_nom[k, 4] + r.human[k])
+    np.testing.assert_allclose(r.u_ref[k, :4], r.u_nom[k, :4])
+
+
+def test_applied_command_moves_the_plant_exactly(k5_record):
+    r = k5_record
+    # p' = u with the command held for one control period
+    np.testing.assert_allclose(r.p[1:], r.p[:-1] + r.u[:-1] / 50, atol=1e-12)
+
+
+def test_extra_agents_follow_their_scripts_at_the_sim_rate():
+    d = base_dict(1)
+    d["formation"] = {"shape": [[0, 0]], "edges": []}
+    d["extra_agents"] = [{"start": [5, 5], "radius": 0.5, "max_speed": [1, 1], "script": [{"t": 0.0125, "v": [1, 0]}]}]
+    d["sim"]["rate_hz"] = 400  # 8 sim steps per control tick
+    scn = parse_scenario(d)
+    plant = Plant(scn)
+    for _ in range(8):
+        plant.step(np.zeros((1, 2)))
+    # the leg applies from t = 0.0125 on: steps at 0.0125, ..., 0.0175 (3 of 8)
+    assert plant.extra_p[0, 0] == pytest.approx(5 + 3 / 400)
+
+
+def test_record_files_round_trip_and_are_replaced(tmp_path, k5_record):
+    d = tmp_path / "rec"
+    k5_record.write(d)
+    (d / "trace.npz").write_bytes(b"junk")
+    k5_record.write(d)
+    tr = load_trace(d)
+    for key in ("t", "p", "yaw", "u", "u_ref", "u_nom", "human", "extra_p", "h", "h_names", "status"):
+        assert key in tr
+    assert list(tr["h_names"]) == k5_record.h_names
+    s = json.loads((d / "summary.json").read_text())
+    for key in ("scenario", "method", "steps", "duration_s", "min_h", "violations",
+                "filter_active_fraction", "solve_time_us", "fallbacks"):  # fmt: skip
+        assert key in s
+    assert s["scenario"] == "k5_huil" and s["method"] == "centralized" and s["steps"] == 400
+    assert set(s["min_h"]) == {"cm", "oa", "arena"}
+    assert set(s["solve_time_us"]) == {"p50", "p99"}
+
+
+def test_violation_counts_only_after_a_row_was_once_safe():
+    t = np.arange(6) * 0.1
+    h = np.array(
+        [
+            [-1.0, 0.5],  # row 0 starts unsafe: not counted
+            [-0.5, 0.2],
+            [0.0, -0.005],  # row 1 dips within tolerance
+            [0.1, -0.02],  # row 1 violated
+            [-0.02, 0.3],  # row 0 now armed -> violated
+            [0.2, 0.3],
+        ]
+    )
+    v = verdict(h, ["cm:1-2", "oa:1-2"], t, 0.01)
+    assert v.violations == 2
+    assert v.first_violation_t == pytest.approx(0.3)
+    assert v.min_h["cm"] == pytest.approx(-0.02) and v.min_h["oa"] == pytest.approx(-0.02)
+    assert sorted(v.violated_rows) == ["cm:1-2", "oa:1-2"]
+    never = verdict(np.array([[-1.0], [-0.5]]), ["arena:1:x_max"], t[:2], 0.01)
+    assert never.violations == 0 and never.never_safe == ["arena:1:x_max"] and never.min_h["arena"] is None
+
+
+def test_simulate_cli_writes_record_and_exit_code(tmp_path, capsys):
+    rc = main(["simulate", str(K5), "--duration", "2", "--record", str(tmp_path / "r"), "--quiet"])
+    assert rc == 0
+    assert (tmp_path / "r" / "summary.json").exists() and (tmp_path / "r" / "trace.npz").exists()
+
+
+def test_simulate_cli_rejects_a_broken_scenario_and_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(K5.read_text().replace("alpha: 1.0", "alpha: -1.0"))
+    rc = main(["simulate", str(bad), "--record", str(tmp_path / "r")])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "bad.yaml" in err and "safety.alpha" in err
+    assert not (tmp_path / "r").exists()
