@@ -32,12 +32,29 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from cbfmix.simulate import simulate
 
     scn = load_scenario(args.scenario)
+    method = args.method or scn.control.method
+    options: dict = {}
+    if method != "centralized":
+        options = {
+            "iterations": args.iterations,
+            "tol": args.tol,
+            "drop": args.drop,
+            "delay": args.delay,
+            "compare_centralized": args.compare_centralized,
+        }
+        if args.no_certify:
+            options["certify"] = False
+    elif args.compare_centralized or args.iterations or args.tol or args.drop or args.no_certify:
+        print("cbfmix: --iterations/--tol/--drop/--no-certify/--compare-centralized need a distributed --method",
+              file=sys.stderr)
+        return EXIT_USAGE
     rec = simulate(
         scn,
-        method=args.method,
+        method=method,
         duration=args.duration,
         seed=args.seed,
         progress=None if not args.quiet else False,
+        **options,
     )
     summary = rec.summary()
     if args.record:
@@ -75,6 +92,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=None, help="[s], default: sim.duration_s")
     p.add_argument("--seed", type=int, default=None, help="default: sim.seed")
     p.add_argument("--record", type=Path, default=None, help="write summary.json and trace.npz here")
+    p.add_argument("--iterations", type=int, default=None, help="dual/admm: rounds per tick at most (K)")
+    p.add_argument("--tol", type=float, default=None,
+                   help="dual/admm: end a tick's rounds once the largest residual is below EPS")
+    p.add_argument("--no-certify", action="store_true", help="dual/admm: apply the raw iterate (for study)")
+    p.add_argument("--compare-centralized", action="store_true",
+                   help="also solve the centralized QP at every state (not applied) and record the gap")
+    p.add_argument("--drop", type=float, default=0.0, help="bus: probability a solver message is lost")
+    p.add_argument("--delay", type=float, default=0.0, help="bus: probability a message is one round late")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.add_argument("--json", action="store_true", help="with --quiet: print the summary as JSON")
     p.set_defaults(func=_cmd_simulate)

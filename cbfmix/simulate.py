@@ -38,21 +38,18 @@ class CentralizedController:
     def __init__(self, scenario: Scenario, **_: object):
         self.filter = CentralizedFilter(scenario)
 
-    def tick(self, k: int, p, extra_p, u_ref) -> TickOutput:
+    def tick(self, k: int, t: float, p, extra_p, u_human, u_ref) -> TickOutput:
         res = self.filter.step(p, extra_p, u_ref)
-        return TickOutput(res.u, res.status, res.solve_time_s, {"iterations": res.iterations})
-
-
-CONTROLLERS: dict[str, Callable[..., object]] = {"centralized": CentralizedController}
+        return TickOutput(res.u, res.status, res.solve_time_s, {"qp_iterations": res.iterations})
 
 
 def make_controller(scenario: Scenario, method: str, **options: object):
-    try:
-        factory = CONTROLLERS[method]
-    except KeyError:
-        known = ", ".join(sorted(CONTROLLERS))
-        raise ValueError(f"unknown method {method!r} (available: {known})") from None
-    return factory(scenario, **options)
+    """The team controller for ``method``: centralized, or per-robot solvers over a bus."""
+    if method == "centralized":
+        return CentralizedController(scenario)
+    from cbfmix.team import DistributedController
+
+    return DistributedController(scenario, method, **options)
 
 
 def geometry(scenario: Scenario) -> dict:
@@ -107,7 +104,7 @@ def simulate(
         u_h = human.script.at(t) if human is not None else np.zeros(2)
         u_nom = mixer.nominal(p)
         u_ref = mixer.reference(u_nom, u_h if human is not None else None)
-        out = ctl.tick(k, p, ep if E else None, u_ref)
+        out = ctl.tick(k, t, p, ep if E else None, u_h if human is not None else None, u_ref)
         rec["t"][k] = t
         rec["p"][k] = p
         rec["yaw"][k] = plant.yaw
@@ -127,12 +124,7 @@ def simulate(
             _progress(k + 1, T, t, time.perf_counter() - t_wall)
     if show:
         sys.stderr.write("\n")
-    extra_arrays = {}
-    for key, vals in extra_series.items():
-        try:
-            extra_arrays[key] = np.asarray(vals)
-        except ValueError:
-            continue
+    extra_arrays, extra_summary = _distributed_metrics(extra_series, rec["u"])
     return Record(
         scenario=scenario.name,
         method=method,
@@ -142,8 +134,33 @@ def simulate(
         u_nom=rec["u_nom"], human=rec["human"], extra_p=rec["extra_p"], h=rec["h"],
         h_names=list(builder.names), status=rec["status"], solve_time_s=rec["solve"],
         extra_arrays=extra_arrays,
+        extra_summary=extra_summary,
         geometry=geometry(scenario),
     )  # fmt: skip
+
+
+RECORDED_SERIES = ("iterations", "messages", "message_bytes", "u_central")
+
+
+def _distributed_metrics(series: dict[str, list], u: np.ndarray) -> tuple[dict, dict]:
+    """Record arrays and summary entries of the distributed methods (absent for centralized)."""
+    arrays = {k: np.asarray(series[k]) for k in RECORDED_SERIES if k in series}
+    summary: dict = {}
+    if "u_central" in arrays:
+        gap = np.linalg.norm(u - arrays["u_central"], axis=2)
+        summary["max_gap_to_centralized"] = float(gap.max()) if gap.size else 0.0
+        summary["p50_gap_to_centralized"] = float(np.median(gap.max(axis=1))) if gap.size else 0.0
+    for key, name in (("messages_per_robot", "messages_per_tick"), ("bytes_per_robot", "bytes_per_tick")):
+        if key in series:
+            per = np.asarray(series[key]).ravel()
+            summary[name] = {"p50": float(np.median(per)), "max": float(per.max())} if per.size else {}
+    if "compute_s" in series:
+        c = np.asarray(series["compute_s"]).ravel() * 1e6
+        summary["compute_us_per_robot"] = {"p50": float(np.median(c)), "p99": float(np.percentile(c, 99))}
+    if "iterations" in series:
+        it = np.asarray(series["iterations"]).ravel()
+        summary["iterations"] = {"p50": float(np.median(it)), "max": int(it.max())}
+    return arrays, summary
 
 
 def _progress(k: int, total: int, t: float, wall: float) -> None:

@@ -1,0 +1,16 @@
+"""Distributed safety filters: per-robot solvers that talk to graph neighbours by messages.
+
+Every method is a class built from one robot's :class:`~cbfmix.core.distributed.view.RobotView`
+with the same tick protocol, driven by an in-memory bus in ``cbfmix simulate`` and by Zenoh
+in the agent process:
+
+1. ``begin(obs) -> messages``: start a control tick from the robot's own observation;
+2. ``phases`` times per iteration, up to K iterations: ``round(inbox) -> messages``;
+   ``residual()`` is this robot's stopping measure after each iteration;
+3. ``closing(inbox) -> messages``: the last exchange (certification budgets, consensus c);
+4. ``finish(inbox) -> LocalResult``: the command and its status.
+
+No solver reads another robot's memory: everything it knows arrives in its view, its
+observation or its inbox. Messages carry the tick and round; a message from another tick is
+ignored.
+"""

@@ -1,0 +1,57 @@
+"""Certification: split each edge row's budget between its endpoints so the local QPs add up.
+
+An edge row ``g_i.u_i + g_j.u_j + b >= 0`` holds whenever robot i enforces ``g_i.u_i + c_i >= 0``
+and robot j enforces ``g_j.u_j + c_j >= 0`` with ``c_i + c_j <= b``. The edge's owner splits
+``b`` around a proposal (w_i, w_j) (ADMM: its last edge projection; dual ascent: the latest
+primal iterates): with slack ``sigma = g_i.w_i + g_j.w_j + b`` each side gets its proposal's
+share plus half the slack, ``c_i = -g_i.w_i + sigma/2`` and ``c_j = b - c_i``. Near
+convergence the proposal is the optimum and the split does not bind.
+
+With a speed box a robot's contribution is bounded, ``|g.u| <= B = max_speed * |g|_1``, so
+budgets are clamped to ``c_i <= B_i`` and ``c_j <= B_j`` (beyond that a row is vacuous; the
+clamp costs nothing). That makes loss safe: a robot that did not receive its budget for this
+tick uses ``b - B_owner``, which is at most any budget the owner can have left it. It never
+assumes its neighbour is at rest; it assumes the neighbour may use its whole speed box.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def contribution_bound(g: np.ndarray, max_speed: float | None) -> float:
+    """Largest |g . u| over the speed box (inf without one)."""
+    if max_speed is None:
+        return float("inf")
+    return float(max_speed * (abs(g[0]) + abs(g[1])))
+
+
+def split(
+    b: float,
+    g_own: np.ndarray,
+    g_other: np.ndarray,
+    w_own: np.ndarray,
+    w_other: np.ndarray,
+    max_speed: float | None,
+) -> tuple[float, float]:
+    """(c_own, c_other) with c_own + c_other == b, computed by the edge's owner."""
+    sigma = float(g_own @ w_own + g_other @ w_other + b)
+    c_own = float(-(g_own @ w_own) + 0.5 * sigma)
+    b_own = contribution_bound(g_own, max_speed)
+    b_other = contribution_bound(g_other, max_speed)
+    lo, hi = b - b_other, b_own
+    # lo > hi means b > B_own + B_other: the row holds for every command in the box, and
+    # c_own = hi keeps both local rows vacuous. Either way c_own <= B_own, which is what makes
+    # missing_budget() safe.
+    c_own = min(max(c_own, lo), hi) if lo <= hi else hi
+    return c_own, b - c_own
+
+
+def missing_budget(b: float, g_owner: np.ndarray, max_speed: float | None) -> float | None:
+    """Budget for a robot whose owner's split did not arrive: safe against any owner choice.
+
+    None without a speed box: no bound exists, and the caller must stop the robot.
+    """
+    if max_speed is None:
+        return None
+    return b - contribution_bound(g_owner, max_speed)

@@ -1,0 +1,242 @@
+"""What one robot may know, what it observes each tick, and the messages it exchanges.
+
+A per-robot solver is built from a :class:`RobotView` only: its own number, its coupling
+neighbours (robots it shares a CM or OA row with), their desired-formation offsets and the
+common safety parameters. It never sees the whole :class:`~cbfmix.scenario.Scenario`. Each
+tick it gets an :class:`Observation` (its own position and the positions its neighbours
+published for this tick, so both endpoints of an edge use the same sample) and exchanges
+:class:`Message` objects addressed to single neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from cbfmix.core import barriers as bar
+from cbfmix.scenario import Arena, Obstacle, Scenario, Wedge
+
+
+@dataclass(frozen=True)
+class ExtraInfo:
+    radius: float
+    max_speed: np.ndarray  # (2,)
+
+
+@dataclass(frozen=True)
+class RobotView:
+    """One robot's share of the scenario (robots 0-based here, 1-based in names)."""
+
+    id: int
+    rate_hz: float
+    # formation
+    formation_neighbours: tuple[int, ...]
+    shape: dict[int, np.ndarray]  # desired positions of self and formation neighbours
+    formation_gain: float
+    # safety (common parameters every robot knows from the scenario file)
+    alpha: float
+    margin: float
+    max_speed: float | None
+    cm_radius: float | None
+    oa_radius: float | None
+    cm_partners: tuple[int, ...]
+    oa_partners: tuple[int, ...]
+    arena: Arena | None
+    wedge: Wedge | None
+    obstacles: tuple[Obstacle, ...]
+    extras: tuple[ExtraInfo, ...]
+    weight: float  # own QP weight (priority for the human robot)
+    # human blend, if this robot is the human-driven one
+    human_gain: float | None = None
+    human_nominal_gain: float = 1.0
+    # global constants the composite (consensus) method needs; see docs/distributed.md
+    global_rows: int = 0
+    options: dict = field(default_factory=dict)
+
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        """Coupling neighbours: robots sharing a CM or OA row with this one."""
+        return tuple(sorted(set(self.cm_partners) | set(self.oa_partners)))
+
+    @property
+    def is_human(self) -> bool:
+        return self.human_gain is not None
+
+    def owns(self, j: int) -> bool:
+        """The edge with ``j`` is owned by its lower-numbered endpoint."""
+        return self.id < j
+
+
+def robot_view(scenario: Scenario, i: int, **options: object) -> RobotView:
+    """Cut robot ``i``'s view out of a scenario (the only place a solver's data comes from)."""
+    s = scenario.safety
+    fnb = tuple(scenario.neighbours(i))
+    cm = fnb if s.cm_radius is not None else ()
+    if s.oa_radius is None:
+        oa: tuple[int, ...] = ()
+    elif s.oa_pairs == "all":
+        oa = tuple(j for j in range(scenario.n) if j != i)
+    else:
+        oa = fnb
+    from cbfmix.core.rows import RowBuilder
+
+    h = scenario.human
+    return RobotView(
+        id=i,
+        rate_hz=scenario.control.rate_hz,
+        formation_neighbours=fnb,
+        shape={j: np.array(scenario.shape[j], dtype=float) for j in (i, *fnb)},
+        formation_gain=scenario.formation_gain,
+        alpha=s.alpha,
+        margin=s.margin,
+        max_speed=s.max_speed,
+        cm_radius=s.cm_radius,
+        oa_radius=s.oa_radius,
+        cm_partners=cm,
+        oa_partners=oa,
+        arena=s.arena,
+        wedge=s.wedge,
+        obstacles=s.obstacles,
+        extras=tuple(ExtraInfo(e.radius, np.array(e.max_speed, dtype=float)) for e in scenario.extras),
+        weight=float(scenario.weights()[i]),
+        human_gain=None if h is None or h.robot != i else h.gain,
+        human_nominal_gain=1.0 if h is None or h.robot != i else h.nominal_gain,
+        global_rows=RowBuilder(scenario).m,
+        options=dict(options),
+    )
+
+
+@dataclass
+class Observation:
+    """Robot i's inputs for one control tick."""
+
+    tick: int
+    t: float
+    p: np.ndarray  # (2,) own position [m]
+    neighbours: dict[int, np.ndarray]  # positions of coupling neighbours for this tick
+    u_human: np.ndarray | None = None  # raw human command, if this is the human robot
+    extra_p: np.ndarray | None = None  # (E, 2) extra-agent positions
+
+
+@dataclass
+class Message:
+    """A solver message: plain data (floats, lists), addressed to one neighbour."""
+
+    kind: str
+    tick: int
+    round: int
+    src: int
+    dst: int
+    data: dict
+
+    def to_wire(self) -> dict:
+        return {"k": self.kind, "t": self.tick, "r": self.round, "s": self.src, "d": self.dst, **self.data}
+
+
+@dataclass
+class LocalResult:
+    u: np.ndarray  # (2,) command
+    u_ref: np.ndarray
+    u_nom: np.ndarray
+    status: int
+    iterations: int = 0
+    residual: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+# ------------------------------------------------------------------ local rows
+
+
+@dataclass
+class EdgeRow:
+    """A CM or OA row of the edge with ``partner`` in >= form: g_self.u_self + g_other.u_other + b >= 0."""
+
+    family: int
+    partner: int
+    g_self: np.ndarray
+    g_other: np.ndarray
+    h: float
+    b: float
+
+
+@dataclass
+class LocalRows:
+    edge: list[EdgeRow]
+    ind_g: np.ndarray  # (k, 2) individual rows: ind_g . u_i + ind_b >= 0
+    ind_b: np.ndarray  # (k,)
+    ind_h: np.ndarray
+    ind_family: np.ndarray
+
+    def edges_with(self, j: int) -> list[EdgeRow]:
+        return [r for r in self.edge if r.partner == j]
+
+
+def local_rows(view: RobotView, obs: Observation) -> LocalRows:
+    """Robot i's rows from its own and its neighbours' positions.
+
+    Edge rows are evaluated in the canonical orientation (lower-numbered robot first), so both
+    endpoints compute bit-identical values from the same samples.
+    """
+    i, a, m = view.id, view.alpha, view.margin
+    edge: list[EdgeRow] = []
+    for fam, partners, fn, r in (
+        (bar.CM, view.cm_partners, bar.communication, view.cm_radius),
+        (bar.OA, view.oa_partners, bar.collision, view.oa_radius),
+    ):
+        for j in partners:
+            if j not in obs.neighbours:
+                continue
+            lo, hi = (obs.p, obs.neighbours[j]) if i < j else (obs.neighbours[j], obs.p)
+            h, g_lo, g_hi = fn(lo, hi, r)
+            g_self, g_other = (g_lo, g_hi) if i < j else (g_hi, g_lo)
+            edge.append(EdgeRow(fam, j, g_self, g_other, float(h), float(a * (h - m))))
+    gs, bs, hs, fs = [], [], [], []
+    p = obs.p[None, :]
+    if view.arena is not None:
+        A = view.arena
+        h, g = bar.arena(p, A.x_min, A.x_max, A.y_min, A.y_max)
+        gs.append(g)
+        hs.append(h[0])
+        bs.append(a * (h[0] - m))
+        fs.append(np.full(4, bar.ARENA))
+    if view.wedge is not None:
+        h, g = bar.wedge(p, view.wedge.slope, view.wedge.offset)
+        gs.append(g)
+        hs.append(h[0])
+        bs.append(a * (h[0] - m))
+        fs.append(np.full(2, bar.WEDGE))
+    for ob in view.obstacles:
+        h, g = bar.disk(p, ob.center, ob.radius)
+        gs.append(g)
+        hs.append(h)
+        bs.append(a * (h - m))
+        fs.append(np.array([bar.OBSTACLE]))
+    for k, ex in enumerate(view.extras):
+        if obs.extra_p is None:
+            raise ValueError("extra-agent positions missing from the observation")
+        h, g = bar.disk(p, obs.extra_p[k], ex.radius)
+        rob = bar.extra_robust_term(p, obs.extra_p[k], ex.max_speed)
+        gs.append(g)
+        hs.append(h)
+        bs.append(a * (h - m) - rob)
+        fs.append(np.array([bar.EXTRA]))
+    if gs:
+        return LocalRows(
+            edge, np.concatenate(gs), np.concatenate(bs), np.concatenate(hs), np.concatenate(fs)
+        )
+    return LocalRows(edge, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=int))
+
+
+def reference(view: RobotView, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+    """(u_nom, u_ref) of this robot from local data only."""
+    u = np.zeros(2)
+    si = view.shape[view.id]
+    for j in view.formation_neighbours:
+        if j in obs.neighbours:
+            u += (obs.neighbours[j] - obs.p) - (view.shape[j] - si)
+    u_nom = view.formation_gain * u
+    if view.is_human:
+        uh = np.zeros(2) if obs.u_human is None else np.asarray(obs.u_human, dtype=float)
+        return u_nom, view.human_gain * uh + view.human_nominal_gain * u_nom
+    return u_nom, u_nom.copy()

@@ -1,0 +1,145 @@
+"""Run per-robot distributed solvers as a team inside one process, over the in-memory bus.
+
+This is how ``cbfmix simulate --method half|consensus|dual|admm`` works: every robot gets its
+own solver built from its own :class:`RobotView`, observations are cut per robot (own pose,
+neighbour poses, the human command for the human robot, extra agents), and messages go
+through :class:`~cbfmix.bus.InMemoryBus` round by round.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from cbfmix.bus import InMemoryBus
+from cbfmix.core.centralized import CentralizedFilter
+from cbfmix.core.distributed.half import HalfSolver
+from cbfmix.core.distributed.view import Observation, robot_view
+from cbfmix.scenario import Scenario
+
+SOLVERS: dict[str, Callable[..., object]] = {"half": HalfSolver}
+
+
+def register(name: str, factory: Callable[..., object]) -> None:
+    SOLVERS[name] = factory
+
+
+class DistributedController:
+    """Drives N per-robot solvers through the tick protocol of :mod:`cbfmix.core.distributed`."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        method: str,
+        *,
+        iterations: int | None = None,
+        tol: float | None = None,
+        drop: float = 0.0,
+        delay: float = 0.0,
+        bus_seed: int | None = None,
+        compare_centralized: bool = False,
+        **options: object,
+    ):
+        _load_methods()
+        if method not in SOLVERS:
+            raise ValueError(f"unknown distributed method {method!r} (available: {', '.join(sorted(SOLVERS))})")
+        self.scenario = scenario
+        self.name = method
+        opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
+        self.iterations = int(iterations if iterations is not None else opts.pop("iterations", 10))
+        opts.pop("iterations", None)
+        self.tol = tol if tol is not None else opts.pop("tol", None)
+        opts.pop("tol", None)
+        self.views = [robot_view(scenario, i, **opts) for i in range(scenario.n)]
+        self.solvers = [SOLVERS[method](v, **opts) for v in self.views]
+        seed = scenario.sim.seed if bus_seed is None else bus_seed
+        self.bus = InMemoryBus(scenario.n, drop=drop, delay=delay, seed=seed)
+        self.central = CentralizedFilter(scenario) if compare_centralized else None
+        self.human = scenario.human
+
+    def observations(self, k: int, t: float, p, extra_p, u_human) -> list[Observation]:
+        obs = []
+        for v in self.views:
+            i = v.id
+            obs.append(
+                Observation(
+                    tick=k,
+                    t=t,
+                    p=p[i].copy(),
+                    neighbours={j: p[j].copy() for j in v.neighbours + v.formation_neighbours},
+                    u_human=None if not v.is_human else np.asarray(u_human, dtype=float).copy(),
+                    extra_p=None if extra_p is None else np.array(extra_p, dtype=float),
+                )
+            )
+        return obs
+
+    def tick(self, k: int, t: float, p, extra_p, u_human, u_ref):
+        from cbfmix.simulate import TickOutput
+
+        n = self.scenario.n
+        bus = self.bus
+        bus.new_tick()
+        obs = self.observations(k, t, p, extra_p, u_human)
+        t0 = time.perf_counter()
+        compute = np.zeros(n)
+
+        def each(fn):
+            out = []
+            for i, s in enumerate(self.solvers):
+                c0 = time.perf_counter()
+                out.append(fn(i, s))
+                compute[i] += time.perf_counter() - c0
+            return out
+
+        outs = each(lambda i, s: s.begin(obs[i]))
+        phases = getattr(self.solvers[0], "phases", 0)
+        done = 0
+        if phases:
+            for _ in range(self.iterations):
+                for _ in range(phases):
+                    inb = bus.deliver([m for o in outs for m in o])
+                    outs = each(lambda i, s, inb=inb: s.round(inb[i]))
+                done += 1
+                if self.tol is not None and max(s.residual() for s in self.solvers) < self.tol:
+                    break
+        inb = bus.deliver([m for o in outs for m in o])
+        outs = each(lambda i, s, inb=inb: s.closing(inb[i]))
+        inb = bus.deliver([m for o in outs for m in o])
+        res = each(lambda i, s, inb=inb: s.finish(inb[i]))
+        wall = time.perf_counter() - t0
+        u = np.array([r.u for r in res])
+        status = np.array([r.status for r in res], dtype=np.int64)
+        extras = {
+            "iterations": np.array([r.iterations for r in res], dtype=np.int64),
+            "messages": int(bus.sent.sum()),
+            "message_bytes": int(bus.sent_bytes.sum()),
+            "messages_per_robot": bus.sent.copy(),
+            "bytes_per_robot": bus.sent_bytes.copy(),
+            "compute_s": compute.copy(),
+            "local_u_ref": np.array([r.u_ref for r in res]),
+        }
+        if self.central is not None:
+            extras["u_central"] = self.central.step(p, extra_p, u_ref).u
+        return TickOutput(u, status, float(compute.max()) if n else wall, extras)
+
+
+def _load_methods() -> None:
+    """Register the iterative methods (imported lazily: each lives in its own module)."""
+    import importlib
+
+    for name, mod, cls in (
+        ("consensus", "cbfmix.core.distributed.consensus", "ConsensusSolver"),
+        ("dual", "cbfmix.core.distributed.dual", "DualSolver"),
+        ("admm", "cbfmix.core.distributed.admm", "AdmmSolver"),
+    ):
+        if name in SOLVERS:
+            continue
+        try:
+            module = importlib.import_module(mod)
+        except ModuleNotFoundError as exc:
+            if exc.name != mod:
+                raise
+            continue
+        SOLVERS[name] = getattr(module, cls)
