@@ -1,0 +1,598 @@
+"""PNG figures of a run record: barrier values, filter deviation and trajectories (thesis style)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from cbfmix.core.barriers import FAMILY_NAMES
+from cbfmix.errors import CbfmixError
+from cbfmix.record import ACTIVE_EPS, family_of
+
+# matplotlib is imported lazily, inside the functions: it is an optional extra, and
+# ``import cbfmix`` (and ``import cbfmix.plot``) must stay light.
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
+
+DPI = 120
+RECORD_FILES = ("summary.json", "meta.json", "trace.npz")
+TRACE_NEEDED = ("t", "p", "u", "u_ref", "u_nom", "human", "extra_p", "h", "h_names")
+LABELLED_ROWS = 8  # a family with at most this many rows gets one labelled line per row
+LINE_ROWS = 200  # above this, a min-max band replaces the individual thin lines
+FAMILY_TITLES = {
+    "cm": "communication maintenance (CM)",
+    "oa": "collision avoidance (OA)",
+    "arena": "arena walls",
+    "wedge": "wedge",
+    "obstacle": "static obstacles",
+    "extra": "extra agents (robust)",
+}
+FAMILY_UNITS = {"cm": "m²", "oa": "m²", "arena": "m", "wedge": "m", "obstacle": "m²", "extra": "m²"}
+FAMILY_COLORS = {
+    "cm": "tab:blue", "oa": "tab:orange", "arena": "tab:green",
+    "wedge": "tab:purple", "obstacle": "tab:brown", "extra": "tab:red",
+}  # fmt: skip
+HUMAN_SPAN_COLOR = "gold"
+VIOLATION_COLOR = "crimson"
+
+
+@dataclass
+class _Run:
+    """A loaded record directory: what the figures need, checked for consistency."""
+
+    path: Path
+    scenario: str
+    method: str
+    tolerance: float
+    geometry: dict[str, Any]
+    t: np.ndarray  # (T,)
+    p: np.ndarray  # (T, N, 2)
+    u: np.ndarray
+    u_ref: np.ndarray
+    u_nom: np.ndarray
+    human: np.ndarray  # (T, 2)
+    extra_p: np.ndarray  # (T, E, 2)
+    h: np.ndarray  # (T, M)
+    h_names: list[str]
+    status: np.ndarray | None  # (T, N)
+
+    @property
+    def n(self) -> int:
+        return int(self.p.shape[1])
+
+    @property
+    def human_robot(self) -> int | None:
+        r = self.geometry.get("human_robot")
+        return int(r) if r is not None and 0 <= int(r) < self.n else None
+
+    @property
+    def subtitle(self) -> str:
+        dt = float(self.t[1] - self.t[0]) if len(self.t) > 1 else 0.0
+        dur = float(self.t[-1] - self.t[0]) + dt
+        return f"method {self.method}, {len(self.t)} ticks ({dur:.1f} s)"
+
+
+def plot_record(record_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> list[Path]:
+    """Write barriers.png, deviation.png and trajectories.png for a record; return their paths.
+
+    ``out`` is the directory for the figures (created if missing; default: the record directory).
+    Raises :class:`CbfmixError` naming the path when the record is missing or incomplete.
+    """
+    run = _load(Path(record_dir))
+    out_dir = Path(out) if out is not None else run.path
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise CbfmixError(
+            f"{out_dir}: cannot create the output directory: {exc.strerror or exc}"
+        ) from None
+    figures = {
+        "barriers.png": _barriers_figure,
+        "deviation.png": _deviation_figure,
+        "trajectories.png": _trajectories_figure,
+    }
+    return [_save(draw(run), out_dir / name) for name, draw in figures.items()]
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _load(path: Path) -> _Run:
+    if not path.is_dir():
+        what = "is not a directory" if path.exists() else "does not exist"
+        raise CbfmixError(
+            f"{path}: no record here (the path {what}); write one with "
+            f"`cbfmix simulate SCENARIO --record {path}`"
+        )
+    missing = [f for f in RECORD_FILES if not (path / f).is_file()]
+    if missing:
+        raise CbfmixError(f"{path}: incomplete record: missing {', '.join(missing)}")
+    summary = _read_json(path / "summary.json")
+    meta = _read_json(path / "meta.json")
+    absent = [k for k in ("scenario", "tolerance") if k not in summary]
+    if absent:
+        raise CbfmixError(
+            f"{path / 'summary.json'}: incomplete summary: missing {', '.join(absent)}"
+        )
+    geometry = meta.get("geometry") or {}
+    if not isinstance(geometry, dict):
+        raise CbfmixError(f"{path / 'meta.json'}: 'geometry' must be a mapping")
+    try:
+        with np.load(path / "trace.npz", allow_pickle=False) as z:
+            trace = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise CbfmixError(f"{path / 'trace.npz'}: unreadable trace: {exc}") from None
+    absent = [k for k in TRACE_NEEDED if k not in trace]
+    if absent:
+        raise CbfmixError(
+            f"{path / 'trace.npz'}: incomplete trace: missing arrays {', '.join(absent)}"
+        )
+    run = _Run(
+        path=path,
+        scenario=str(summary["scenario"]),
+        method=str(summary.get("method", "?")),
+        tolerance=float(summary["tolerance"]),
+        geometry=geometry,
+        t=np.asarray(trace["t"], dtype=float),
+        p=np.asarray(trace["p"], dtype=float),
+        u=np.asarray(trace["u"], dtype=float),
+        u_ref=np.asarray(trace["u_ref"], dtype=float),
+        u_nom=np.asarray(trace["u_nom"], dtype=float),
+        human=np.asarray(trace["human"], dtype=float),
+        extra_p=np.asarray(trace["extra_p"], dtype=float),
+        h=np.asarray(trace["h"], dtype=float),
+        h_names=[str(s) for s in trace["h_names"]],
+        status=trace.get("status"),
+    )
+    _check_shapes(run)
+    return run
+
+
+def _read_json(file: Path) -> dict[str, Any]:
+    try:
+        data = json.loads(file.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise CbfmixError(f"{file}: unreadable JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise CbfmixError(f"{file}: must hold a JSON object")
+    return data
+
+
+def _check_shapes(run: _Run) -> None:
+    T = run.t.shape[0] if run.t.ndim == 1 else -1
+    problems = []
+    if T < 1:
+        problems.append(f"t must be a non-empty (T,) array, got shape {run.t.shape}")
+    else:
+        N = run.p.shape[1] if run.p.ndim == 3 else -1
+        M = len(run.h_names)
+        E = run.extra_p.shape[1] if run.extra_p.ndim == 3 else -1
+        expected = {
+            "p": (T, N, 2), "u": (T, N, 2), "u_ref": (T, N, 2), "u_nom": (T, N, 2),
+            "human": (T, 2), "extra_p": (T, E, 2), "h": (T, M),
+        }  # fmt: skip
+        if run.status is not None:
+            expected["status"] = (T, N)
+        for name, shape in expected.items():
+            got = getattr(run, name).shape
+            if got != shape or min(shape) < 0:
+                problems.append(f"{name} has shape {got}, expected {shape}")
+    if problems:
+        raise CbfmixError(f"{run.path / 'trace.npz'}: inconsistent trace: " + "; ".join(problems))
+
+
+# --------------------------------------------------------------------------- matplotlib
+
+
+def _new_figure(width: float, height: float) -> Figure:
+    """A figure on the non-interactive Agg canvas (no pyplot: no global state, no display)."""
+    try:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+    except ImportError:
+        raise CbfmixError(
+            "plots need matplotlib: python -m pip install -e '.[plot]' (or pip install matplotlib)"
+        ) from None
+    fig = Figure(figsize=(width, height), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, file: Path) -> Path:
+    tmp = file.with_name(file.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=DPI, format="png")
+    os.replace(tmp, file)
+    return file
+
+
+def _robot_colors(n: int) -> list[Any]:
+    from matplotlib import colormaps
+
+    if n <= 10:
+        return [colormaps["tab10"](i) for i in range(n)]
+    return [colormaps["turbo"](x) for x in np.linspace(0.05, 0.95, n)]
+
+
+def _time_limits(run: _Run) -> tuple[float, float]:
+    t0, t1 = float(run.t[0]), float(run.t[-1])
+    return (t0, t1) if t1 > t0 else (t0, t0 + 1.0)
+
+
+def _title(fig: Figure, run: _Run, what: str) -> None:
+    fig.suptitle(f"{run.scenario}: {what}\n{run.subtitle}", fontsize=12)
+
+
+# --------------------------------------------------------------------------- barriers.png
+
+
+def _barriers_figure(run: _Run) -> Figure:
+    fams = np.array([family_of(n) for n in run.h_names], dtype=str)
+    present = [f for f in FAMILY_NAMES if (fams == f).any()]
+    present += sorted({f for f in fams if f not in FAMILY_NAMES})  # rows of a future family
+    fig = _new_figure(10.0, max(4.0, 1.0 + 2.3 * len(present)))
+    _title(fig, run, "barrier values h(t) per family")
+    if not present:
+        ax = fig.subplots()
+        ax.text(
+            0.5,
+            0.5,
+            "no barrier rows in this run",
+            ha="center",
+            va="center",
+            transform=ax.transAxes,
+        )
+        ax.set_axis_off()
+        return fig
+    axes = fig.subplots(len(present), 1, sharex=True, squeeze=False)[:, 0]
+    armed = np.maximum.accumulate(run.h >= 0.0, axis=0)
+    bad = armed & (run.h < -run.tolerance)  # the record's violation rule (cbfmix.record.verdict)
+    for ax, fam in zip(axes, present, strict=True):
+        _barrier_panel(ax, run, fam, np.flatnonzero(fams == fam), armed, bad)
+    axes[-1].set_xlabel("time t [s]")
+    return fig
+
+
+def _barrier_panel(
+    ax: Axes, run: _Run, fam: str, idx: np.ndarray, armed: np.ndarray, bad: np.ndarray
+) -> None:
+    """One family's rows; ``armed`` (T, M) marks ticks after a row was once >= 0."""
+    from matplotlib.collections import LineCollection
+
+    t, h = run.t, run.h[:, idx]
+    color = FAMILY_COLORS.get(fam, "tab:gray")
+    hmin = h.min(axis=1)
+    if len(idx) <= LABELLED_ROWS:
+        colors = _row_colors(color, len(idx))
+        for k, row in enumerate(idx):
+            ax.plot(t, run.h[:, row], lw=1.0, color=colors[k], label=run.h_names[row])
+    elif len(idx) <= LINE_ROWS:
+        segs = np.stack([np.broadcast_to(t[:, None], h.shape), h], axis=-1).transpose(1, 0, 2)
+        ax.add_collection(
+            LineCollection(segs, colors=color, linewidths=0.6, alpha=0.35, label=f"{len(idx)} rows")
+        )
+        ax.plot(t, hmin, lw=2.0, color="black", label="minimum over rows")
+    else:
+        ax.fill_between(
+            t, hmin, h.max(axis=1), color=color, alpha=0.3, lw=0, label=f"range of {len(idx)} rows"
+        )
+        ax.plot(t, hmin, lw=2.0, color="black", label="minimum over rows")
+    ax.axhline(0.0, color="black", lw=0.9, ls="-", zorder=1)
+    ax.axhline(
+        -run.tolerance,
+        color=VIOLATION_COLOR,
+        lw=0.9,
+        ls="--",
+        zorder=1,
+        label=f"-tolerance ({run.tolerance:g})",
+    )
+    ticks = bad[:, idx].any(axis=1)
+    n_bad = int(ticks.sum())
+    if n_bad:
+        ax.plot(
+            t[ticks],
+            hmin[ticks],
+            ls="none",
+            marker="|",
+            ms=9,
+            mew=1.5,
+            color=VIOLATION_COLOR,
+            label=f"violation ({n_bad} ticks)",
+        )
+    counted_h = np.where(armed[:, idx], h, np.inf)  # as summary.json's min_h
+    counted = float(counted_h.min())
+    if np.isfinite(counted):
+        k = int(np.argmin(counted_h.min(axis=1)))
+        ax.plot(
+            t[k],
+            counted,
+            ls="none",
+            marker="v",
+            ms=7,
+            color="black",
+            zorder=5,
+            clip_on=False,
+            label=f"min h at t = {t[k]:.2f} s",
+        )
+    ax.autoscale_view()
+    unit = FAMILY_UNITS.get(fam, "")
+    low = f"min h = {counted:+.4g} {unit}" if np.isfinite(counted) else "never entered the safe set"
+    verdict = f"{n_bad} violation ticks" if n_bad else "no violations"
+    ax.set_title(
+        f"{FAMILY_TITLES.get(fam, fam)}: {len(idx)} rows, {low}, {verdict}", fontsize=10, loc="left"
+    )
+    ax.set_ylabel(f"h [{FAMILY_UNITS.get(fam, '-')}]")
+    ax.grid(True, alpha=0.3)
+    ax.set_xlim(*_time_limits(run))
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+
+
+def _row_colors(color: str, k: int) -> list[Any]:
+    """``k`` distinguishable colours for one family's rows (the family colour when k == 1)."""
+    from matplotlib import colormaps
+
+    if k == 1:
+        return [color]
+    cmap = colormaps["tab10"] if k <= 10 else colormaps["tab20"]
+    return [cmap(i) for i in range(k)]
+
+
+# --------------------------------------------------------------------------- deviation.png
+
+
+def _deviation_figure(run: _Run) -> Figure:
+    fig = _new_figure(10.0, 6.5)
+    _title(fig, run, "filter deviation per robot")
+    ax_nom, ax_ref = fig.subplots(2, 1, sharex=True)
+    colors = _robot_colors(run.n)
+    hr = run.human_robot
+    d_nom = np.linalg.norm(run.u - run.u_nom, axis=2)
+    d_ref = np.linalg.norm(run.u - run.u_ref, axis=2)
+    label_each = run.n <= 10
+    for ax, d in ((ax_nom, d_nom), (ax_ref, d_ref)):
+        _shade_human(ax, run)
+        for i in range(run.n):
+            human = i == hr
+            label = f"robot {i + 1}" + (" (human)" if human else "")
+            # the human's line is thick and underneath: thin lines on it stay visible
+            ax.plot(
+                run.t,
+                d[:, i],
+                color=colors[i],
+                lw=2.6 if human else 1.0,
+                label=label if label_each or human else None,
+                zorder=2 if human else 3,
+            )
+        ax.grid(True, alpha=0.3)
+        ax.set_ylim(bottom=0.0)
+    if run.status is not None and (run.status != 0).any():
+        k, i = np.nonzero(run.status != 0)
+        ax_ref.plot(
+            run.t[k],
+            d_ref[k, i],
+            ls="none",
+            marker="x",
+            ms=5,
+            color=VIOLATION_COLOR,
+            label=f"fallback ({len(k)} robot-ticks)",
+            zorder=4,
+        )
+    active = float((d_ref > ACTIVE_EPS).mean())
+    ax_nom.set_title(
+        "|u − u_nom|: applied command vs. the pure formation nominal (includes the human's input)",
+        fontsize=10,
+        loc="left",
+    )
+    ax_ref.set_title(
+        f"|u − u_ref|: what the safety filter changed (active on {100 * active:.1f} % "
+        "of robot-ticks)",
+        fontsize=10,
+        loc="left",
+    )
+    ax_nom.set_ylabel("|u − u_nom| [m/s]")
+    ax_ref.set_ylabel("|u − u_ref| [m/s]")
+    ax_ref.set_xlabel("time t [s]")
+    ax_ref.set_xlim(*_time_limits(run))
+    for ax in (ax_nom, ax_ref):
+        if not ax.get_legend_handles_labels()[0]:
+            continue
+        if label_each:
+            ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+        else:
+            ax.legend(loc="upper right", fontsize=8, framealpha=0.85)
+    if not label_each:  # too many robots for a legend: a colour bar of robot numbers instead
+        _robot_colorbar(fig, [ax_nom, ax_ref], colors)
+    return fig
+
+
+def _robot_colorbar(fig: Figure, axes: list[Axes], colors: list[Any]) -> None:
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+
+    n = len(colors)
+    norm = BoundaryNorm(np.arange(0.5, n + 1.5), n)
+    bar = fig.colorbar(
+        ScalarMappable(norm=norm, cmap=ListedColormap(colors)),
+        ax=axes,
+        location="right",
+        fraction=0.04,
+        pad=0.01,
+    )
+    bar.set_label("robot number (colours as in trajectories.png)")
+    step = max(1, int(np.ceil(n / 12)))
+    bar.set_ticks(np.arange(1, n + 1, step))
+
+
+def _shade_human(ax: Axes, run: _Run) -> None:
+    """Shade the time spans where the raw human command is nonzero (held until the next tick)."""
+    on = np.linalg.norm(run.human, axis=1) > 0.0
+    if not on.any():
+        return
+    dt = float(run.t[1] - run.t[0]) if len(run.t) > 1 else 0.0
+    edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+    for k, (a, b) in enumerate(zip(starts, stops, strict=True)):
+        ax.axvspan(
+            run.t[a],
+            min(run.t[b] + dt, run.t[-1]),
+            color=HUMAN_SPAN_COLOR,
+            alpha=0.18,
+            lw=0,
+            label="human command ≠ 0" if k == 0 else None,
+            zorder=0,
+        )
+
+
+# --------------------------------------------------------------------------- trajectories.png
+
+
+def _trajectories_figure(run: _Run) -> Figure:
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Circle, Rectangle
+    from matplotlib.patheffects import withStroke
+
+    fig = _new_figure(9.5, 7.5)
+    _title(fig, run, "trajectories")
+    ax = fig.subplots()
+    ax.set_aspect("equal", adjustable="datalim")
+    g = run.geometry
+    colors = _robot_colors(run.n)
+    hr = run.human_robot
+    handles: list[Any] = []
+    halo = [withStroke(linewidth=3, foreground="white")]  # labels stay readable over lines
+
+    pts = [run.p.reshape(-1, 2), run.extra_p.reshape(-1, 2)]
+    arena = g.get("arena")
+    if arena is not None:
+        x0, x1, y0, y1 = (float(v) for v in arena)
+        ax.add_patch(
+            Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="black", lw=1.5, zorder=1)
+        )
+        handles.append(Line2D([], [], color="black", lw=1.5, label="arena"))
+        pts.append(np.array([[x0, y0], [x1, y1]]))
+    for k, (cx, cy, r) in enumerate(g.get("obstacles") or []):
+        ax.add_patch(Circle((cx, cy), r, fc="dimgray", ec="black", alpha=0.45, zorder=1))
+        ax.annotate(f"O{k + 1}", (cx, cy), ha="center", va="center", fontsize=8, color="white")
+        pts.append(np.array([[cx - r, cy - r], [cx + r, cy + r]]))
+    if g.get("obstacles"):
+        handles.append(Circle((0, 0), 1, fc="dimgray", ec="black", alpha=0.45, label="obstacle"))
+
+    edges = [(int(i), int(j)) for i, j in g.get("edges") or [] if max(i, j) < run.n]
+    for i, j in edges:
+        a, b = run.p[0, [i, j]], run.p[-1, [i, j]]
+        ax.plot(a[:, 0], a[:, 1], color="gray", lw=1.0, ls=":", alpha=0.6, zorder=2)
+        ax.plot(b[:, 0], b[:, 1], color="dimgray", lw=1.8, alpha=0.9, zorder=2)
+    if edges:
+        handles.append(Line2D([], [], color="dimgray", lw=1.8, label="edges (final)"))
+        handles.append(Line2D([], [], color="gray", lw=1.0, ls=":", label="edges (initial)"))
+
+    for i in range(run.n):
+        human = i == hr
+        path = run.p[:, i]
+        ax.plot(path[:, 0], path[:, 1], color=colors[i], lw=2.2 if human else 1.3, zorder=3)
+        ax.plot(*path[0], marker="o", ms=7, mfc="white", mec=colors[i], mew=1.8, zorder=4)
+        ax.plot(*path[-1], marker="o", ms=8, color=colors[i], mec="black", mew=0.8, zorder=5)
+        ax.annotate(
+            f"{i + 1}" + ("H" if human else ""),
+            path[-1],
+            xytext=(6, 6),
+            textcoords="offset points",
+            fontsize=10,
+            fontweight="bold",
+            color=colors[i],
+            zorder=6,
+            path_effects=halo,
+        )
+    handles.append(
+        Line2D([], [], ls="none", marker="o", ms=7, mfc="white", mec="black", label="start")
+    )
+    handles.append(
+        Line2D([], [], ls="none", marker="o", ms=8, color="gray", mec="black", label="end")
+    )
+    if hr is not None:
+        handles.append(
+            Line2D([], [], color=colors[hr], lw=2.2, label=f"robot {hr + 1} (human, 'H')")
+        )
+
+    radii = list(g.get("extra_radius") or [])
+    for e in range(run.extra_p.shape[1]):
+        path = run.extra_p[:, e]
+        ax.plot(path[:, 0], path[:, 1], color="black", lw=1.3, ls="--", zorder=3)
+        ax.plot(*path[0], marker="s", ms=7, mfc="white", mec="black", zorder=4)
+        ax.plot(*path[-1], marker="s", ms=7, color="black", zorder=5)
+        ax.annotate(
+            f"E{e + 1}",
+            path[-1],
+            xytext=(6, -12),
+            textcoords="offset points",
+            fontsize=10,
+            fontweight="bold",
+            zorder=6,
+            path_effects=halo,
+        )
+        if e < len(radii):
+            r = float(radii[e])
+            ax.add_patch(Circle(path[-1], r, fill=True, fc=VIOLATION_COLOR, alpha=0.08, ec="none"))
+            ax.add_patch(Circle(path[-1], r, fill=False, ec=VIOLATION_COLOR, ls="--", lw=1.2))
+            pts.append(path[-1] + np.array([[-r, -r], [r, r]]))
+    if run.extra_p.shape[1]:
+        handles.append(
+            Line2D(
+                [],
+                [],
+                color="black",
+                lw=1.3,
+                ls="--",
+                marker="s",
+                ms=6,
+                mfc="white",
+                label="extra agent (radius at end)",
+            )
+        )
+
+    allp = np.concatenate(pts)
+    lo, hi = allp.min(axis=0), allp.max(axis=0)
+    pad = 0.05 * max(float((hi - lo).max()), 1.0)
+    ax.update_datalim(np.array([lo - pad, hi + pad]))  # limits follow the data and the aspect
+    ax.autoscale_view(tight=True)
+    wedge = g.get("wedge")
+    if wedge is not None:
+        _draw_wedge(ax, float(wedge[0]), float(wedge[1]), lo, hi)
+        handles.append(Line2D([], [], color="tab:purple", lw=1.5, ls="-.", label="wedge"))
+
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.grid(True, alpha=0.3)
+    fig.legend(handles=handles, loc="outside right upper", fontsize=9, frameon=False)
+    return fig
+
+
+def _draw_wedge(ax: Axes, slope: float, offset: float, lo: np.ndarray, hi: np.ndarray) -> None:
+    """The lines y = offset - slope*x (upper) and y = slope*x - offset (lower), outside shaded.
+
+    Drawn as unbounded artists (axline, add_artist) so they never widen the view.
+    """
+    from matplotlib.patches import Polygon
+
+    kw = {"color": "tab:purple", "lw": 1.5, "ls": "-.", "zorder": 1}
+    ax.axline((0.0, offset), slope=-slope, **kw)
+    ax.axline((0.0, -offset), slope=slope, **kw)
+    big = 100.0 * (float((hi - lo).max()) + abs(offset) + 1.0)
+    x0, x1 = float(lo[0]) - big, float(hi[0]) + big
+    for sign in (1.0, -1.0):  # above the upper line, below the lower line
+        y0, y1 = sign * (offset - slope * x0), sign * (offset - slope * x1)
+        far = sign * (big + abs(y0) + abs(y1))
+        poly = Polygon(
+            [(x0, y0), (x1, y1), (x1, far), (x0, far)],
+            closed=True,
+            fc="tab:purple",
+            alpha=0.07,
+            lw=0,
+            zorder=0,
+        )
+        ax.add_artist(poly)
