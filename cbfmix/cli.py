@@ -62,7 +62,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(format_summary(summary))
         if args.record:
-            print(f"record written to {args.record}/ (summary.json, trace.npz); plot with: cbfmix plot {args.record}")
+            print(f"record written to {args.record}/ (summary.json, trace.npz, meta.json); plot with: cbfmix plot {args.record}")
     elif args.json:
         print(json.dumps(summary))
     return EXIT_OK if summary["violations"] == 0 else EXIT_FAIL

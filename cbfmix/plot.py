@@ -12,7 +12,7 @@ import numpy as np
 
 from cbfmix.core.barriers import FAMILY_NAMES
 from cbfmix.errors import CbfmixError
-from cbfmix.record import ACTIVE_EPS, family_of
+from cbfmix.record import ACTIVE_EPS, counted, family_of
 
 # matplotlib is imported lazily, inside the functions: it is an optional extra, and
 # ``import cbfmix`` (and ``import cbfmix.plot``) must stay light.
@@ -250,7 +250,7 @@ def _barriers_figure(run: _Run) -> Figure:
         ax.set_axis_off()
         return fig
     axes = fig.subplots(len(present), 1, sharex=True, squeeze=False)[:, 0]
-    armed = np.maximum.accumulate(run.h >= 0.0, axis=0)
+    armed = counted(run.h)
     bad = armed & (run.h < -run.tolerance)  # the record's violation rule (cbfmix.record.verdict)
     for ax, fam in zip(axes, present, strict=True):
         _barrier_panel(ax, run, fam, np.flatnonzero(fams == fam), armed, bad)

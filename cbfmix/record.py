@@ -39,11 +39,16 @@ class Verdict:
     first_violation_t: float | None
 
 
+def counted(h: np.ndarray) -> np.ndarray:
+    """(T, M) mask of the ticks where each row counts: from the first tick it was >= 0 on."""
+    return np.maximum.accumulate(h >= 0.0, axis=0) if len(h) else np.zeros(h.shape, bool)
+
+
 def verdict(h: np.ndarray, names: list[str], t: np.ndarray, tolerance: float) -> Verdict:
     """Safety verdict of barrier values ``h`` (T, M)."""
     T, M = h.shape
     fams = np.array([family_of(n) for n in names]) if M else np.zeros(0, dtype=str)
-    armed = np.maximum.accumulate(h >= 0.0, axis=0) if T else np.zeros((0, M), bool)
+    armed = counted(h)
     counted = np.where(armed, h, np.inf)
     bad = armed & (h < -tolerance)
     bad_ticks = bad.any(axis=1)
