@@ -49,7 +49,7 @@ def verdict(h: np.ndarray, names: list[str], t: np.ndarray, tolerance: float) ->
     T, M = h.shape
     fams = np.array([family_of(n) for n in names]) if M else np.zeros(0, dtype=str)
     armed = counted(h)
-    counted = np.where(armed, h, np.inf)
+    h_counted = np.where(armed, h, np.inf)
     bad = armed & (h < -tolerance)
     bad_ticks = bad.any(axis=1)
     min_h: dict[str, float | None] = {}
@@ -57,7 +57,7 @@ def verdict(h: np.ndarray, names: list[str], t: np.ndarray, tolerance: float) ->
         sel = fams == f
         if not sel.any():
             continue
-        v = float(counted[:, sel].min()) if T else np.inf
+        v = float(h_counted[:, sel].min()) if T else np.inf
         min_h[f] = None if not np.isfinite(v) else v
     violated = [names[k] for k in np.flatnonzero(bad.any(axis=0))]
     never = [names[k] for k in np.flatnonzero(~armed[-1])] if T else []
