@@ -9,7 +9,9 @@ explicitly. Nothing runs on a half-valid file: :func:`load_scenario` either retu
 
 from __future__ import annotations
 
+import difflib
 import math
+import numbers
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -226,7 +228,7 @@ class _Checker:
             return None
         for k in v:
             if k not in allowed:
-                self.err(_join(path, str(k)), f"unknown key (allowed: {', '.join(sorted(allowed))})")
+                self.err(_join(path, str(k)), _unknown_key(k, allowed))
         for k in sorted(required):
             if k not in v:
                 self.err(_join(path, k), "is required")
@@ -241,10 +243,14 @@ class _Checker:
         nonneg: bool = False,
         integer: bool = False,
     ) -> float | None:
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            self.err(path, f"must be a number, got {_kind(v)}")
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+            self.err(path, f"must be a number, got {_kind(v)}{_number_hint(v)}")
             return None
-        x = float(v)
+        try:
+            x = float(v)
+        except OverflowError:
+            self.err(path, f"must be finite, got an integer with {len(str(v))} digits")
+            return None
         if not math.isfinite(x):
             self.err(path, f"must be finite, got {v}")
             return None
@@ -310,12 +316,29 @@ class _Checker:
         return VelocityScript(_frozen(times), _frozen(np.reshape(vels, (-1, 2))))
 
 
+def _unknown_key(k: Any, allowed: set[str]) -> str:
+    close = difflib.get_close_matches(str(k), sorted(allowed), n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return f"unknown key ({hint}allowed: {', '.join(sorted(allowed))})"
+
+
+def _number_hint(v: Any) -> str:
+    """Why a string that looks like a number is one anyway (YAML 1.1 reads ``1e3`` as text)."""
+    if isinstance(v, str):
+        try:
+            float(v)
+        except ValueError:
+            return ""
+        return " (quoted, or YAML 1.1 read it as text: write exponents like 1.0e+3)"
+    return ""
+
+
 def _kind(v: Any) -> str:
     if v is None:
         return "nothing"
-    if isinstance(v, bool):
+    if isinstance(v, (bool, np.bool_)):
         return f"boolean {v}"
-    if isinstance(v, (int, float)):
+    if isinstance(v, numbers.Real):
         return f"number {v}"
     if isinstance(v, str):
         return f"string {v!r}"
@@ -343,14 +366,63 @@ def load_scenario(path: str | Path) -> Scenario:
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(source, [("", f"cannot read file: {exc.strerror or exc}")]) from None
+    except UnicodeDecodeError as exc:
+        msg = f"cannot read file: not UTF-8 text ({exc.reason})"
+        raise ScenarioError(source, [("", msg)]) from None
     try:
-        data = yaml.safe_load(text)
+        data, duplicates = _load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None) or str(exc)
         raise ScenarioError(source, [("", f"YAML syntax error{where}: {problem}")]) from None
-    return parse_scenario(data, source)
+    try:
+        scn = parse_scenario(data, source)
+    except ScenarioError as exc:
+        raise ScenarioError(source, duplicates + exc.problems) from None
+    if duplicates:
+        raise ScenarioError(source, duplicates)
+    return scn
+
+
+def _load_yaml(text: str) -> tuple[Any, list[tuple[str, str]]]:
+    """``yaml.safe_load`` that also reports keys given twice in one mapping (PyYAML keeps the last
+    silently, so a second ``collision:`` would quietly replace the first)."""
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        dups: list[tuple[str, str]] = []
+        if node is not None:
+            _find_duplicates(node, "", dups, set())
+        data = loader.construct_document(node) if node is not None else None
+    finally:
+        loader.dispose()
+    return data, dups
+
+
+def _find_duplicates(
+    node: yaml.Node, path: str, out: list[tuple[str, str]], seen: set[int]
+) -> None:
+    if id(node) in seen:  # aliases may repeat a node; visit each once
+        return
+    seen.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first: dict[str, int] = {}
+        for knode, vnode in node.value:
+            if knode.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = str(knode.value) if isinstance(knode, yaml.ScalarNode) else "?"
+            if isinstance(knode, yaml.ScalarNode):
+                line = knode.start_mark.line + 1
+                if key in first:
+                    msg = f"duplicate key (line {line}; first given on line {first[key]})"
+                    out.append((_join(path, key), msg))
+                else:
+                    first[key] = line
+            _find_duplicates(vnode, _join(path, key), out, seen)
+    elif isinstance(node, yaml.SequenceNode):
+        for k, item in enumerate(node.value):
+            _find_duplicates(item, f"{path}[{k}]", out, seen)
 
 
 def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
@@ -363,6 +435,14 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
 
 
 def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C901 - one schema
+    if not isinstance(data, dict):
+        empty = " (the file is empty)" if data is None else ""
+        c.err(
+            "",
+            "the scenario must be a mapping with the sections name, robots, formation, safety,"
+            f" control, sim; got {_kind(data)}{empty}",
+        )
+        return None
     top = c.mapping(
         data,
         "",
@@ -384,19 +464,21 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
     start = yaw = None
     n = None
     robots = top.get("robots")
-    if robots is not None and c.mapping(robots, "robots", {"start", "start_yaw"}, {"start"}):
+    # a required section left empty (``robots:`` with nothing below) is reported, never skipped
+    if "robots" in top and c.mapping(robots, "robots", {"start", "start_yaw"}, {"start"}):
         if "start" in robots:
             start = c.points(robots["start"], "robots.start")
             if start is not None:
                 n = start.shape[0]
-        if "start_yaw" in robots and n is not None:
+        if "start_yaw" in robots:
             yv = robots["start_yaw"]
-            if not isinstance(yv, list) or len(yv) != n:
-                c.err("robots.start_yaw", f"must be a list of {n} angles (one per robot), got {_kind(yv)}")
+            if not isinstance(yv, (list, tuple)) or (n is not None and len(yv) != n):
+                want = f"{n} angles (one per robot)" if n is not None else "angles (one per robot)"
+                c.err("robots.start_yaw", f"must be a list of {want}, got {_kind(yv)}")
             else:
                 vals = [c.number(x, f"robots.start_yaw[{k}]") for k, x in enumerate(yv)]
                 if all(x is not None for x in vals):
-                    yaw = np.array(vals)
+                    yaw = np.array(vals, dtype=float).reshape(-1)
         elif n is not None:
             yaw = np.zeros(n)
 
@@ -404,7 +486,7 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
     shape = edges = None
     fgain = 1.0
     form = top.get("formation")
-    if form is not None and c.mapping(form, "formation", {"shape", "edges", "gain"}, {"shape", "edges"}):
+    if "formation" in top and c.mapping(form, "formation", {"shape", "edges", "gain"}, {"shape", "edges"}):
         if "shape" in form:
             shape = c.points(form["shape"], "formation.shape", n)
         if "gain" in form:
@@ -415,9 +497,8 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
 
     # safety ------------------------------------------------------------------
     safety = None
-    saf = top.get("safety")
-    if saf is not None:
-        safety = _parse_safety(c, saf, n)
+    if "safety" in top:
+        safety = _parse_safety(c, top["safety"], n)
 
     # human -------------------------------------------------------------------
     human = None
@@ -438,14 +519,16 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
 
     # control and sim ---------------------------------------------------------
     control = sim = None
+    control_rate: float | None = None  # kept apart so a bad method does not hide a rate mismatch
     ctl = top.get("control")
-    if ctl is not None and c.mapping(
+    if "control" in top and c.mapping(
         ctl, "control", {"rate_hz", "method", "iterations", "tol", "rho", "certify", "options"},
         {"rate_hz"},
     ):  # fmt: skip
         rate = c.number(ctl.get("rate_hz"), "control.rate_hz", positive=True) if "rate_hz" in ctl else None
+        control_rate = rate
         method = ctl.get("method", "centralized")
-        if method not in METHODS:
+        if not isinstance(method, str) or method not in METHODS:
             c.err("control.method", f"must be one of {', '.join(METHODS)}, got {_kind(method)}")
             method = None
         opts: dict = {}
@@ -475,7 +558,7 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
             control = Control(rate_hz=rate, method=method, options=opts)
 
     simd = top.get("sim")
-    if simd is not None and c.mapping(
+    if "sim" in top and c.mapping(
         simd, "sim", {"rate_hz", "duration_s", "seed", "actuator"}, {"rate_hz", "duration_s"}
     ):
         srate = c.number(simd.get("rate_hz"), "sim.rate_hz", positive=True) if "rate_hz" in simd else None
@@ -491,13 +574,20 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
         act = Actuator()
         if "actuator" in simd:
             act = _parse_actuator(c, simd["actuator"]) or act
-        if srate is not None and control is not None:
-            ratio = srate / control.rate_hz
+        if srate is not None and control_rate is not None:
+            ratio = srate / control_rate
             if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
                 c.err(
                     "sim.rate_hz",
-                    f"must be an integer multiple of control.rate_hz ({control.rate_hz}), got {srate}",
+                    f"must be an integer multiple of control.rate_hz ({control_rate:g}),"
+                    f" got {srate:g}",
                 )
+        if dur is not None and control_rate is not None and dur * control_rate < 1 - 1e-9:
+            c.err(
+                "sim.duration_s",
+                "must cover at least one control tick"
+                f" (1/control.rate_hz = {1 / control_rate:g} s), got {dur:g}",
+            )
         if srate is not None and dur is not None:
             sim = Sim(rate_hz=srate, duration_s=dur, seed=seed, actuator=act)
 
@@ -515,6 +605,10 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
         _check_start(c, start, edges, safety, extras)
 
     if c.problems:
+        return None
+    parts = (name, start, yaw, shape, edges, safety, control, sim)
+    if any(x is None for x in parts):  # defensive: every path above reports before this
+        c.err("", "invalid scenario (a section could not be read)")
         return None
     assert start is not None and yaw is not None and shape is not None and edges is not None
     assert safety is not None and control is not None and sim is not None
@@ -608,9 +702,12 @@ def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
         s = _radius_section(c, d["collision"], "safety.collision", {"pairs"})
         if s:
             oa = s["radius"]
-            pairs = s.get("pairs", "edges")
-            if pairs not in ("edges", "all"):
+        col = d["collision"]
+        if isinstance(col, dict) and "pairs" in col:
+            pairs = col["pairs"]
+            if not isinstance(pairs, str) or pairs not in ("edges", "all"):
                 c.err("safety.collision.pairs", f"must be 'edges' or 'all', got {_kind(pairs)}")
+                pairs = "edges"
     if cm is not None and oa is not None and cm <= oa:
         c.err(
             "safety.communication.radius",
@@ -643,13 +740,13 @@ def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
             for k, o in enumerate(d["obstacles"]):
                 p = f"safety.obstacles[{k}]"
                 s = _radius_section(c, o, p, {"center"})
-                if s is None:
+                if not isinstance(o, dict):
                     continue
-                if "center" not in s:
+                if "center" not in o:
                     c.err(f"{p}.center", "is required")
                     continue
-                cen = c.vector(s["center"], f"{p}.center")
-                if cen is not None:
+                cen = c.vector(o["center"], f"{p}.center")
+                if cen is not None and s is not None:
                     obstacles.append(Obstacle(_frozen(cen), s["radius"]))
     max_speed = None
     if d.get("max_speed") is not None:
@@ -756,10 +853,11 @@ def _check_mocap(c: _Checker, d: dict) -> None:
     }
     for k, val in d.items():
         if k not in allowed:
-            c.err(f"mocap.{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+            c.err(f"mocap.{k}", _unknown_key(k, set(allowed)))
         else:
             allowed[k](val, f"mocap.{k}")
-    if isinstance(d.get("dropout"), (int, float)) and d["dropout"] >= 1:
+    dropout = d.get("dropout")
+    if isinstance(dropout, numbers.Real) and not isinstance(dropout, bool) and dropout >= 1:
         c.err("mocap.dropout", f"must be a probability below 1, got {d['dropout']}")
 
 
@@ -770,32 +868,53 @@ def _check_start(
     safety: Safety,
     extras: list[ExtraAgent],
 ) -> None:
-    n = start.shape[0]
+    """Start positions where a barrier row would have no gradient (same spot: < SAME_SPOT_M)."""
     if safety.oa_radius is not None:
         if safety.oa_pairs == "all":
-            pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
+            pairs = _close_pairs(start)
         else:
-            pairs = [] if edges is None else [(int(a), int(b)) for a, b in edges]
-        for i, j in pairs:
-            if np.linalg.norm(start[i] - start[j]) < SAME_SPOT_M:
-                c.err(
-                    f"robots.start[{j}]",
-                    f"robots {i + 1} and {j + 1} start in the same spot while collision avoidance"
-                    " is on (the barrier would have no gradient)",
-                )
+            e = np.zeros((0, 2), np.int64) if edges is None else np.asarray(edges).reshape(-1, 2)
+            d = np.linalg.norm(start[e[:, 0]] - start[e[:, 1]], axis=1)
+            pairs = [(int(a), int(b)) for (a, b), x in zip(e, d, strict=True) if x < SAME_SPOT_M]
+        first: dict[int, int] = {}  # report each robot once, against the lowest-numbered partner
+        for i, j in sorted(pairs):
+            first.setdefault(j, i)
+        for j, i in sorted(first.items()):
+            c.err(
+                f"robots.start[{j}]",
+                f"robots {i + 1} and {j + 1} start in the same spot while collision avoidance"
+                f" is on for this pair (pairs: {safety.oa_pairs}; the barrier would have no"
+                " gradient)",
+            )
     for k, ob in enumerate(safety.obstacles):
-        for i in range(n):
-            if np.linalg.norm(start[i] - ob.center) < SAME_SPOT_M:
-                c.err(
-                    f"robots.start[{i}]",
-                    f"robot {i + 1} starts at the centre of safety.obstacles[{k}]"
-                    " (the barrier would have no gradient)",
-                )
+        d = np.linalg.norm(start - ob.center, axis=1)
+        for i in np.flatnonzero(d < SAME_SPOT_M):
+            c.err(
+                f"robots.start[{i}]",
+                f"robot {i + 1} starts at the centre of safety.obstacles[{k}]"
+                " (the barrier would have no gradient)",
+            )
     for k, ex in enumerate(extras):
-        for i in range(n):
-            if np.linalg.norm(start[i] - ex.start) < SAME_SPOT_M:
-                c.err(
-                    f"extra_agents[{k}].start",
-                    f"extra agent {k + 1} starts in the same spot as robot {i + 1}"
-                    " (the barrier would have no gradient)",
-                )
+        d = np.linalg.norm(start - ex.start, axis=1)
+        for i in np.flatnonzero(d < SAME_SPOT_M):
+            c.err(
+                f"extra_agents[{k}].start",
+                f"extra agent {k + 1} starts in the same spot as robot {i + 1}"
+                " (the barrier would have no gradient)",
+            )
+
+
+def _close_pairs(p: np.ndarray) -> list[tuple[int, int]]:
+    """All pairs i < j closer than SAME_SPOT_M, without an O(N^2) Python loop."""
+    n = p.shape[0]
+    if n < 2:
+        return []
+    if n <= 256:
+        d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+        ii, jj = np.nonzero(np.triu(d < SAME_SPOT_M, k=1))
+        return list(zip(ii.tolist(), jj.tolist(), strict=True))
+    from scipy.spatial import cKDTree
+
+    cand = cKDTree(p).query_pairs(SAME_SPOT_M, output_type="ndarray")
+    keep = np.linalg.norm(p[cand[:, 0]] - p[cand[:, 1]], axis=1) < SAME_SPOT_M
+    return sorted((int(min(a, b)), int(max(a, b))) for a, b in cand[keep])
