@@ -1,0 +1,224 @@
+"""The wire protocol: every Zenoh key expression and msgpack payload schema lives here.
+
+Processes never format a key string themselves; they ask :class:`Keys`. Payloads are msgpack
+maps with a schema version ``v``, the sender ``id`` (or ``src``), a per-sender sequence number
+``seq`` and a ``stamp`` [s]. :func:`decode` validates a payload against its key: anything that
+does not decode or validate (wrong version, missing field, wrong type, NaN, a robot id that is
+not in the scenario, a sender publishing for another robot's id) raises :class:`ProtocolError`,
+and the receiver drops it and counts it (:class:`DropCounter`). See docs/protocol.md.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from cbfmix.errors import CbfmixError
+
+VERSION = 1
+DEFAULT_NAMESPACE = "cbfmix"
+MAX_PAYLOAD = 1 << 16  # bytes; every message we send is far smaller
+
+
+class ProtocolError(CbfmixError):
+    """A payload or key that does not validate; ``reason`` is a short counter label."""
+
+    def __init__(self, reason: str, detail: str = ""):
+        self.reason = reason
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+
+
+# ------------------------------------------------------------------ keys
+
+
+class Keys:
+    """Key expressions under one namespace. Robot ids on the wire are 1-based, as in files."""
+
+    KINDS = ("pose", "cmd", "human", "extra", "state", "solver", "telemetry", "truth", "alive")
+
+    def __init__(self, namespace: str = DEFAULT_NAMESPACE):
+        if not namespace or any(c in namespace for c in "*$?#") or namespace.endswith("/"):
+            raise ProtocolError("bad namespace", repr(namespace))
+        self.ns = namespace
+
+    def pose(self, rid: int | str) -> str:
+        return f"{self.ns}/robot/{rid}/pose"
+
+    def cmd(self, rid: int | str) -> str:
+        return f"{self.ns}/robot/{rid}/cmd"
+
+    def human(self, rid: int | str) -> str:
+        return f"{self.ns}/human/{rid}/cmd"
+
+    def extra(self, k: int | str) -> str:
+        return f"{self.ns}/extra/{k}/pose"
+
+    def state(self, rid: int | str) -> str:
+        """Agent -> neighbours: the position sample it uses for a tick."""
+        return f"{self.ns}/agent/{rid}/state"
+
+    def solver(self, src: int | str, dst: int | str) -> str:
+        """Per-round solver message from agent ``src`` to its neighbour ``dst``."""
+        return f"{self.ns}/agent/{src}/to/{dst}/solver"
+
+    def telemetry(self, rid: int | str) -> str:
+        return f"{self.ns}/agent/{rid}/telemetry"
+
+    def truth(self) -> str:
+        """Simulator ground truth (all robots and extra agents in one message)."""
+        return f"{self.ns}/sim/truth"
+
+    def alive(self, kind: str, pid: int | str) -> str:
+        return f"{self.ns}/alive/{kind}/{pid}"
+
+    def parse(self, key: str) -> tuple[str, tuple[int, ...]]:
+        """(kind, ids) of a key of this namespace; ProtocolError for anything else."""
+        prefix = self.ns + "/"
+        if not key.startswith(prefix):
+            raise ProtocolError("foreign key", key)
+        parts = key[len(prefix):].split("/")
+        try:
+            match parts:
+                case ["robot", rid, "pose"]:
+                    return "pose", (int(rid),)
+                case ["robot", rid, "cmd"]:
+                    return "cmd", (int(rid),)
+                case ["human", rid, "cmd"]:
+                    return "human", (int(rid),)
+                case ["extra", k, "pose"]:
+                    return "extra", (int(k),)
+                case ["agent", rid, "state"]:
+                    return "state", (int(rid),)
+                case ["agent", src, "to", dst, "solver"]:
+                    return "solver", (int(src), int(dst))
+                case ["agent", rid, "telemetry"]:
+                    return "telemetry", (int(rid),)
+                case ["sim", "truth"]:
+                    return "truth", ()
+        except ValueError:
+            raise ProtocolError("bad key", key) from None
+        raise ProtocolError("bad key", key)
+
+
+# ------------------------------------------------------------------ payload schemas
+
+# field -> type tag: f float (finite), i int, s str, F list of finite floats, d dict, b bool
+SCHEMAS: dict[str, dict[str, str]] = {
+    "pose": {"id": "i", "seq": "i", "stamp": "f", "x": "f", "y": "f", "yaw": "f"},
+    "cmd": {"id": "i", "seq": "i", "stamp": "f", "vx": "f", "vy": "f", "wz": "f", "status": "i"},
+    "human": {"id": "i", "seq": "i", "stamp": "f", "vx": "f", "vy": "f"},
+    "extra": {"id": "i", "seq": "i", "stamp": "f", "x": "f", "y": "f"},
+    "state": {"id": "i", "seq": "i", "stamp": "f", "tick": "i", "x": "f", "y": "f"},
+    "solver": {"src": "i", "dst": "i", "seq": "i", "stamp": "f", "tick": "i", "round": "i",
+               "kind": "s", "data": "d"},  # fmt: skip
+    "telemetry": {"id": "i", "seq": "i", "stamp": "f", "tick": "i", "status": "i",
+                  "iterations": "i", "step_us": "f", "u": "F", "u_ref": "F", "h": "d",
+                  "dropped": "d"},  # fmt: skip
+    "truth": {"id": "i", "seq": "i", "stamp": "f", "p": "F", "yaw": "F", "extra": "F"},
+}
+# the field that must match the key's id (a sender may only publish for itself)
+ID_FIELD = {"pose": "id", "cmd": "id", "human": "id", "extra": "id", "state": "id",
+            "solver": "src", "telemetry": "id"}  # fmt: skip
+
+
+def _check(tag: str, value: Any) -> bool:
+    if tag == "f":
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if tag == "i":
+        return isinstance(value, int) and not isinstance(value, bool)
+    if tag == "s":
+        return isinstance(value, str)
+    if tag == "b":
+        return isinstance(value, bool)
+    if tag == "d":
+        return isinstance(value, dict) and _finite_tree(value)
+    if tag == "F":
+        return isinstance(value, list) and all(_check("f", x) for x in value)
+    return False
+
+
+def _finite_tree(v: Any, depth: int = 0) -> bool:
+    """Plain data only (numbers finite, strings, lists, maps), nesting bounded."""
+    if depth > 4:
+        return False
+    if isinstance(v, bool) or v is None or isinstance(v, str):
+        return True
+    if isinstance(v, int):
+        return True
+    if isinstance(v, float):
+        return math.isfinite(v)
+    if isinstance(v, list):
+        return all(_finite_tree(x, depth + 1) for x in v)
+    if isinstance(v, dict):
+        return all(isinstance(k, str) and _finite_tree(x, depth + 1) for k, x in v.items())
+    return False
+
+
+_packer = msgpack.Packer()
+
+
+def encode(msg_kind: str, /, **fields: Any) -> bytes:
+    """msgpack payload of ``msg_kind`` with ``v`` added; fields must already be plain Python."""
+    schema = SCHEMAS[msg_kind]
+    missing = [f for f in schema if f not in fields]
+    if missing:
+        raise ProtocolError("missing field", f"{msg_kind}: {', '.join(missing)}")
+    return _packer.pack({"v": VERSION, **fields})
+
+
+def decode(
+    kind: str, payload: bytes, *, key_ids: tuple[int, ...] = (), valid_ids: range | None = None
+) -> dict:
+    """Validated payload map. Raises ProtocolError (reason is a counter label) otherwise.
+
+    ``key_ids`` are the ids parsed from the key (the sender must match the first one);
+    ``valid_ids`` the robot ids (1-based) of the scenario.
+    """
+    if len(payload) > MAX_PAYLOAD:
+        raise ProtocolError("too large", f"{len(payload)} bytes")
+    try:
+        msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+    except Exception:  # noqa: BLE001 - any decoding failure is a malformed payload
+        raise ProtocolError("undecodable") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError("not a map")
+    if msg.get("v") != VERSION:
+        raise ProtocolError("wrong version", repr(msg.get("v")))
+    for name, tag in SCHEMAS[kind].items():
+        if name not in msg:
+            raise ProtocolError("missing field", name)
+        if not _check(tag, msg[name]):
+            raise ProtocolError("bad field", name)
+    idf = ID_FIELD.get(kind)
+    if idf is not None:
+        sender = msg[idf]
+        if key_ids and sender != key_ids[0]:
+            raise ProtocolError("sender mismatch", f"{idf}={sender} on key for {key_ids[0]}")
+        if valid_ids is not None and kind != "extra" and sender not in valid_ids:
+            raise ProtocolError("unknown robot", str(sender))
+    if kind == "solver" and valid_ids is not None and msg["dst"] not in valid_ids:
+        raise ProtocolError("unknown robot", str(msg["dst"]))
+    if kind == "solver" and len(key_ids) == 2 and msg["dst"] != key_ids[1]:
+        raise ProtocolError("sender mismatch", "dst")
+    return msg
+
+
+@dataclass
+class DropCounter:
+    """Counts dropped messages by reason; reported in telemetry."""
+
+    counts: Counter = field(default_factory=Counter)
+
+    def drop(self, reason: str) -> None:
+        self.counts[reason] += 1
+
+    @property
+    def total(self) -> int:
+        return int(sum(self.counts.values()))
+
+    def as_dict(self) -> dict[str, int]:
+        return {k: int(v) for k, v in self.counts.items()}

@@ -1,0 +1,90 @@
+"""Wire protocol: keys round-trip, payloads validate, and every malformed message is refused."""
+
+import math
+
+import msgpack
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
+
+K = Keys("cbfmix")
+IDS = range(1, 6)
+
+
+def pose(**over):
+    base = {"id": 2, "seq": 7, "stamp": 1.5, "x": 0.1, "y": -0.2, "yaw": 0.0}
+    base.update(over)
+    return base
+
+
+def test_keys_round_trip():
+    assert K.parse(K.pose(3)) == ("pose", (3,))
+    assert K.parse(K.cmd(3)) == ("cmd", (3,))
+    assert K.parse(K.human(5)) == ("human", (5,))
+    assert K.parse(K.extra(1)) == ("extra", (1,))
+    assert K.parse(K.state(2)) == ("state", (2,))
+    assert K.parse(K.solver(1, 2)) == ("solver", (1, 2))
+    assert K.parse(K.telemetry(4)) == ("telemetry", (4,))
+    assert K.parse(K.truth()) == ("truth", ())
+    for bad in ("other/robot/1/pose", "cbfmix/robot/x/pose", "cbfmix/robot/1/speed", "cbfmix"):
+        with pytest.raises(ProtocolError):
+            K.parse(bad)
+
+
+def test_valid_pose_decodes():
+    msg = decode("pose", encode("pose", **pose()), key_ids=(2,), valid_ids=IDS)
+    assert msg["x"] == 0.1 and msg["v"] == 1
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (b"\xc1garbage", "undecodable"),
+        (msgpack.packb([1, 2, 3]), "not a map"),
+        (msgpack.packb({**pose(), "v": 2}), "wrong version"),
+        (msgpack.packb({k: v for k, v in {**pose(), "v": 1}.items() if k != "x"}), "missing field"),
+        (msgpack.packb({**pose(x="zero"), "v": 1}), "bad field"),
+        (msgpack.packb({**pose(x=math.nan), "v": 1}), "bad field"),
+        (msgpack.packb({**pose(x=math.inf), "v": 1}), "bad field"),
+        (msgpack.packb({**pose(seq=True), "v": 1}), "bad field"),
+        (msgpack.packb({**pose(id=3), "v": 1}), "sender mismatch"),
+    ],
+    ids=["garbage", "list", "version", "missing", "string", "nan", "inf", "bool-int", "spoofed-id"],
+)
+def test_malformed_payloads_are_refused(payload, reason):
+    with pytest.raises(ProtocolError) as exc:
+        decode("pose", payload, key_ids=(2,), valid_ids=IDS)
+    assert exc.value.reason == reason
+
+
+def test_unknown_robot_is_refused():
+    with pytest.raises(ProtocolError) as exc:
+        decode("pose", encode("pose", **pose(id=9)), key_ids=(9,), valid_ids=IDS)
+    assert exc.value.reason == "unknown robot"
+
+
+def test_solver_message_checks_both_ends_and_plain_data():
+    ok = {"src": 1, "dst": 2, "seq": 0, "stamp": 0.0, "tick": 3, "round": 1, "kind": "admm_up", "data": {"v": [0.1, 0.2]}}
+    assert decode("solver", encode("solver", **ok), key_ids=(1, 2), valid_ids=IDS)["data"]["v"] == [0.1, 0.2]
+    with pytest.raises(ProtocolError):
+        decode("solver", encode("solver", **ok), key_ids=(1, 3), valid_ids=IDS)
+    with pytest.raises(ProtocolError):
+        decode("solver", encode("solver", **{**ok, "data": {"v": [math.nan]}}), key_ids=(1, 2), valid_ids=IDS)
+
+
+@given(st.binary(max_size=200))
+def test_random_bytes_never_crash_the_decoder(data):
+    try:
+        decode("pose", data, key_ids=(2,), valid_ids=IDS)
+    except ProtocolError:
+        pass
+
+
+def test_drop_counter():
+    c = DropCounter()
+    c.drop("bad field")
+    c.drop("bad field")
+    c.drop("undecodable")
+    assert c.total == 3 and c.as_dict() == {"bad field": 2, "undecodable": 1}
