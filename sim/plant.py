@@ -47,4 +47,4 @@ class Plant:
         if len(self.extra_p):
             self.extra_p = self.extra_p + self.dt * self.extra_velocity(self.t)
         self.k += 1
-        self.t = self.k * self.dt
+        self.t = self.k / self.scenario.sim.rate_hz  # exact for integer rates, unlike k * dt
