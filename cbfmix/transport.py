@@ -1,0 +1,97 @@
+"""Zenoh sessions for cbfmix processes: loopback defaults, multicast off, always closed.
+
+Every config made here binds 127.0.0.1 and disables multicast scouting (multicast leaves the
+machine) unless the caller passes endpoints explicitly. :func:`open_session` is a context
+manager; sessions opened through it are also tracked so tests (and ``atexit``) can close any
+leaked one, because a process with an open session and a callback subscriber hangs at exit.
+"""
+
+from __future__ import annotations
+
+import atexit
+import json
+import socket
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from pathlib import Path
+
+import zenoh
+
+_open: list[zenoh.Session] = []
+_lock = threading.Lock()
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def make_config(
+    *,
+    mode: str = "peer",
+    listen: Sequence[str] | None = ("tcp/127.0.0.1:0",),
+    connect: Sequence[str] = (),
+    lease_ms: int = 1000,
+    config_file: str | Path | None = None,
+) -> zenoh.Config:
+    """A session config; with no config file: loopback only, multicast scouting off, gossip on."""
+    if config_file is not None:
+        return zenoh.Config.from_file(str(config_file))
+    if mode not in ("peer", "client", "router"):
+        raise ValueError(f"zenoh mode must be peer, client or router, got {mode!r}")
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    if mode != "client":
+        c.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
+    c.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", "true")
+    c.insert_json5("timestamping/enabled", "true")
+    c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    return c
+
+
+def track(session: zenoh.Session) -> zenoh.Session:
+    with _lock:
+        _open.append(session)
+    return session
+
+
+def close(session: zenoh.Session) -> None:
+    """Close a session once, whatever state it is in."""
+    with _lock:
+        if session in _open:
+            _open.remove(session)
+    try:
+        session.close()
+    except Exception:  # noqa: BLE001 - closing twice or after a fault must not raise
+        pass
+
+
+def close_all() -> int:
+    """Close every tracked session (tests' teardown, atexit); returns how many were open."""
+    with _lock:
+        pending = list(_open)
+        _open.clear()
+    for s in pending:
+        try:
+            s.close()
+        except Exception:  # noqa: BLE001
+            pass
+    return len(pending)
+
+
+atexit.register(close_all)
+
+
+@contextmanager
+def open_session(config: zenoh.Config | None = None) -> Iterator[zenoh.Session]:
+    """``with open_session(make_config(...)) as s:``; closed on every exit path."""
+    s = track(zenoh.open(config if config is not None else make_config()))
+    try:
+        yield s
+    finally:
+        close(s)
