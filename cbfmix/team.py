@@ -17,6 +17,7 @@ from cbfmix.bus import InMemoryBus
 from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.distributed.half import HalfSolver
 from cbfmix.core.distributed.view import Observation, robot_view
+from cbfmix.errors import CbfmixError
 from cbfmix.scenario import Scenario
 
 SOLVERS: dict[str, Callable[..., object]] = {"half": HalfSolver}
@@ -44,7 +45,7 @@ class DistributedController:
     ):
         _load_methods()
         if method not in SOLVERS:
-            raise ValueError(f"unknown distributed method {method!r} (available: {', '.join(sorted(SOLVERS))})")
+            raise CbfmixError(f"unknown distributed method {method!r} (available: {', '.join(sorted(SOLVERS))})")
         self.scenario = scenario
         self.name = method
         opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
