@@ -1,4 +1,4 @@
-"""The ``cbfmix`` command: one subcommand per job (check, simulate, plot; processes come later)."""
+"""The ``cbfmix`` command: one subcommand per job (check, simulate, plot, and the processes)."""
 
 from __future__ import annotations
 
@@ -77,7 +77,9 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
+    """The parser; a process command's own arguments are loaded only when it is ``selected``
+    (so ``cbfmix check`` never imports Zenoh or Rerun)."""
     ap = argparse.ArgumentParser(prog="cbfmix", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
 
@@ -108,11 +110,57 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("record", type=Path)
     p.add_argument("--out", type=Path, default=None, help="default: the record directory")
     p.set_defaults(func=_cmd_plot)
+
+    for name, module, help_ in PROCESSES:
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.set_defaults(func=_process(module), module=module)
+        if name == selected:
+            _add_process_arguments(p, module)
     return ap
 
 
+# Process commands: each module exposes add_arguments(parser) and run(args) -> int.
+PROCESSES = (
+    ("agent", "cbfmix.agent.main", "one robot's agent process (Zenoh)"),
+    ("sim", "cbfmix.sim.main", "the NEXUS stand-in simulator process (Zenoh)"),
+    ("mocap", "cbfmix.mocap_bridge.main", "the mocap bridge: poses and the control clock (Zenoh)"),
+    ("operator", "cbfmix.operator.main", "the human operator's command source (Zenoh)"),
+    ("router", "cbfmix.router", "a Zenoh router for multi-machine runs"),
+    ("swarm", "cbfmix.swarm", "the whole swarm on this machine as separate processes"),
+)
+
+
+def _add_process_arguments(p: argparse.ArgumentParser, module: str) -> None:
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ModuleNotFoundError as exc:
+        if exc.name != module:
+            raise
+        p.set_defaults(func=lambda args: _missing(module))
+        return
+    mod.add_arguments(p)
+
+
+def _missing(module: str) -> int:
+    print(f"cbfmix: {module} is not available in this build", file=sys.stderr)
+    return EXIT_FAIL
+
+
+def _process(module: str):
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        return int(importlib.import_module(module).run(args))
+
+    return run
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    selected = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(selected).parse_args(argv)
     if getattr(args, "duration", None) is not None and args.duration <= 0:
         print("cbfmix: --duration must be > 0", file=sys.stderr)
         return EXIT_USAGE

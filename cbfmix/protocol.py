@@ -38,7 +38,8 @@ class ProtocolError(CbfmixError):
 class Keys:
     """Key expressions under one namespace. Robot ids on the wire are 1-based, as in files."""
 
-    KINDS = ("pose", "cmd", "human", "extra", "state", "solver", "telemetry", "truth", "alive")
+    KINDS = ("pose", "cmd", "human", "extra", "state", "solver", "telemetry", "truth", "clock",
+             "control", "alive")  # fmt: skip
 
     def __init__(self, namespace: str = DEFAULT_NAMESPACE):
         if not namespace or any(c in namespace for c in "*$?#") or namespace.endswith("/"):
@@ -72,6 +73,14 @@ class Keys:
         """Simulator ground truth (all robots and extra agents in one message)."""
         return f"{self.ns}/sim/truth"
 
+    def clock(self) -> str:
+        """Control-tick clock published by the mocap bridge: every agent starts tick k on it."""
+        return f"{self.ns}/clock"
+
+    def control(self) -> str:
+        """Launcher -> processes: run control (start, stop)."""
+        return f"{self.ns}/control"
+
     def alive(self, kind: str, pid: int | str) -> str:
         return f"{self.ns}/alive/{kind}/{pid}"
 
@@ -99,6 +108,10 @@ class Keys:
                     return "telemetry", (int(rid),)
                 case ["sim", "truth"]:
                     return "truth", ()
+                case ["clock"]:
+                    return "clock", ()
+                case ["control"]:
+                    return "control", ()
         except ValueError:
             raise ProtocolError("bad key", key) from None
         raise ProtocolError("bad key", key)
@@ -119,6 +132,8 @@ SCHEMAS: dict[str, dict[str, str]] = {
                   "iterations": "i", "step_us": "f", "u": "F", "u_ref": "F", "h": "d",
                   "dropped": "d"},  # fmt: skip
     "truth": {"id": "i", "seq": "i", "stamp": "f", "p": "F", "yaw": "F", "extra": "F"},
+    "clock": {"id": "i", "seq": "i", "stamp": "f", "tick": "i"},
+    "control": {"id": "i", "seq": "i", "stamp": "f", "command": "s"},
 }
 # the field that must match the key's id (a sender may only publish for itself)
 ID_FIELD = {"pose": "id", "cmd": "id", "human": "id", "extra": "id", "state": "id",
