@@ -95,3 +95,32 @@ def open_session(config: zenoh.Config | None = None) -> Iterator[zenoh.Session]:
         yield s
     finally:
         close(s)
+
+
+DEFAULT_HUB = "tcp/127.0.0.1:7447"
+
+
+def add_common_arguments(p) -> None:
+    """Flags every process command shares (argparse parser)."""
+    p.add_argument("--namespace", default="cbfmix", help="key prefix (default: cbfmix)")
+    p.add_argument(
+        "--connect", action="append", default=None, metavar="ENDPOINT",
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_HUB})",
+    )  # fmt: skip
+    p.add_argument(
+        "--listen", action="append", default=None, metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:0)",
+    )  # fmt: skip
+    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file (overrides the flags)")
+    p.add_argument("--rerun", default="off", metavar="off|save:FILE|connect:URL", help="log to Rerun (default off)")
+    p.add_argument("--recording-id", default=None, help="Rerun recording id shared by a run's processes")
+
+
+def session_config(args, *, mode: str = "peer") -> zenoh.Config:
+    """The session config for parsed common arguments: loopback defaults, multicast off."""
+    return make_config(
+        mode=mode,
+        listen=args.listen if args.listen else ["tcp/127.0.0.1:0"],
+        connect=args.connect if args.connect else [DEFAULT_HUB],
+        config_file=args.zenoh_config,
+    )
