@@ -10,6 +10,9 @@ in the agent process:
 3. ``closing(inbox) -> messages``: the last exchange (certification budgets, consensus c);
 4. ``finish(inbox) -> LocalResult``: the command and its status.
 
+``expected_senders()`` names the neighbours whose messages the next inbox should hold, so a
+transport can stop waiting as soon as they are in (and otherwise at its deadline).
+
 No solver reads another robot's memory: everything it knows arrives in its view, its
 observation or its inbox. Messages carry the tick and round; a message from another tick is
 ignored.

@@ -39,6 +39,9 @@ class HalfSolver:
     def residual(self) -> float:
         return 0.0
 
+    def expected_senders(self) -> set[int]:
+        return set()
+
     def closing(self, inbox: list[Message]) -> list[Message]:
         return []
 
