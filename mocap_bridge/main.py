@@ -1,0 +1,155 @@
+"""``cbfmix mocap``: republish a pose source as robot poses, extra-agent poses and the clock.
+
+Messages (ids 1-based; ``wall`` is time.time() at publication):
+
+- ``Keys.pose(i)``: ``{"v": 1, "id": i, "seq", "stamp", "x", "y", "yaw", "frame", "wall"}``;
+  ``stamp`` is the source time of the sample (the truth's sim time), ``seq`` counts this key's
+  messages, ``frame`` is the mocap sample number (gaps are dropouts).
+- ``Keys.extra(k)``: ``{"v": 1, "id": k, "seq", "stamp", "x", "y", "frame", "wall"}``.
+- ``Keys.clock()``: ``{"v": 1, "id": 0, "seq", "stamp": tick / control.rate_hz, "tick", "wall"}``,
+  published after the poses of the same instant.
+
+The mocap model (rate, noise, latency, dropout) is :mod:`cbfmix.mocap_bridge.bridge`; sources
+are in :mod:`cbfmix.mocap_bridge.source`. Liveliness token ``Keys.alive("mocap", 0)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from cbfmix.protocol import Keys, encode
+from cbfmix.scenario import load_scenario
+
+SOURCES = ("sim",)  # "qualisys" later: a QueuedSource fed by qtm_rt in an asyncio thread
+
+
+@contextmanager
+def stop_on_signals() -> Iterator[threading.Event]:
+    """An event set by SIGTERM or SIGINT (handlers restored on exit); main thread only."""
+    ev = threading.Event()
+    old = {sig: signal.signal(sig, lambda *_: ev.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield ev
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cbfmix.transport import add_common_arguments
+
+    p.add_argument("scenario", type=Path)
+    p.add_argument("--source", choices=SOURCES, default="sim", help="pose source (default sim)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="mocap rate (default: mocap.rate_hz, else 100)",
+    )
+    p.add_argument("--seed", type=int, default=None, help="noise/dropout seed (default sim.seed)")
+    add_common_arguments(p)
+
+
+def run(args: argparse.Namespace) -> int:
+    scn = load_scenario(args.scenario)  # ScenarioError -> exit 2 via the CLI
+    if args.rate is not None and not args.rate > 0:
+        print("cbfmix mocap: --rate must be > 0", file=sys.stderr)
+        return 2
+    from cbfmix.mocap_bridge.bridge import MocapModel, PoseBridge
+    from cbfmix.mocap_bridge.sim_source import SimSource
+
+    from cbfmix import transport
+
+    keys = Keys(args.namespace)
+    model = MocapModel.from_scenario(scn, args.rate)
+    if model.rate_hz > scn.sim.rate_hz:
+        print(
+            f"cbfmix mocap: rate {model.rate_hz:g} Hz is above sim.rate_hz {scn.sim.rate_hz:g}:"
+            " poses come once per sim step",
+            file=sys.stderr,
+        )
+    bridge = PoseBridge(
+        model, scn.control.rate_hz, seed=scn.sim.seed if args.seed is None else args.seed
+    )
+    published = 0
+    with (
+        stop_on_signals() as stop,
+        transport.open_session(transport.session_config(args)) as session,
+    ):
+        source = SimSource(session, keys, scn)
+        # not express: express sends every message as its own batch, and a burst of N poses then
+        # overflows the 2-batch transmit queue (measured: 28 % lost at N = 50 on a loaded
+        # machine, none with batching, and no worse latency)
+        pubs = {("pose", i): session.declare_publisher(keys.pose(i)) for i in range(1, scn.n + 1)}
+        pubs.update(
+            {
+                ("extra", k): session.declare_publisher(keys.extra(k))
+                for k in range(1, len(scn.extras) + 1)
+            }
+        )
+        pubs[("clock", 0)] = session.declare_publisher(keys.clock())
+        seqs = dict.fromkeys(pubs, 0)
+        token = session.liveliness().declare_token(keys.alive("mocap", 0))
+        try:
+            while not stop.is_set():
+                frame = source.next_frame(0.1)
+                if frame is None:
+                    continue
+                for o in bridge.process(frame, time.monotonic()):
+                    if o.kind == "clock":
+                        key = ("clock", 0)
+                        payload = encode(
+                            "clock",
+                            id=0,
+                            seq=seqs[key],
+                            stamp=o.stamp,
+                            tick=o.index,
+                            wall=time.time(),
+                        )
+                    elif o.kind == "pose":
+                        key = ("pose", o.index)
+                        payload = encode(
+                            "pose",
+                            id=o.index,
+                            seq=seqs[key],
+                            stamp=o.stamp,
+                            x=o.x,
+                            y=o.y,
+                            yaw=o.yaw,
+                            frame=o.frame,
+                            wall=time.time(),
+                        )
+                    else:
+                        key = ("extra", o.index)
+                        payload = encode(
+                            "extra",
+                            id=o.index,
+                            seq=seqs[key],
+                            stamp=o.stamp,
+                            x=o.x,
+                            y=o.y,
+                            frame=o.frame,
+                            wall=time.time(),
+                        )
+                    pubs[key].put(payload)
+                    seqs[key] += 1
+                    published += 1
+        finally:
+            token.undeclare()
+            source.close()
+            print(
+                f"cbfmix mocap: {bridge.samples} samples, {published} messages, last tick"
+                f" {bridge.last_tick}, skipped ticks {bridge.skipped_ticks}, dropout"
+                f" {bridge.dropped_bodies} body samples, resets {bridge.resets}, truth gaps"
+                f" {source.gaps}, source drops {source.drops.as_dict() or 0}",
+                file=sys.stderr,
+            )
+    return 0
