@@ -1,0 +1,309 @@
+"""Edge-consensus ADMM (algorithms.md 2.3), warm-started across ticks, with certification.
+
+Robot i owns u_i; every active edge e = (i, j), i < j, has copies w_e = (w_e^i, w_e^j) and scaled
+duals s_e^i, s_e^j. Each endpoint keeps *its own* half (w_e^self, s_e^self); nothing is
+duplicated, so a lost message only perturbs the ADMM state and never corrupts a shared copy.
+One iteration, with over-relaxation ``u_hat = a u + (1 - a) w_e`` (Boyd et al. 3.4.3,
+``relax`` a = 1.8; 1.0 is plain ADMM):
+
+1. u-step (every robot): the local QP over its individual rows and the speed box
+   ``min w_i |u - u_ref|^2 + (rho/2) sum_e |u - w_e^i + s_e^i|^2``, i.e. the projection of
+   ``m = (w_i u_ref + (rho/2) sum_e (w_e^i - s_e^i)) / (w_i + rho deg_i / 2)`` onto U_i (exact
+   clip when U_i is a box, else the robot's LocalQP on PIQP with weight w_i + rho deg_i / 2).
+   ``lazy``: an edge whose last w-projection did not bind has s_e = 0 exactly and w_e = u_hat;
+   it is left out of this sum (it would only damp the u-step with weight rho/2 per edge, which
+   makes a robot with many slack edges creep towards its reference); at a fixed point such an
+   edge has w = u inside its slab, so the fixed points are those of plain ADMM;
+2. w-step (edge owner): the Euclidean projection of ``(u_hat_i + s_e^i, u_hat_j + s_e^j)`` onto
+   the edge's CM + OA slab (its rows are parallel: closed form; any two half-spaces are handled
+   exactly by :func:`project_halfspaces`);
+3. dual step at each endpoint: ``s_e^self += u_hat_self - w_e^self``.
+
+Messages per iteration and edge (one round trip): *up* (partner -> owner) ``v`` = u_hat_j +
+s_e^j (2 floats) and ``a``, the newest proposal number held (certification; an int); *down*
+(owner -> partner) ``w_e^j``: with certification as the numbered proposal ``q``/``p`` =
+(w_e^i, w_e^j) (4 floats, see :class:`~cbfmix.core.distributed.dual.EdgeSolver`), else ``w``
+(2 floats). ``begin`` does the u-step with the warm-started (w, s) and sends the first up.
+``closing`` (owner -> partner) is one more w-step on the final up messages (``w``, 2 floats:
+it continues the ADMM state into the next tick) and the partner's budgets ``c``, split around
+the proposals of the down rounds (the last one, when the partner's final acknowledgement
+arrived).
+
+Packet loss: the owner projects with the latest ``u_hat_j + s_e^j`` received this tick (else
+the previous tick's); a partner whose down message did not arrive keeps its (w, s) and skips
+its dual step. An endpoint that heard nothing from its partner for a whole tick resets that
+edge's (w, s) (w = its last u, s = 0). A new edge starts cold at w = the robot's own optimum.
+
+Residual (Boyd et al.): per own edge half, ``max(|u - w_e|, rho |w_e - w_e_prev|)``; the
+robot's residual is the max over its edges (infinite for an edge without fresh information).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cbfmix.core.distributed.dual import INF, EdgeSolver, _floats, _pair
+from cbfmix.core.distributed.view import LocalResult, Message, Observation, RobotView
+
+RELAX = 1.8  # over-relaxation (Boyd et al. 3.4.3); 1.0 is plain ADMM
+
+
+def project_halfspaces(v: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Euclidean projection of ``v`` onto {x : A x + b >= 0} for at most two rows (exact).
+
+    The minimiser is ``v``, a projection onto one boundary, or onto both boundaries (KKT with
+    nonnegative multipliers); the closest feasible candidate wins. An empty set (cannot happen
+    for a CM + OA slab with r_cm >= r_oa) or a zero row gives the least-squares compromise.
+    """
+    k = len(b)
+
+    def feasible(x: np.ndarray) -> bool:
+        val = A @ x + b
+        scale = 1.0 + np.abs(b) + np.linalg.norm(A, axis=1) * np.linalg.norm(x)
+        return bool((val >= -1e-12 * scale).all())
+
+    if k == 0 or feasible(v):
+        return v.copy()
+    best, best_d = None, INF
+    for r in range(k):
+        a = A[r]
+        aa = float(a @ a)
+        if aa <= 0.0:
+            continue
+        x = v + max(0.0, -(a @ v + b[r])) / aa * a
+        d = float(np.sum((x - v) ** 2))
+        if d < best_d and feasible(x):
+            best, best_d = x, d
+    if best is None and k == 2:
+        M = A @ A.T
+        if abs(np.linalg.det(M)) > 1e-14 * (1.0 + np.abs(M).max()) ** 2:
+            mu = np.linalg.solve(M, -(A @ v + b))
+            if (mu >= 0).all():
+                best = v + A.T @ mu
+    if best is None:  # empty or degenerate: least squares on the violated rows
+        viol = A @ v + b < 0
+        mu = np.linalg.lstsq(A[viol] @ A[viol].T, -(A[viol] @ v + b[viol]), rcond=None)[0]
+        best = v + A[viol].T @ mu
+    return best
+
+
+class AdmmSolver(EdgeSolver):
+    """Edge-consensus ADMM on one robot (see the module docstring)."""
+
+    def __init__(
+        self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = RELAX,
+        lazy: bool = True, **_: object,
+    ):  # fmt: skip
+        super().__init__(view, certify=certify)
+        self.rho = float(rho)
+        self.relax = float(relax)
+        self.lazy = bool(lazy)
+        if not (self.rho > 0 and math.isfinite(self.rho)):
+            raise ValueError(f"admm: rho must be a positive number, got {rho!r}")
+        if not 0.0 < self.relax < 2.0:
+            raise ValueError(f"admm: relax (over-relaxation) must be in (0, 2), got {relax!r}")
+        self.wv: dict[int, tuple[float, float]] = {}  # own half of each edge copy (warm start)
+        self.sv: dict[int, tuple[float, float]] = {}  # own scaled dual (warm start)
+        self._prev_v: dict[int, dict] = {}  # owner: last up message of the previous tick
+        self._res: dict[int, float] = {}
+
+    # ------------------------------------------------------------------ local pieces
+
+    def _ustep(self) -> tuple[float, float]:
+        h = 0.5 * self.rho
+        W = self.w
+        ax, ay = self.w * self.ur[0], self.w * self.ur[1]
+        for j in self.edges:
+            (wx, wy), (sx, sy) = self.wv[j], self.sv[j]
+            if self.lazy and sx == 0.0 and sy == 0.0:
+                continue  # slack edge: its last projection did not bind
+            W += h
+            ax += h * (wx - sx)
+            ay += h * (wy - sy)
+        return self.project(ax / W, ay / W, W)
+
+    def _uhat(self, j: int) -> tuple[float, float]:
+        """The (over-relaxed) primal this robot contributes to edge j's w-step and dual step."""
+        a = self.relax
+        ux, uy = self.u
+        if a == 1.0:
+            return ux, uy
+        wx, wy = self.wv[j]
+        return a * ux + (1.0 - a) * wx, a * uy + (1.0 - a) * wy
+
+    def _up(self) -> list[Message]:
+        out = []
+        for j in self._others:
+            (hx, hy), (sx, sy) = self._uhat(j), self.sv[j]
+            out.append(self._msg(self.UP, j, self._ack(j, {"v": [hx + sx, hy + sy]})))
+        return out
+
+    def _partner_v(self, j: int) -> tuple[tuple[float, float] | None, bool]:
+        """(u_j + s_e^j, fresh) from this tick's latest up message, else the previous tick's."""
+        data, fresh = self._latest(self.UP, j)
+        if data is None:
+            data, fresh = self._prev_v.get(j), False
+        v = None if data is None else _pair(data, "v")
+        return v, fresh and v is not None
+
+    def _project_edge(self, j: int, v: tuple[float, float, float, float]) -> tuple[float, ...]:
+        """Euclidean projection of (v_i, v_j) onto edge j's slab (exact)."""
+        slab = self._slabs[j]
+        if slab is None:  # rows not parallel or degenerate: the general two-half-space projection
+            A, b = self._generic[j]
+            return tuple(float(x) for x in project_halfspaces(np.array(v), A, b))
+        n, lo, hi = slab
+        sig = n[0] * v[0] + n[1] * v[1] + n[2] * v[2] + n[3] * v[3]
+        tgt = 0.5 * (lo + hi) if lo > hi else min(max(sig, lo), hi)
+        d = tgt - sig
+        if d == 0.0:
+            return v
+        return v[0] + d * n[0], v[1] + d * n[1], v[2] + d * n[2], v[3] + d * n[3]
+
+    def _wstep(
+        self, j: int, vj: tuple[float, float], fresh: bool
+    ) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Owner: project, update its own half and dual, record the residual; returns (w_i, w_j)."""
+        hx, hy = self._uhat(j)
+        sx, sy = self.sv[j]
+        w = self._project_edge(j, (hx + sx, hy + sy, vj[0], vj[1]))
+        wi, wj = (w[0], w[1]), (w[2], w[3])
+        self._res[j] = self._edge_residual(j, wi) if fresh else INF
+        self.sv[j] = (sx + hx - wi[0], sy + hy - wi[1])
+        self.wv[j] = wi
+        return wi, wj
+
+    def _edge_residual(self, j: int, w_new: tuple[float, float]) -> float:
+        """Boyd's primal |u - w| and dual rho |w - w_prev| of this robot's half of edge j."""
+        ux, uy = self.u
+        wx, wy = self.wv[j]
+        return max(
+            math.hypot(ux - w_new[0], uy - w_new[1]),
+            self.rho * math.hypot(w_new[0] - wx, w_new[1] - wy),
+        )
+
+    def _take_down(self, j: int, kind: str) -> None:
+        """Partner: a fresh w_e^j from the owner: dual step (else keep (w, s), residual inf)."""
+        data, fresh = self._latest(kind, j)
+        wj = None
+        if fresh and data is not None:
+            p = _floats(data, "p", 4) if "p" in data else None
+            wj = (p[2], p[3]) if p is not None else _pair(data, "w")
+        if wj is None:
+            self._res[j] = INF
+            return
+        self._res[j] = self._edge_residual(j, wj)
+        hx, hy = self._uhat(j)
+        sx, sy = self.sv[j]
+        self.sv[j] = (sx + hx - wj[0], sy + hy - wj[1])
+        self.wv[j] = wj
+
+    def _prepare_slabs(self) -> None:
+        """Per edge: unit normal n in R^4 and the interval [lo, hi] of n.(w_i, w_j)."""
+        self._slabs: dict[int, tuple | None] = {}
+        self._generic: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        for j, rows in self.edges.items():
+            vecs = [
+                (float(r.g_self[0]), float(r.g_self[1]), float(r.g_other[0]), float(r.g_other[1]))
+                for r in rows
+            ]
+            a0 = vecs[0]
+            nrm = math.sqrt(sum(x * x for x in a0))
+            slab: tuple | None = None
+            if nrm > 0.0 and math.isfinite(nrm):
+                n = tuple(x / nrm for x in a0)
+                lo, hi = -INF, INF
+                for a, r in zip(vecs, rows, strict=True):
+                    k = sum(x * y for x, y in zip(a, n, strict=True))
+                    off = sum((x - k * y) ** 2 for x, y in zip(a, n, strict=True))
+                    if k == 0.0 or off > 1e-20 * sum(x * x for x in a):
+                        break  # not parallel: general projection
+                    if k > 0:
+                        lo = max(lo, -r.b / k)
+                    else:
+                        hi = min(hi, -r.b / k)
+                else:
+                    slab = (n, float(lo), float(hi))
+            if slab is None:
+                self._generic[j] = (np.array(vecs), np.array([r.b for r in rows]))
+            self._slabs[j] = slab
+
+    # ------------------------------------------------------------------ protocol
+
+    def begin(self, obs: Observation) -> list[Message]:
+        self._start(obs)
+        for d in (self.wv, self.sv, self._prev_v):
+            for j in [j for j in d if j not in self.edges]:
+                del d[j]  # topology change: the edge is gone (or has become vacuous)
+        cold = [j for j in self.edges if j not in self.wv]
+        for j in cold:
+            self.wv[j] = self.ur
+            self.sv[j] = (0.0, 0.0)
+        self._prepare_slabs()
+        self._res = {j: 0.0 for j in self.edges}
+        self.u = self._ustep()
+        for j in cold:  # new edge: cold start at the robot's own optimum
+            self.wv[j] = self.u
+        return self._up()
+
+    def round(self, inbox: list[Message]) -> list[Message]:
+        self._accept(inbox)
+        self.r += 1
+        if self.r % 2 == 1:  # down: owners project and send the partner's half
+            out = []
+            for j in self._owned:
+                vj, fresh = self._partner_v(j)
+                if vj is None:
+                    self._res[j] = INF
+                    continue
+                wi, wj = self._wstep(j, vj, fresh)
+                data: dict = {}
+                if self.certify:
+                    self._propose(j, wi, wj, data)  # carries w_j as p[2:]
+                else:
+                    data["w"] = [wj[0], wj[1]]
+                out.append(self._msg(self.DOWN, j, data))
+            return out
+        for j in self._others:  # up: partners' dual steps, then everyone's u-step
+            self._take_down(j, self.DOWN)
+        self.u = self._ustep()
+        self.iters += 1
+        return self._up()
+
+    def residual(self) -> float:
+        return max(self._res.values(), default=0.0)
+
+    def closing(self, inbox: list[Message]) -> list[Message]:
+        self._accept(inbox)
+        self.r += 1
+        out = []
+        for j in self._owned:
+            vj, fresh = self._partner_v(j)
+            data: dict = {}
+            if vj is not None:  # one more w-step: continues the ADMM state into the next tick
+                _, wj = self._wstep(j, vj, fresh)
+                data["w"] = [wj[0], wj[1]]
+            if self.certify:
+                data["c"] = self._certify_edge(j)
+            latest, _ = self._latest(self.UP, j)
+            if latest is not None:
+                self._prev_v[j] = latest
+            if data:
+                out.append(self._msg(self.CERT, j, data))
+        return out
+
+    def finish(self, inbox: list[Message]) -> LocalResult:
+        assert self.obs is not None, "begin() first"
+        self._accept(inbox)
+        self.r += 1
+        for j in self._others:
+            self._take_down(j, self.CERT)
+        out = self._result(self.residual())
+        for j in self.edges:  # an edge silent for the whole tick: reset its ADMM state
+            if j not in self._heard:
+                self.wv[j] = self.u
+                self.sv[j] = (0.0, 0.0)
+                self._prev_v.pop(j, None)
+        return out

@@ -1,0 +1,662 @@
+"""Edge-local dual ascent (algorithms.md 2.1, "edge-local specialisation"), with certification.
+
+Only the edge rows (CM, OA) are dualised. Row r of the edge (i, j), i < j, in >= form
+``g_i.u_i + g_j.u_j + b >= 0`` has one multiplier ``lambda_r >= 0`` that lives at the owner i.
+Given the multipliers, every robot's primal step is its own small QP over its individual rows
+(arena, wedge, obstacles, extra agents) and the speed box,
+
+    u_k(lambda) = argmin_{u in U_k} w_k |u - u_ref,k|^2 - sum_r lambda_r g_r,k . u
+                = Proj_{U_k}(u_ref,k + sum_r lambda_r g_r,k / (2 w_k)),
+
+an exact clip when U_k is a box (arena + speed box), else the robot's LocalQP (PIQP). The owner
+ascends the dual, ``lambda_r <- max(0, y_r - eta_r (g_i.u_i + g_j.u_j + b))`` with FISTA momentum
+(per edge, restarted every tick and adaptively when the momentum opposes the step;
+``nesterov=False``: plain projected gradient) and a per-row step ``eta_r = 1 / L_r`` from a
+weighted Gershgorin bound of the dual Hessian ``H = A (2W)^-1 A^T``:
+
+    L_r = |g_r| (|g_r,i| T_i + |g_r,j| T_j) / 2,   T_k = sum_{s touching k} (|g_s,k| / |g_s|) / w_k
+
+(Gershgorin on the row-normalised rows, algorithms.md 2.1: "normalising each row by |G_r| first
+improves conditioning a lot"; ``diag(L)`` dominates ``H``, so the step is safe.
+``normalise=False`` gives the plain bound with ``S_k = sum |g_s,k|``.) Multipliers are
+warm-started across ticks, kept per edge row (partner, family); a row that appears starts at 0,
+a row that disappears is forgotten (topology change).
+
+Messages per iteration and edge (one round trip):
+
+- *up* (partner -> owner): ``u`` = u_j (2 floats), ``S`` = T_j (1 float), ``a`` = the newest
+  proposal number it holds (certification; an int);
+- *down* (owner -> partner): ``l`` = the multipliers at which the partner evaluates its primal
+  (1 float per row, 2 for CM + OA) and, with certification, ``q``/``p``: a numbered proposal,
+  the owner's (u_i, u_j) of that step (4 floats);
+- *closing* (owner -> partner): ``l`` = one more projected-gradient step (the next tick's warm
+  start, the same at both endpoints) and ``c`` = the partner's budgets.
+
+Rows that no command inside the speed box can make active are dropped at both endpoints (exact:
+their optimal multiplier is 0; both endpoints evaluate edge rows bit-identically, so they agree).
+An edge with no row left sends nothing.
+
+The shared tick machinery (inbox filtering, row pruning, the local projection and the
+loss-safe certification) is :class:`EdgeSolver`, also used by :mod:`.admm`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cbfmix.core import barriers as bar
+from cbfmix.core.centralized import FEASIBILITY_TOL
+from cbfmix.core.distributed import budgets
+from cbfmix.core.distributed.localqp import LocalQP
+from cbfmix.core.distributed.view import (
+    EdgeRow,
+    LocalResult,
+    LocalRows,
+    Message,
+    Observation,
+    RobotView,
+    local_rows,
+    reference,
+)
+from cbfmix.core.status import Status
+
+LAMBDA_MAX = 1e9  # multipliers are capped: an infeasible QP makes them diverge
+EXACT_TOL = 1e-9  # exact_2d: absolute feasibility tolerance of a candidate (plus 1e-12 relative)
+INF = float("inf")
+ZERO4 = (0.0, 0.0, 0.0, 0.0)  # the proposal of a partner that holds none: the half split
+
+
+def _pair(data: dict, key: str) -> tuple[float, float] | None:
+    """A 2-float entry of a message, or None when it is missing or malformed."""
+    try:
+        x, y = data[key]
+        x, y = float(x), float(y)
+    except (KeyError, TypeError, ValueError):
+        return None
+    return (x, y) if math.isfinite(x) and math.isfinite(y) else None
+
+
+def _floats(data: dict, key: str, n: int) -> list[float] | None:
+    """An n-float list entry of a message, or None."""
+    v = data.get(key)
+    if not isinstance(v, list) or len(v) != n:
+        return None
+    try:
+        out = [float(x) for x in v]
+    except (TypeError, ValueError):
+        return None
+    return out if all(math.isfinite(x) for x in out) else None
+
+
+def exact_2d(q: np.ndarray, G: np.ndarray, b: np.ndarray, vmax: float | None) -> np.ndarray | None:
+    """LOCAL HELPER (exact): argmin |u - q|^2 s.t. G u + b >= 0 and |u_x|, |u_y| <= vmax.
+
+    The minimiser is q, the projection of q onto one row's line, or a vertex of two rows, so
+    the closest feasible candidate is the answer; None when the set is empty. Used when
+    LocalQP (PIQP) does not return OK: its interior point stalls at degenerate vertices (three
+    or more rows through the optimum, which certification produces at convergence) and then
+    reports max-iter although the problem is feasible. Candidates must satisfy every row
+    to within ``EXACT_TOL + 1e-12 (|b_r| + |g_r| |u|)`` (budget rows split around slightly
+    different points can miss a common vertex by round-off).
+    """
+    q = np.asarray(q, dtype=float)
+    if vmax is not None:
+        v = float(vmax)
+        G = np.vstack([G, [[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]]])
+        b = np.concatenate([b, [v, v, v, v]])
+    if not (np.isfinite(G).all() and np.isfinite(b).all() and np.isfinite(q).all()):
+        return None
+    gn = np.hypot(G[:, 0], G[:, 1])
+    keep = gn > 0.0
+    if (b[~keep] < 0.0).any():
+        return None  # a zero row that does not hold
+    G, b, gn = G[keep], b[keep], gn[keep]
+    if len(b) == 0:
+        return q.copy()
+
+    def feasible(X: np.ndarray) -> np.ndarray:
+        val = X @ G.T + b
+        tol = EXACT_TOL + 1e-12 * (
+            np.abs(b)[None, :] + gn[None, :] * np.linalg.norm(X, axis=1)[:, None]
+        )
+        return (val >= -tol).all(axis=1)
+
+    if feasible(q[None])[0]:
+        return q.copy()
+    viol = G @ q + b
+    X1 = q[None, :] - (viol / (gn * gn))[:, None] * G
+    X1 = X1[viol < 0.0]
+    cand = X1[feasible(X1)] if len(X1) else X1
+    if len(cand) == 0:
+        ii, jj = np.triu_indices(len(b), k=1)
+        a, c = G[ii], G[jj]
+        det = a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]
+        ok = np.abs(det) > 1e-12 * gn[ii] * gn[jj]
+        a, c, det, bi, bj = a[ok], c[ok], det[ok], b[ii[ok]], b[jj[ok]]
+        # a.x = -bi, c.x = -bj
+        X2 = np.stack(
+            [(-bi * c[:, 1] + bj * a[:, 1]) / det, (-bj * a[:, 0] + bi * c[:, 0]) / det], axis=1
+        )
+        cand = X2[feasible(X2)] if len(X2) else X2
+    if len(cand) == 0:
+        return None
+    return cand[np.argmin(np.sum((cand - q[None, :]) ** 2, axis=1))].copy()
+
+
+def least_violation(
+    q: np.ndarray, G: np.ndarray, b: np.ndarray, fam: np.ndarray, vmax: float | None
+) -> tuple[np.ndarray | None, float]:
+    """LOCAL HELPER: the point closest to ``q`` with the smallest uniform relaxation of the rows.
+
+    Rows of the pairwise families (CM, OA: the certification budgets) are relaxed by
+    ``delta |g_r|`` first, the individual rows only if they are infeasible on their own;
+    ``delta`` is found by bisection with :func:`exact_2d`. The speed box is never relaxed.
+    Returns (point, delta) or (None, inf).
+    """
+    gn = np.hypot(G[:, 0], G[:, 1])
+    soft = np.isin(fam, (bar.CM, bar.OA))
+    if exact_2d(q, G[~soft], b[~soft], vmax) is None:
+        soft = np.ones(len(b), dtype=bool)
+    scale = np.where(soft, np.maximum(gn, 1e-12), 0.0)
+    hi = 1e-9
+    while exact_2d(q, G, b + hi * scale, vmax) is None:
+        hi *= 4.0
+        if hi > 1e12:
+            return None, INF
+    lo = 0.0
+    for _ in range(40):
+        if hi - lo <= 1e-9 * max(1.0, hi):
+            break
+        mid = 0.5 * (lo + hi)
+        if exact_2d(q, G, b + mid * scale, vmax) is None:
+            lo = mid
+        else:
+            hi = mid
+    return exact_2d(q, G, b + hi * scale, vmax), float(hi * scale.max(initial=0.0))
+
+
+class EdgeSolver:
+    """Common tick machinery of the edge-coupled iterative methods (dual ascent, ADMM).
+
+    Message bookkeeping: only messages of the current tick, addressed to this robot, from a
+    neighbour with an active edge are kept, the latest (by round) of each kind per neighbour;
+    ``fresh`` means it was sent in the previous round.
+
+    **Certification** (``certify=True``), loss-safe. Every down message of an edge carries a
+    *proposal* ``p = (w_own, w_other)`` (4 floats; ADMM: the edge projection, dual: the two
+    iterates) numbered by a per-edge sequence ``q``. The partner keeps the newest one it holds
+    and acknowledges its number in each up message (``a``). In ``closing`` the owner computes,
+    for every proposal the partner may be holding (those numbered at or after its latest
+    acknowledgement, plus the zero proposal while nothing has been acknowledged), the split
+    ``budgets.split(b, g_own, g_other, *p)``, and keeps for itself the smallest own share
+    ``c_own = b - max c_other``; it sends the partner that largest ``c_other`` (``c``). In
+    ``finish`` the partner uses the received ``c`` or, if the closing message was lost, the
+    same ``budgets.split`` call on the newest proposal it holds (bit-identical inputs, so it
+    recomputes exactly one of the owner's candidates): status DEGRADED. Either way
+    ``c_own + c_other <= b`` for every edge row, so if every robot's final QP (individual
+    rows, speed box, ``g_self.u + c >= 0`` per incident edge row) is feasible, every row of the
+    centralized problem holds, whatever K was and whichever messages were lost.
+
+    This replaces ``budgets.missing_budget`` (``b - B_owner`` per row), which is safe but makes
+    a CM + OA edge infeasible for the partner whenever ``2 B_owner > b_cm + b_oa`` (it must
+    assume the owner pushes both parallel rows to its speed limit at once), i.e. almost always
+    (K5 HuIL with 20 % loss: UNCERTIFIED at ~75 % of the ticks), and has no rule without a
+    speed box.
+
+    An infeasible final QP (proposals far from converged can ask a robot pinned by several
+    rows for contradictory moves) gives LocalQP's relaxed solution: UNCERTIFIED. Rows dropped
+    as vacuous need no budget: they hold for every command in the box, which the final QP
+    enforces.
+    """
+
+    phases = 2
+    UP, DOWN, CERT = "up", "dn", "ct"
+
+    def __init__(self, view: RobotView, *, certify: bool = True, **_: object):
+        self.view = view
+        self.id = view.id
+        self.w = float(view.weight)
+        self.vmax = view.max_speed
+        self.certify = bool(certify)
+        self.qp = LocalQP(view.max_speed)
+        self.tick = -1
+        self.r = 0
+        self.iters = 0
+        self.obs: Observation | None = None
+        self.edges: dict[int, list[EdgeRow]] = {}
+        self._owned: list[int] = []
+        self._others: list[int] = []
+        self.u = (0.0, 0.0)
+        self.ur = (0.0, 0.0)
+        self.u_ref = np.zeros(2)
+        self.u_nom = np.zeros(2)
+        self.inner_status = int(Status.OK)
+        self.max_slack = 0.0
+        self._got: dict[str, dict[int, tuple[int, dict]]] = {}
+        self._heard: set[int] = set()  # neighbours heard from this tick
+        self._budget: dict[int, list[float]] = {}  # owner: own budgets of this tick
+        # certification state, kept across ticks (reset with the edge)
+        self._seq: dict[int, int] = {}  # owner: next proposal number per edge
+        self._hist: dict[int, dict[int, tuple]] = {}  # owner: proposals the partner may hold
+        self._acked: dict[int, int] = {}  # owner: newest proposal the partner acknowledged
+        self._prop: dict[int, tuple[int, tuple]] = {}  # partner: newest proposal held
+
+    # ------------------------------------------------------------------ bookkeeping
+
+    def _start(self, obs: Observation) -> None:
+        self.obs = obs
+        self.tick = obs.tick
+        self.r = 0
+        self.iters = 0
+        self._got = {self.UP: {}, self.DOWN: {}, self.CERT: {}}
+        self._heard = set()
+        self._budget = {}
+        self.u_nom, self.u_ref = reference(self.view, obs)
+        self.ur = (float(self.u_ref[0]), float(self.u_ref[1]))
+        rows = local_rows(self.view, obs)
+        self.edges = self._active_edges(rows)
+        self._owned = [j for j in self.edges if self.view.owns(j)]
+        self._others = [j for j in self.edges if not self.view.owns(j)]
+        self.G_ind, self.b_ind = rows.ind_g, rows.ind_b
+        self.f_ind = rows.ind_family.astype(int)
+        self._ind = [
+            (float(g[0]), float(g[1]), float(b))
+            for g, b in zip(self.G_ind, self.b_ind, strict=True)
+        ]
+        self._box = self._axis_box()
+        for d in (self._seq, self._hist, self._acked, self._prop):
+            for j in [j for j in d if j not in self.edges]:
+                del d[j]  # the edge is gone (or vacuous): its proposals with it
+
+    def _active_edges(self, rows: LocalRows) -> dict[int, list[EdgeRow]]:
+        """Edge rows per partner, CM before OA, without rows the speed box makes vacuous."""
+        out: dict[int, list[EdgeRow]] = {}
+        for r in sorted(rows.edge, key=lambda e: (e.partner, e.family)):
+            if self.vmax is not None:
+                bound = budgets.contribution_bound(
+                    r.g_self, self.vmax
+                ) + budgets.contribution_bound(r.g_other, self.vmax)
+                if r.b >= bound:
+                    continue
+            out.setdefault(r.partner, []).append(r)
+        return out
+
+    def _accept(self, inbox: list[Message]) -> None:
+        for m in inbox:
+            if m.tick != self.tick or m.dst != self.id or m.src not in self.edges:
+                continue
+            box = self._got.get(m.kind)
+            if box is None or not isinstance(m.data, dict):
+                continue
+            j = m.src
+            self._heard.add(j)
+            old = box.get(j)
+            if old is None or m.round > old[0]:
+                box[j] = (m.round, m.data)
+            if m.kind == self.DOWN and not self.view.owns(j):
+                self._hold(j, m.data)
+            elif m.kind == self.UP and self.view.owns(j):
+                a = m.data.get("a")
+                if isinstance(a, int) and a in self._hist.get(j, {}) and a > self._acked.get(j, -1):
+                    self._acked[j] = a
+                    self._hist[j] = {k: p for k, p in self._hist[j].items() if k >= a}
+
+    def _latest(self, kind: str, j: int) -> tuple[dict | None, bool]:
+        got = self._got[kind].get(j)
+        if got is None:
+            return None, False
+        return got[1], got[0] == self.r - 1
+
+    def _msg(self, kind: str, j: int, data: dict) -> Message:
+        return Message(kind, self.tick, self.r, self.id, j, data)
+
+    # ------------------------------------------------------------------ proposals
+
+    def _propose(self, j: int, w_own, w_other, data: dict) -> None:
+        """Owner: number a proposal, remember it, and add it to the down message ``data``."""
+        if not self.certify:
+            return
+        k = self._seq.get(j, 0)
+        self._seq[j] = k + 1
+        p = (float(w_own[0]), float(w_own[1]), float(w_other[0]), float(w_other[1]))
+        self._hist.setdefault(j, {})[k] = p
+        data["q"] = k
+        data["p"] = list(p)
+
+    def _hold(self, j: int, data: dict) -> None:
+        """Partner: keep the newest proposal received from the owner j."""
+        k = data.get("q")
+        p = _floats(data, "p", 4)
+        if isinstance(k, int) and p is not None and k > self._prop.get(j, (-1, None))[0]:
+            self._prop[j] = (k, tuple(p))
+
+    def _ack(self, j: int, data: dict) -> dict:
+        """Partner: acknowledge the newest proposal held (in the up message ``data``)."""
+        if self.certify and j in self._prop:
+            data["a"] = self._prop[j][0]
+        return data
+
+    def _splits(self, j: int, p: tuple) -> list[tuple[float, float]]:
+        """(c_owner, c_partner) per row of edge j around proposal p, as the owner computes it."""
+        out = []
+        own = self.view.owns(j)
+        po, pt = np.array(p[:2]), np.array(p[2:])
+        for r in self.edges[j]:
+            g_owner, g_partner = (r.g_self, r.g_other) if own else (r.g_other, r.g_self)
+            out.append(budgets.split(r.b, g_owner, g_partner, po, pt, self.vmax))
+        return out
+
+    def _certify_edge(self, j: int) -> list[float]:
+        """Owner, in closing: own budgets safe against every proposal the partner may use."""
+        hist = self._hist.get(j, {})
+        cands = [p for k, p in hist.items() if k >= self._acked.get(j, -1)]
+        if j not in self._acked or not cands:
+            cands.append(ZERO4)  # the partner may hold no proposal at all
+        worst = [
+            max(cs) for cs in zip(*[[c[1] for c in self._splits(j, p)] for p in cands], strict=True)
+        ]
+        self._budget[j] = [r.b - c for r, c in zip(self.edges[j], worst, strict=True)]
+        return worst
+
+    def _partner_budget(self, j: int) -> tuple[list[float], bool]:
+        """Partner, in finish: (budgets, received) for edge j."""
+        data, _ = self._latest(self.CERT, j)
+        cs = None if data is None else _floats(data, "c", len(self.edges[j]))
+        if cs is not None:
+            return cs, True
+        p = self._prop[j][1] if j in self._prop else ZERO4
+        return [c[1] for c in self._splits(j, p)], False
+
+    # ------------------------------------------------------------------ local projection
+
+    def _axis_box(self) -> tuple[float, float, float, float] | None:
+        """Individual rows and speed box as a box (xlo, xhi, ylo, yhi) if all are axis-aligned."""
+        v = INF if self.vmax is None else float(self.vmax)
+        lo, hi = [-v, -v], [v, v]
+        for gx, gy, b in self._ind:
+            if gx != 0.0 and gy != 0.0:
+                return None
+            if gx == 0.0 and gy == 0.0:
+                if b < 0.0:
+                    return None  # infeasible row: leave it to LocalQP's relaxed fallback
+                continue
+            k, g = (0, gx) if gx != 0.0 else (1, gy)
+            bound = -b / g
+            if g > 0.0:
+                lo[k] = max(lo[k], bound)
+            else:
+                hi[k] = min(hi[k], bound)
+        if lo[0] > hi[0] or lo[1] > hi[1]:
+            return None
+        return lo[0], hi[0], lo[1], hi[1]
+
+    def project(self, mx: float, my: float, weight: float) -> tuple[float, float]:
+        """argmin_{u in U_i} |u - m|^2, U_i = {individual rows, speed box} of this robot.
+
+        Exact shortcuts: a clip when U_i is a box, ``m`` itself when it is feasible; otherwise
+        the robot's LocalQP (PIQP; its relaxed fallback when U_i is empty, which a feasible
+        centralized problem excludes). ``weight`` only prices that fallback.
+        """
+        bx = self._box
+        if bx is not None:
+            self.inner_status = int(Status.OK)
+            return min(max(mx, bx[0]), bx[1]), min(max(my, bx[2]), bx[3])
+        if self.vmax is None or (abs(mx) <= self.vmax and abs(my) <= self.vmax):
+            if all(gx * mx + gy * my + b >= 0.0 for gx, gy, b in self._ind):
+                self.inner_status = int(Status.OK)
+                return mx, my
+        u, self.inner_status = self._solve(
+            np.array([mx, my]), self.G_ind, self.b_ind, self.f_ind, weight
+        )
+        return float(u[0]), float(u[1])
+
+    def _solve(self, q: np.ndarray, G: np.ndarray, b: np.ndarray, fam: np.ndarray, weight: float):
+        """LocalQP (PIQP); if it does not return OK, the exact 2-D enumeration decides."""
+        sol = self.qp.solve(q, G, b, fam, weight)
+        self.max_slack = sol.max_slack
+        if sol.status == Status.OK:
+            return sol.u, int(Status.OK)
+        x = exact_2d(q, G, b, self.vmax)
+        if x is not None:
+            self.max_slack = 0.0
+            return x, int(Status.OK)
+        if sol.status == Status.STOPPED and np.isfinite(q).all():
+            # PIQP's relaxed QP failed too: rather than a zero command (unsafe next to
+            # neighbours that rely on their budgets), the least uniformly relaxed point
+            x, slack = least_violation(q, G, b, fam, self.vmax)
+            if x is not None:  # LocalQP's own rule: a slack within FEASIBILITY_TOL counts as solved
+                self.max_slack = slack
+                return x, int(Status.OK if slack <= FEASIBILITY_TOL else Status.RELAXED)
+        return sol.u, int(sol.status)
+
+    # ------------------------------------------------------------------ result
+
+    def _certified(self) -> tuple[np.ndarray, int, dict]:
+        """The final local QP with this robot's budgets (see the class docstring)."""
+        G = [self.G_ind]
+        b = [self.b_ind]
+        fam = [self.f_ind]
+        missing: list[int] = []
+        for j, rows in self.edges.items():
+            if self.view.owns(j):
+                if j not in self._budget:  # closing() was skipped
+                    self._certify_edge(j)
+                cs = self._budget[j]
+            else:
+                cs, received = self._partner_budget(j)
+                if not received:
+                    missing.append(j)
+            G.append(np.array([r.g_self for r in rows]))
+            b.append(np.array(cs, dtype=float))
+            fam.append(np.array([r.family for r in rows], dtype=int))
+        u, st = self._solve(
+            self.u_ref, np.vstack(G), np.concatenate(b), np.concatenate(fam).astype(int), self.w
+        )
+        if st == Status.OK:
+            status = int(Status.DEGRADED) if missing else int(Status.OK)
+        elif st == Status.RELAXED:
+            status = int(Status.UNCERTIFIED)
+        else:
+            status = st
+        return np.asarray(u, dtype=float), status, {"missing": missing, "max_slack": self.max_slack}
+
+    def _result(self, residual: float) -> LocalResult:
+        if self.certify:
+            u, status, info = self._certified()
+        else:
+            u, status, info = np.array(self.u, dtype=float), self.inner_status, {}
+        return LocalResult(
+            u, u_ref=self.u_ref, u_nom=self.u_nom, status=status, iterations=self.iters,
+            residual=residual, info=info,
+        )  # fmt: skip
+
+
+class DualSolver(EdgeSolver):
+    """Edge-local dual ascent on one robot (see the module docstring)."""
+
+    def __init__(
+        self, view: RobotView, *, certify: bool = True, nesterov: bool = True, restart: bool = True,
+        normalise: bool = True, **_: object,
+    ):  # fmt: skip
+        super().__init__(view, certify=certify)
+        self.nesterov = bool(nesterov)
+        self.restart = bool(restart)
+        self.normalise = bool(normalise)
+        # warm start per edge row (partner, family): the owner's multipliers / the partner's copy
+        self.lam: dict[tuple[int, int], float] = {}
+        self.y: dict[tuple[int, int], float] = {}  # owner: FISTA evaluation point
+        self._te: dict[int, float] = {}  # owner: FISTA sequence per edge
+        self._prev_up: dict[int, dict] = {}  # owner: last up message of the previous tick
+        self._res: dict[tuple[int, int], float] = {}
+        self._rows: dict[int, list[tuple]] = {}
+        self._own_set: set[int] = set()
+        self.tw = 0.0
+
+    # ------------------------------------------------------------------ local pieces
+
+    def _primal(self) -> tuple[float, float]:
+        mx, my = self.ur
+        k = 0.5 / self.w
+        for j, rows in self._rows.items():
+            src = self.y if j in self._own_set else self.lam
+            for key, gx, gy, *_ in rows:
+                lam = src.get(key, 0.0)
+                if lam:
+                    mx += k * lam * gx
+                    my += k * lam * gy
+        return self.project(mx, my, self.w)
+
+    def _up(self) -> list[Message]:
+        u = [float(self.u[0]), float(self.u[1])]
+        return [self._msg(self.UP, j, self._ack(j, {"u": u, "S": self.tw})) for j in self._others]
+
+    def _partner(self, j: int) -> tuple[float, float, float, bool] | None:
+        """(u_jx, u_jy, T_j, fresh): this tick's latest up message, else the previous tick's."""
+        data, fresh = self._latest(self.UP, j)
+        if data is None:
+            data, fresh = self._prev_up.get(j), False
+        if data is None:
+            return None
+        u = _pair(data, "u")
+        try:
+            tw = float(data["S"])
+        except (KeyError, TypeError, ValueError):
+            return None
+        if u is None or not (math.isfinite(tw) and tw >= 0.0):
+            return None
+        return u[0], u[1], tw, fresh
+
+    def _ascend(self, j: int, t: float | None) -> tuple[list[float], tuple[float, float]] | None:
+        """One projected-gradient step on edge j's multipliers: (values to send, u_j used).
+
+        ``t``: the edge's FISTA sequence value (None: a plain step, no momentum).
+        """
+        got = self._partner(j)
+        rows = self._rows[j]
+        if got is None:
+            for key, *_ in rows:
+                self._res[key] = INF
+            return None
+        ujx, ujy, tw_j, fresh = got
+        beta, t_next = 0.0, 1.0
+        if t is not None:
+            t_next = 0.5 * (1.0 + math.sqrt(1.0 + 4.0 * t * t))
+            beta = (t - 1.0) / t_next
+        ux, uy = self.u
+        new, old, dot = [], [], 0.0
+        for key, gx, gy, ox, oy, b, ns, no, nr in rows:
+            y = self.y.get(key, 0.0)
+            g = gx * ux + gy * uy + ox * ujx + oy * ujy + b
+            L = 0.5 * (ns * self.tw + no * tw_j) * (nr if self.normalise else 1.0)
+            if L > 1e-12 and math.isfinite(L):
+                lam_new = min(max(0.0, y - g / L), LAMBDA_MAX)
+            else:
+                lam_new = 0.0  # the row does not depend on u: there is nothing to price
+            self._res[key] = max(-g, abs(y * g), -y, 0.0) if fresh else INF
+            lam_old = self.lam.get(key, 0.0)
+            new.append(lam_new)
+            old.append(lam_old)
+            dot += (lam_new - y) * (lam_new - lam_old)
+        # adaptive restart (O'Donoghue & Candes, gradient scheme), per edge: the momentum
+        # points against the step
+        restarted = self.restart and dot < 0.0
+        if restarted:
+            beta = 0.0
+        self._te[j] = 1.0 if restarted else t_next
+        out = []
+        for (key, *_), lam_new, lam_old in zip(rows, new, old, strict=True):
+            self.lam[key] = lam_new
+            self.y[key] = lam_new + beta * (lam_new - lam_old) if beta else lam_new
+            out.append(self.y[key])
+        return out, (ujx, ujy)
+
+    def _take(self, j: int, kind: str) -> None:
+        """Partner: store the multipliers of the latest message of ``kind`` from the owner j."""
+        data, _ = self._latest(kind, j)
+        vals = None if data is None else _floats(data, "l", len(self._rows[j]))
+        if vals is not None:
+            for (key, *_), v in zip(self._rows[j], vals, strict=True):
+                self.lam[key] = v
+
+    # ------------------------------------------------------------------ protocol
+
+    def begin(self, obs: Observation) -> list[Message]:
+        self._start(obs)
+        self._rows = {
+            j: [
+                ((j, r.family), float(r.g_self[0]), float(r.g_self[1]), float(r.g_other[0]),
+                 float(r.g_other[1]), float(r.b), math.hypot(*r.g_self), math.hypot(*r.g_other),
+                 math.hypot(math.hypot(*r.g_self), math.hypot(*r.g_other)))
+                for r in rows
+            ]
+            for j, rows in self.edges.items()
+        }  # fmt: skip
+        self._own_set = set(self._owned)
+        keys = {row[0] for rows in self._rows.values() for row in rows}
+        # warm start: keep the multipliers of rows that still exist (a topology change resets)
+        self.lam = {k: v for k, v in self.lam.items() if k in keys}
+        self.y = {k: v for k, v in self.lam.items() if k[0] in self._own_set}
+        self._prev_up = {j: d for j, d in self._prev_up.items() if j in self.edges}
+        self._res = {k: 0.0 for k in keys if k[0] in self._own_set}
+        self._te = {}
+        if self.normalise:
+            self.tw = (
+                sum(row[6] / row[8] for rows in self._rows.values() for row in rows if row[8] > 0)
+                / self.w
+            )
+        else:
+            self.tw = sum(row[6] for rows in self._rows.values() for row in rows) / self.w
+        self.u = self._primal()
+        return self._up()
+
+    def round(self, inbox: list[Message]) -> list[Message]:
+        self._accept(inbox)
+        self.r += 1
+        if self.r % 2 == 1:  # down: owners ascend and send the multipliers
+            out = []
+            for j in self._owned:
+                u_i = self.u
+                got = self._ascend(j, self._te.get(j, 1.0) if self.nesterov else None)
+                if got is not None:
+                    data = {"l": got[0]}
+                    self._propose(j, u_i, got[1], data)
+                    out.append(self._msg(self.DOWN, j, data))
+            return out
+        for j in self._others:  # up: partners take the multipliers; everyone re-solves
+            self._take(j, self.DOWN)
+        self.u = self._primal()
+        self.iters += 1
+        return self._up()
+
+    def residual(self) -> float:
+        return max(self._res.values(), default=0.0)
+
+    def closing(self, inbox: list[Message]) -> list[Message]:
+        self._accept(inbox)
+        self.r += 1
+        out = []
+        for j in self._owned:
+            data: dict = {}
+            if self.certify:
+                data["c"] = self._certify_edge(j)
+            # one more plain step at the point the primal was evaluated: the next tick's warm
+            # start, the same at both endpoints (the momentum restarts every tick)
+            got = self._ascend(j, None)
+            if got is not None:
+                data["l"] = got[0]
+            latest, _ = self._latest(self.UP, j)
+            if latest is not None:
+                self._prev_up[j] = latest
+            if data:
+                out.append(self._msg(self.CERT, j, data))
+        return out
+
+    def finish(self, inbox: list[Message]) -> LocalResult:
+        assert self.obs is not None, "begin() first"
+        self._accept(inbox)
+        self.r += 1
+        for j in self._others:
+            self._take(j, self.CERT)
+        return self._result(self.residual())
