@@ -108,6 +108,8 @@ class AdmmSolver(EdgeSolver):
         self.sv: dict[int, tuple[float, float]] = {}  # own scaled dual (warm start)
         self._prev_v: dict[int, dict] = {}  # owner: last up message of the previous tick
         self._res: dict[int, float] = {}
+        self._a = self.relax  # over-relaxation in force this tick
+        self._lossy = False  # a message of this robot's edges was missing this tick
 
     # ------------------------------------------------------------------ local pieces
 
@@ -126,7 +128,7 @@ class AdmmSolver(EdgeSolver):
 
     def _uhat(self, j: int) -> tuple[float, float]:
         """The (over-relaxed) primal this robot contributes to edge j's w-step and dual step."""
-        a = self.relax
+        a = self._a
         ux, uy = self.u
         if a == 1.0:
             return ux, uy
@@ -137,7 +139,10 @@ class AdmmSolver(EdgeSolver):
         out = []
         for j in self._others:
             (hx, hy), (sx, sy) = self._uhat(j), self.sv[j]
-            out.append(self._msg(self.UP, j, self._ack(j, {"v": [hx + sx, hy + sy]})))
+            data = {"v": [hx + sx, hy + sy]}
+            if self.certify:
+                data["u"] = [self.u[0], self.u[1]]  # the certification proposal's partner half
+            out.append(self._msg(self.UP, j, self._ack(j, data)))
         return out
 
     def _partner_v(self, j: int) -> tuple[tuple[float, float] | None, bool]:
@@ -171,6 +176,7 @@ class AdmmSolver(EdgeSolver):
         w = self._project_edge(j, (hx + sx, hy + sy, vj[0], vj[1]))
         wi, wj = (w[0], w[1]), (w[2], w[3])
         self._res[j] = self._edge_residual(j, wi) if fresh else INF
+        self._lossy |= not fresh
         self.sv[j] = (sx + hx - wi[0], sy + hy - wi[1])
         self.wv[j] = wi
         return wi, wj
@@ -189,10 +195,10 @@ class AdmmSolver(EdgeSolver):
         data, fresh = self._latest(kind, j)
         wj = None
         if fresh and data is not None:
-            p = _floats(data, "p", 4) if "p" in data else None
-            wj = (p[2], p[3]) if p is not None else _pair(data, "w")
+            wj = _pair(data, "w")
         if wj is None:
             self._res[j] = INF
+            self._lossy = True
             return
         self._res[j] = self._edge_residual(j, wj)
         hx, hy = self._uhat(j)
@@ -234,6 +240,12 @@ class AdmmSolver(EdgeSolver):
 
     def begin(self, obs: Observation) -> list[Message]:
         self._start(obs)
+        # Over-relaxation speeds up convergence on a clean link, but with a lost message the
+        # extrapolated u_hat drives the edge copies apart (measured: certified local QPs
+        # became infeasible on dense all-pairs teams at 20 % loss). After a tick with a loss,
+        # run plain ADMM (relax 1) for one tick.
+        self._a = 1.0 if self._lossy else self.relax
+        self._lossy = False
         for d in (self.wv, self.sv, self._prev_v):
             for j in [j for j in d if j not in self.edges]:
                 del d[j]  # topology change: the edge is gone (or has become vacuous)
@@ -257,13 +269,18 @@ class AdmmSolver(EdgeSolver):
                 vj, fresh = self._partner_v(j)
                 if vj is None:
                     self._res[j] = INF
+                    self._lossy = True
                     continue
                 wi, wj = self._wstep(j, vj, fresh)
-                data: dict = {}
+                data: dict = {"w": [wj[0], wj[1]]}
                 if self.certify:
-                    self._propose(j, wi, wj, data)  # carries w_j as p[2:]
-                else:
-                    data["w"] = [wj[0], wj[1]]
+                    # propose the primal iterates (u_i, u_j): the same u_i on every edge of a
+                    # robot, so its budgets agree with each other (edge copies w_e^i differ
+                    # across edges until consensus, and splitting around them can ask a robot
+                    # with many edges for contradictory moves)
+                    latest, _ = self._latest(self.UP, j)
+                    uj = None if latest is None else _pair(latest, "u")
+                    self._propose(j, self.u, uj if uj is not None else wj, data)
                 out.append(self._msg(self.DOWN, j, data))
             return out
         for j in self._others:  # up: partners' dual steps, then everyone's u-step
@@ -303,6 +320,7 @@ class AdmmSolver(EdgeSolver):
         out = self._result(self.residual())
         for j in self.edges:  # an edge silent for the whole tick: reset its ADMM state
             if j not in self._heard:
+                self._lossy = True
                 self.wv[j] = self.u
                 self.sv[j] = (0.0, 0.0)
                 self._prev_v.pop(j, None)

@@ -552,6 +552,10 @@ class ConsensusSolver:
     def round(self, inbox: list[Message]) -> list[Message]:
         return []
 
+    def expected_senders(self) -> set[int]:
+        """Every peer sends y (after begin) and c (after closing)."""
+        return set(self.peers)
+
     def residual(self) -> float:
         return self._res
 

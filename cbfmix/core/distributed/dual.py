@@ -65,7 +65,6 @@ from cbfmix.core.status import Status
 LAMBDA_MAX = 1e9  # multipliers are capped: an infeasible QP makes them diverge
 EXACT_TOL = 1e-9  # exact_2d: absolute feasibility tolerance of a candidate (plus 1e-12 relative)
 INF = float("inf")
-ZERO4 = (0.0, 0.0, 0.0, 0.0)  # the proposal of a partner that holds none: the half split
 
 
 def _pair(data: dict, key: str) -> tuple[float, float] | None:
@@ -187,14 +186,16 @@ class EdgeSolver:
     **Certification** (``certify=True``), loss-safe. Every down message of an edge carries a
     *proposal* ``p = (w_own, w_other)`` (4 floats; ADMM: the edge projection, dual: the two
     iterates) numbered by a per-edge sequence ``q``. The partner keeps the newest one it holds
-    and acknowledges its number in each up message (``a``). In ``closing`` the owner computes,
-    for every proposal the partner may be holding (those numbered at or after its latest
-    acknowledgement, plus the zero proposal while nothing has been acknowledged), the split
-    ``budgets.split(b, g_own, g_other, *p)``, and keeps for itself the smallest own share
-    ``c_own = b - max c_other``; it sends the partner that largest ``c_other`` (``c``). In
-    ``finish`` the partner uses the received ``c`` or, if the closing message was lost, the
-    same ``budgets.split`` call on the newest proposal it holds (bit-identical inputs, so it
-    recomputes exactly one of the owner's candidates): status DEGRADED. Either way
+    and acknowledges its number in each up message (``a``). If the closing message is lost, the
+    partner falls back to the split around the newest proposal it received *this tick*, or to
+    the half split ``c = b/2`` if it received none this tick (an old proposal may be far from
+    the current optimum). In ``closing`` the owner hedges against every fallback the partner
+    may take: the split ``budgets.split(b, g_own, g_other, *p)`` of every proposal of this tick
+    numbered at or after the latest acknowledgement, plus the half split unless the
+    acknowledged proposal is of this tick; it keeps the smallest own share
+    ``c_own = b - max c_other`` and sends the partner that largest ``c_other`` (``c``). In
+    ``finish`` the partner uses the received ``c`` or recomputes its fallback from
+    bit-identical inputs (exactly one of the owner's candidates): status DEGRADED. Either way
     ``c_own + c_other <= b`` for every edge row, so if every robot's final QP (individual
     rows, speed box, ``g_self.u + c >= 0`` per incident edge row) is feasible, every row of the
     centralized problem holds, whatever K was and whichever messages were lost.
@@ -303,6 +304,12 @@ class EdgeSolver:
                     self._acked[j] = a
                     self._hist[j] = {k: p for k, p in self._hist[j].items() if k >= a}
 
+    def expected_senders(self) -> set[int]:
+        """Who the next inbox should hold messages from: after an even step (begin, up rounds)
+        the partners of the edges this robot owns send up; after an odd one (down rounds,
+        closing) the owners of the other edges send down."""
+        return set(self._owned) if self.r % 2 == 0 else set(self._others)
+
     def _latest(self, kind: str, j: int) -> tuple[dict | None, bool]:
         got = self._got[kind].get(j)
         if got is None:
@@ -321,7 +328,7 @@ class EdgeSolver:
         k = self._seq.get(j, 0)
         self._seq[j] = k + 1
         p = (float(w_own[0]), float(w_own[1]), float(w_other[0]), float(w_other[1]))
-        self._hist.setdefault(j, {})[k] = p
+        self._hist.setdefault(j, {})[k] = (p, self.tick)
         data["q"] = k
         data["p"] = list(p)
 
@@ -329,8 +336,8 @@ class EdgeSolver:
         """Partner: keep the newest proposal received from the owner j."""
         k = data.get("q")
         p = _floats(data, "p", 4)
-        if isinstance(k, int) and p is not None and k > self._prop.get(j, (-1, None))[0]:
-            self._prop[j] = (k, tuple(p))
+        if isinstance(k, int) and p is not None and k > self._prop.get(j, (-1, None, -1))[0]:
+            self._prop[j] = (k, tuple(p), self.tick)
 
     def _ack(self, j: int, data: dict) -> dict:
         """Partner: acknowledge the newest proposal held (in the up message ``data``)."""
@@ -351,12 +358,16 @@ class EdgeSolver:
     def _certify_edge(self, j: int) -> list[float]:
         """Owner, in closing: own budgets safe against every proposal the partner may use."""
         hist = self._hist.get(j, {})
-        cands = [p for k, p in hist.items() if k >= self._acked.get(j, -1)]
-        if j not in self._acked or not cands:
-            cands.append(ZERO4)  # the partner may hold no proposal at all
-        worst = [
-            max(cs) for cs in zip(*[[c[1] for c in self._splits(j, p)] for p in cands], strict=True)
+        acked = self._acked.get(j, -1)
+        # the partner uses a proposal of this tick if it holds one, else the half split
+        shares = [
+            [c[1] for c in self._splits(j, p)]
+            for k, (p, tk) in hist.items()
+            if k >= acked and tk == self.tick
         ]
+        if not (acked in hist and hist[acked][1] == self.tick):
+            shares.append([0.5 * r.b for r in self.edges[j]])
+        worst = [max(cs) for cs in zip(*shares, strict=True)]
         self._budget[j] = [r.b - c for r, c in zip(self.edges[j], worst, strict=True)]
         return worst
 
@@ -366,8 +377,10 @@ class EdgeSolver:
         cs = None if data is None else _floats(data, "c", len(self.edges[j]))
         if cs is not None:
             return cs, True
-        p = self._prop[j][1] if j in self._prop else ZERO4
-        return [c[1] for c in self._splits(j, p)], False
+        held = self._prop.get(j)
+        if held is not None and held[2] == self.tick:
+            return [c[1] for c in self._splits(j, held[1])], False
+        return [0.5 * r.b for r in self.edges[j]], False  # no proposal of this tick: half split
 
     # ------------------------------------------------------------------ local projection
 
