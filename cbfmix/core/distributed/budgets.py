@@ -5,7 +5,9 @@ and robot j enforces ``g_j.u_j + c_j >= 0`` with ``c_i + c_j <= b``. The edge's 
 ``b`` around a proposal (w_i, w_j) (ADMM: its last edge projection; dual ascent: the latest
 primal iterates): with slack ``sigma = g_i.w_i + g_j.w_j + b`` each side gets its proposal's
 share plus half the slack, ``c_i = -g_i.w_i + sigma/2`` and ``c_j = b - c_i``. Near
-convergence the proposal is the optimum and the split does not bind.
+convergence the proposal is the optimum and the split does not bind. A proposal that violates
+the row (sigma < 0) puts the deficit on the endpoint(s) that take more than half of ``b``, in
+proportion to their excess.
 
 With a speed box a robot's contribution is bounded, ``|g.u| <= B = max_speed * |g|_1``, so
 budgets are clamped to ``c_i <= B_i`` and ``c_j <= B_j`` (beyond that a row is vacuous; the
@@ -35,8 +37,20 @@ def split(
     max_speed: float | None,
 ) -> tuple[float, float]:
     """(c_own, c_other) with c_own + c_other == b, computed by the edge's owner."""
-    sigma = float(g_own @ w_own + g_other @ w_other + b)
-    c_own = float(-(g_own @ w_own) + 0.5 * sigma)
+    d_own, d_other = float(g_own @ w_own), float(g_other @ w_other)
+    sigma = d_own + d_other + b
+    if sigma >= 0.0:
+        c_own = -d_own + 0.5 * sigma
+    else:
+        # The proposal violates the row (unconverged, e.g. right after the human's command
+        # jumps). The deficit goes to the endpoint(s) whose proposal takes more than its half
+        # of b, in proportion to the excess: an endpoint that stays within its half keeps its
+        # proposal (halving the deficit would ask a neighbour hemmed in by its other rows to
+        # make room for a robot that is running away).
+        e_own = max(0.0, -d_own - 0.5 * b)
+        e_other = max(0.0, -d_other - 0.5 * b)
+        tot = e_own + e_other
+        c_own = -d_own + sigma * (e_own / tot) if tot > 0.0 else 0.5 * b
     b_own = contribution_bound(g_own, max_speed)
     b_other = contribution_bound(g_other, max_speed)
     lo, hi = b - b_other, b_own
