@@ -6,8 +6,8 @@ and robot j enforces ``g_j.u_j + c_j >= 0`` with ``c_i + c_j <= b``. The edge's 
 primal iterates): with slack ``sigma = g_i.w_i + g_j.w_j + b`` each side gets its proposal's
 share plus half the slack, ``c_i = -g_i.w_i + sigma/2`` and ``c_j = b - c_i``. Near
 convergence the proposal is the optimum and the split does not bind. A proposal that violates
-the row (sigma < 0) puts the deficit on the endpoint(s) that take more than half of ``b``, in
-proportion to their excess.
+a row of its edge is first repaired onto that row (:func:`repair`), so every row of an edge is
+split around the same feasible proposal and each endpoint's own interval is never empty.
 
 With a speed box a robot's contribution is bounded, ``|g.u| <= B = max_speed * |g|_1``, so
 budgets are clamped to ``c_i <= B_i`` and ``c_j <= B_j`` (beyond that a row is vacuous; the
@@ -37,20 +37,8 @@ def split(
     max_speed: float | None,
 ) -> tuple[float, float]:
     """(c_own, c_other) with c_own + c_other == b, computed by the edge's owner."""
-    d_own, d_other = float(g_own @ w_own), float(g_other @ w_other)
-    sigma = d_own + d_other + b
-    if sigma >= 0.0:
-        c_own = -d_own + 0.5 * sigma
-    else:
-        # The proposal violates the row (unconverged, e.g. right after the human's command
-        # jumps). The deficit goes to the endpoint(s) whose proposal takes more than its half
-        # of b, in proportion to the excess: an endpoint that stays within its half keeps its
-        # proposal (halving the deficit would ask a neighbour hemmed in by its other rows to
-        # make room for a robot that is running away).
-        e_own = max(0.0, -d_own - 0.5 * b)
-        e_other = max(0.0, -d_other - 0.5 * b)
-        tot = e_own + e_other
-        c_own = -d_own + sigma * (e_own / tot) if tot > 0.0 else 0.5 * b
+    sigma = float(g_own @ w_own + g_other @ w_other + b)
+    c_own = float(-(g_own @ w_own) + 0.5 * sigma)
     b_own = contribution_bound(g_own, max_speed)
     b_other = contribution_bound(g_other, max_speed)
     lo, hi = b - b_other, b_own
@@ -69,3 +57,36 @@ def missing_budget(b: float, g_owner: np.ndarray, max_speed: float | None) -> fl
     if max_speed is None:
         return None
     return b - contribution_bound(g_owner, max_speed)
+
+
+def repair(
+    rows: list[tuple[float, np.ndarray, np.ndarray]], w_own: np.ndarray, w_other: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Move a proposal that violates a row of its edge onto that row.
+
+    ``rows`` are the edge's rows as ``(b, g_own, g_other)`` (CM and OA: parallel, opposite).
+    The deficit of the most violated row goes to the endpoint(s) whose proposal takes more
+    than half of that row's ``b``, in proportion to the excess, by moving along the row's
+    gradient: an endpoint within its half keeps its proposal (halving the deficit would ask a
+    neighbour hemmed in by its other rows to make room for a robot that is running away).
+    After the repair the violated row holds with equality and the parallel row keeps slack
+    ``b_cm + b_oa >= 0``. Both endpoints compute the same repair from the same data.
+    """
+    sig = [float(go @ w_own + gt @ w_other + b) for b, go, gt in rows]
+    k = int(np.argmin(sig)) if sig else 0
+    if not sig or sig[k] >= 0.0:
+        return w_own, w_other
+    b, go, gt = rows[k]
+    d_own, d_other = float(go @ w_own), float(gt @ w_other)
+    e_own = max(0.0, -d_own - 0.5 * b)
+    e_other = max(0.0, -d_other - 0.5 * b)
+    tot = e_own + e_other
+    deficit = -sig[k]
+    share_own = deficit * (e_own / tot) if tot > 0.0 else 0.5 * deficit
+    n_own, n_other = float(go @ go), float(gt @ gt)
+    if n_own <= 0.0 or n_other <= 0.0:  # a degenerate row: whoever can move takes it all
+        share_own = deficit if n_own > 0.0 else 0.0
+    w_own = w_own + (share_own / n_own) * go if n_own > 0.0 else w_own
+    rest = deficit - share_own
+    w_other = w_other + (rest / n_other) * gt if n_other > 0.0 and rest else w_other
+    return w_own, w_other

@@ -347,13 +347,13 @@ class EdgeSolver:
 
     def _splits(self, j: int, p: tuple) -> list[tuple[float, float]]:
         """(c_owner, c_partner) per row of edge j around proposal p, as the owner computes it."""
-        out = []
         own = self.view.owns(j)
         po, pt = np.array(p[:2]), np.array(p[2:])
-        for r in self.edges[j]:
-            g_owner, g_partner = (r.g_self, r.g_other) if own else (r.g_other, r.g_self)
-            out.append(budgets.split(r.b, g_owner, g_partner, po, pt, self.vmax))
-        return out
+        rows = [
+            (r.b, *((r.g_self, r.g_other) if own else (r.g_other, r.g_self))) for r in self.edges[j]
+        ]
+        po, pt = budgets.repair(rows, po, pt)
+        return [budgets.split(b, go, gt, po, pt, self.vmax) for b, go, gt in rows]
 
     def _certify_edge(self, j: int) -> list[float]:
         """Owner, in closing: own budgets safe against every proposal the partner may use."""
