@@ -32,3 +32,19 @@ def test_core_imports_no_transport_or_viewer():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_plain_import_operator_from_the_checkout_is_the_standard_library():
+    """In a clean venv nothing imports the stdlib operator before the repo root is on sys.path;
+    then ``import operator`` finds operator/ and must still behave as the standard library."""
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    code = (
+        "import sys; assert 'operator' not in sys.modules;"
+        "import collections, operator;"
+        "assert operator.add(2, 3) == 5 and operator.itemgetter(1)([5, 6]) == 6;"
+        "assert not hasattr(operator, 'ScriptSource')"
+    )
+    r = subprocess.run([sys.executable, "-S", "-c", code], cwd=root, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
