@@ -278,7 +278,10 @@ def test_local_step_is_the_exact_boxed_qp(a, ur, wt, budget, vmax):
     stp = local_step(a, ur, wt, budget, vmax, eps=1e-14)
     assert np.isfinite(stp.u).all() and math.isfinite(stp.c)
     assert (np.abs(stp.u) <= vmax + 1e-12).all()
-    u_ex, feasible = exact_qp(-a[None, :], np.array([budget]), ur[None, :], np.array([wt]), vmax)
+    # the oracle gets the row scaled to unit norm: DAQP's feasibility tolerance is absolute, so
+    # a row of norm 2e-3 would otherwise count as satisfied while violated by 1e-6
+    scale = max(float(np.linalg.norm(a)), 1e-300)
+    u_ex, feasible = exact_qp(-a[None, :] / scale, np.array([budget / scale]), ur[None, :], np.array([wt]), vmax)
     if stp.region:
         return
     if feasible and budget - (-vmax * np.abs(a).sum()) > 1e-7:

@@ -350,6 +350,17 @@ def local_step(
     e = float(a @ a)
     rho = (eps + RHO_REL * e) / wt
     region = e < eps + (EPS_REL * g_abs) ** 2
+    if region:
+        # a ~ 0 (possibly subnormal, where the knots below would overflow to inf and nan):
+        # the budget map is flat; c follows from the regularising slope alone
+        u0 = np.clip(ur, -vmax, vmax)
+        beta0 = float(a @ u0)
+        c = -((budget - reserve) - beta0) / rho
+        margin = budget - beta0
+        if beta0 <= budget + FEASIBILITY_TOL * (1.0 + abs(budget) + abs(beta0)):
+            return Step(u0, 0.0, c, rho, True, True, margin)
+        u = np.zeros(2) if g_abs * g_abs >= eps else _u_of(price, a, ur, wt, vmax)
+        return Step(u, math.inf, c, URGENT_SLOPE, False, True, margin)
     knots = _knots(a, ur, wt, vmax)
     beta = np.array([float(a @ _u_of(t, a, ur, wt, vmax)) for t in knots])
     # --- c: invert the regularised budget map (strictly decreasing, slopes >= rho)
