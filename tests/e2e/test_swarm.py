@@ -1,0 +1,480 @@
+"""End to end: ``cbfmix swarm`` as a real process tree (router, sim, mocap, operator, agents).
+
+Every launcher runs as a subprocess with a timeout, its stdout/stderr in files, in its own
+process group; teardown always SIGKILLs whatever is left (the launcher's group and every pid
+in its ``--pids-file``), so a failing test cannot leave processes behind. Rerun's analytics
+files go to a scratch directory (XDG_CONFIG_HOME / XDG_DATA_HOME). Durations are a few
+seconds of sim time and timeouts generous: CI is a loaded 2-core machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+psutil = pytest.importorskip("psutil")
+
+ROOT = Path(__file__).resolve().parents[2]
+K5 = ROOT / "config" / "scenarios" / "k5_huil.yaml"
+RUN_TIMEOUT = 150.0  # [s] wall for one launcher (start-up on a loaded machine is the slow part)
+SHUTDOWN_WITHIN = 2.0  # [s] the launcher's own promise
+STARTUP_S = 0.2  # [s] start-up transient of the known K5 start-up issue (see the main test)
+
+
+class Launch:
+    """One ``cbfmix swarm`` subprocess; ``kill_all`` is safe to call any number of times."""
+
+    def __init__(self, tmp: Path, *args: str, env: dict):
+        self.tmp = tmp
+        self.pids_file = tmp / "pids.json"
+        self.out = tmp / "launcher.out"
+        self.err = tmp / "launcher.err"
+        cmd = [sys.executable, "-m", "cbfmix", "swarm", *args, "--pids-file", str(self.pids_file)]
+        if "--record" not in args:  # child logs in the test's directory, not a kept temp dir
+            cmd += ["--log-dir", str(tmp / "logs")]
+        with open(self.out, "wb") as o, open(self.err, "wb") as e:
+            self.proc = subprocess.Popen(
+                cmd,
+                stdin=subprocess.DEVNULL,
+                stdout=o,
+                stderr=e,
+                env=env,
+                cwd=tmp,
+                start_new_session=True,
+            )
+        self.t0 = time.monotonic()
+
+    def stderr(self) -> str:
+        return self.err.read_text(errors="replace") if self.err.exists() else ""
+
+    def stdout(self) -> str:
+        return self.out.read_text(errors="replace") if self.out.exists() else ""
+
+    def pids(self) -> dict:
+        try:
+            return json.loads(self.pids_file.read_text())
+        except (OSError, ValueError):
+            return {}
+
+    def all_pids(self) -> list[int]:
+        p = self.pids()
+        return [v for k, v in p.items() if k != "agent" and v] + list(p.get("agent", []))
+
+    def wait_for(self, text: str, timeout: float = RUN_TIMEOUT) -> None:
+        end = time.monotonic() + timeout
+        while text not in self.stderr():
+            if self.proc.poll() is not None:
+                raise AssertionError(
+                    f"launcher exited ({self.proc.returncode}) before {text!r}:\n{self.stderr()}"
+                )
+            if time.monotonic() > end:
+                raise AssertionError(f"no {text!r} within {timeout} s:\n{self.stderr()}")
+            time.sleep(0.05)
+
+    def wait(self, timeout: float = RUN_TIMEOUT) -> int:
+        left = max(1.0, timeout - (time.monotonic() - self.t0))
+        try:
+            return self.proc.wait(left)
+        except subprocess.TimeoutExpired:
+            self.kill_all()
+            raise AssertionError(
+                f"launcher still running after {timeout} s:\n{self.stderr()}"
+            ) from None
+
+    def kill_all(self) -> None:
+        """SIGKILL the launcher's group and every child pid it reported that is still ours."""
+        if self.proc.poll() is None:
+            try:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            self.proc.wait(10)
+        for pid in self.all_pids():
+            try:
+                pr = psutil.Process(pid)
+                if "cbfmix" in " ".join(pr.cmdline()) or pr.name() == "rerun":
+                    os.killpg(pid, signal.SIGKILL)
+            except (psutil.Error, ProcessLookupError, PermissionError):
+                pass
+
+
+def survivors(launch: Launch) -> list[str]:
+    """Processes of the run still alive: by pid, and anything carrying the run's recording id."""
+    out = []
+    for pid in launch.all_pids():
+        try:
+            pr = psutil.Process(pid)
+            if pr.status() != psutil.STATUS_ZOMBIE:
+                out.append(f"{pid} {' '.join(pr.cmdline())[:120]}")
+        except psutil.NoSuchProcess:
+            pass
+    rid = re.search(r"recording id ([^\s);]+)", launch.stderr())
+    if rid:
+        for pr in psutil.process_iter(["pid", "cmdline"]):
+            if rid.group(1) in " ".join(pr.info["cmdline"] or []):
+                out.append(f"{pr.info['pid']} (carries the recording id)")
+    return out
+
+
+def violation_report(s: dict) -> str:
+    """What a failed safety assertion should say (the verdict, how degraded the run was)."""
+    keys = (
+        "violations",
+        "violated_rows",
+        "first_violation_t",
+        "min_h",
+        "statuses",
+        "missing_commands",
+        "control_rate_hz",
+        "latency_ms",
+    )
+    la = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    return f"unsafe swarm run (load average {la}): " + json.dumps({k: s.get(k) for k in keys})
+
+
+def shutdown_seconds(stderr: str) -> float:
+    m = re.search(r"all processes stopped in ([0-9.]+) s", stderr)
+    assert m, stderr
+    return float(m.group(1))
+
+
+@pytest.fixture(scope="module")
+def scratch_env(tmp_path_factory) -> dict:
+    d = tmp_path_factory.mktemp("xdg")
+    env = dict(os.environ)
+    env.update(
+        XDG_CONFIG_HOME=str(d / "config"), XDG_DATA_HOME=str(d / "data"), PYTHONUNBUFFERED="1"
+    )
+    return env
+
+
+@pytest.fixture
+def launches():
+    started: list[Launch] = []
+    yield started
+    for la in started:
+        la.kill_all()
+
+
+# ------------------------------------------------------------------ the main run
+
+
+@pytest.fixture(scope="module")
+def k5_run(tmp_path_factory, scratch_env):
+    """``cbfmix swarm k5_huil.yaml --method admm --iterations 5 --duration 4`` with a record
+    and an .rrd; shared by the tests that read its results."""
+    tmp = tmp_path_factory.mktemp("k5run")
+    rec, rrd = tmp / "rec", tmp / "run.rrd"
+    la = Launch(
+        tmp,
+        str(K5),
+        "--method",
+        "admm",
+        "--iterations",
+        "5",
+        "--duration",
+        "4",
+        "--record",
+        str(rec),
+        "--rerun",
+        f"save:{rrd}",
+        env=scratch_env,
+    )
+    try:
+        rc = la.wait()
+    finally:
+        la.kill_all()
+    return {"rc": rc, "launch": la, "rec": rec, "rrd": rrd}
+
+
+def test_swarm_k5_run_is_safe_with_at_least_six_processes_and_exits_0(k5_run):
+    la: Launch = k5_run["launch"]
+    s = json.loads((k5_run["rec"] / "summary.json").read_text())
+    # Known, reported start-up issue (issue 4 note, docs/protocol.md): K5 HuIL starts with
+    # cm:2-3 exactly at h = 0 and robot 2's local QP infeasible; under load a DEGRADED partner
+    # does not compensate its relaxed row and h dips in the first ~0.1 s (about 1 run in 5 at
+    # load average 4-7). What must hold: no violation after the start-up transient, and none
+    # that is silent (a fallback status is reported at or just before every violating tick).
+    from cbfmix.record import counted, load_trace
+
+    tr = load_trace(k5_run["rec"])
+    bad = (counted(tr["h"]) & (tr["h"] < -s["tolerance"])).any(axis=1)
+    late = tr["t"][bad & (tr["t"] > STARTUP_S)]
+    assert late.size == 0, violation_report(s)
+    for k in np.flatnonzero(bad):
+        assert (tr["status"][max(k - 5, 0) : k + 1] != 0).any(), f"silent violation at tick {k}"
+    assert k5_run["rc"] == (0 if s["violations"] == 0 else 1), f"{la.stdout()}\n{la.stderr()}"
+    assert s["steps"] == 200 and s["method"] == "admm" and s["iterations_k"] == 5
+    pr = s["processes"]
+    assert len(pr["agent"]) == 5
+    pids = [pr[k] for k in ("router", "sim", "mocap", "operator")] + pr["agent"]
+    assert all(isinstance(p, int) and p > 0 for p in pids) and len(set(pids)) == 9 >= 6
+    lat = s["latency_ms"]["pose_to_cmd"]
+    assert lat["p50"] is not None and 0 < lat["p50"] <= lat["p99"]
+    assert s["control_rate_hz"]["median"] > 10  # the loop ran (50 Hz nominal; load lowers it)
+    assert (k5_run["rec"] / "trace.npz").exists() and (k5_run["rec"] / "logs" / "sim.log").exists()
+    # the printed summary is simulate's plus the swarm lines
+    out = la.stdout()
+    for line in ("violations: ", "control rate:", "pose-to-command latency:"):
+        assert line in out, out
+    assert shutdown_seconds(la.stderr()) < SHUTDOWN_WITHIN
+    assert survivors(la) == []
+
+
+def _edge_error(p: np.ndarray, scn) -> np.ndarray:
+    """|edge length - desired length| per formation edge [m]."""
+    e = scn.edges
+    d = np.linalg.norm(p[e[:, 0]] - p[e[:, 1]], axis=1)
+    return np.abs(d - np.linalg.norm(scn.shape[e[:, 0]] - scn.shape[e[:, 1]], axis=1))
+
+
+def test_swarm_k5_formation_converges_and_agrees_with_simulate_within_its_timing_loss(k5_run):
+    """The formation converges, and its shape agrees with ``cbfmix simulate`` (same scenario,
+    method, K, duration) within a tolerance set by the run's own timing loss.
+
+    The swarm runs in wall time: a robot whose agent misses a tick (it fell behind, or a
+    neighbour's state or solver message came late: DEGRADED, often a zero command) pauses for
+    that tick, and every command acts late by the pose-to-command latency. The formation law
+    fixes relative positions only, so unequal pauses mostly *translate* the team (measured:
+    centroid 1-16 cm off simulate's at 4 s) while the shape relative to the centroid stays
+    close (0.2-4 cm typically, 12 cm at worst when the hub lost 78 % of its ticks on a machine
+    at load average 5-8). Hence two checks, with f_i the fraction of robot i's ticks without
+    a moving command and L_i robot i's path length in the simulate run:
+
+    - shape (centroid removed): within 3 cm + 20 cm x max f_i; ``max f_i`` near 0 on an idle
+      machine gives a few cm, which is the claim "the same result";
+    - centroid: within 5 cm + max f_i L_i, the displacement bound of a robot that pauses
+      f_i of the time along the same path.
+    """
+    from cbfmix.record import load_trace
+    from cbfmix.scenario import load_scenario
+    from cbfmix.simulate import simulate
+
+    assert k5_run["rc"] in (0, 1), k5_run["launch"].stderr()  # 1: unsafe, tested above
+    scn = load_scenario(K5)
+    tr = load_trace(k5_run["rec"])
+    p = tr["p"]
+    T = len(p)
+    ref = simulate(scn, method="admm", duration=4.0, iterations=5, progress=False)
+    assert ref.p.shape == p.shape
+    np.testing.assert_allclose(p[0], ref.p[0], atol=1e-9)  # both start from the scenario
+    # converges: every edge much closer to its desired length than at the start
+    e0, e1 = _edge_error(p[0], scn), _edge_error(p[-1], scn)
+    # (simulate: 0.01-0.03 m at 4 s from 0.8-1.4 m; the swarm is slower when ticks degrade)
+    assert e1.max() <= 0.4 and (e1 <= 0.35 * e0 + 0.02).all(), (e0, e1)
+    # ... and steadily: the worst edge error at 2 s is below the start's
+    assert _edge_error(p[T // 2], scn).max() < e0.max()
+    # agreement with simulate, within the timing loss
+    paused = ~tr["cmd_received"] | (np.linalg.norm(tr["u"], axis=2) < 1e-12)
+    f = paused.mean(axis=0)
+    path = np.linalg.norm(np.diff(ref.p, axis=0), axis=2).sum(axis=0)
+    shape_gap = np.linalg.norm(
+        (p[-1] - p[-1].mean(0)) - (ref.p[-1] - ref.p[-1].mean(0)), axis=1
+    ).max()
+    shape_tol = 0.03 + 0.2 * f.max()
+    centroid_gap = float(np.linalg.norm(p[-1].mean(0) - ref.p[-1].mean(0)))
+    centroid_tol = 0.05 + float((f * path).max())
+    info = f"paused fraction per robot {np.round(f, 2)}, path lengths {np.round(path, 2)} m"
+    assert shape_gap <= shape_tol, f"shape {shape_gap:.3f} m > {shape_tol:.3f} m; {info}"
+    assert centroid_gap <= centroid_tol, f"centroid {centroid_gap:.3f} > {centroid_tol:.3f}; {info}"
+    # both runs evaluate the same barrier families
+    s = json.loads((k5_run["rec"] / "summary.json").read_text())
+    assert s["min_h"].keys() == ref.summary()["min_h"].keys()
+
+
+def test_swarm_rrd_is_readable_and_holds_robots_edges_and_barrier_series(
+    k5_run, scratch_env, monkeypatch
+):
+    for var in ("XDG_CONFIG_HOME", "XDG_DATA_HOME"):  # rerun's analytics files, if any
+        monkeypatch.setenv(var, scratch_env[var])
+    from rerun.chunk import RrdReader
+
+    rrd = k5_run["rrd"]
+    assert rrd.exists() and rrd.stat().st_size > 0
+    s = json.loads((k5_run["rec"] / "summary.json").read_text())
+    rd = RrdReader(str(rrd))
+    recs = rd.recordings()
+    assert [r.recording_id for r in recs] == [s["recording_id"]]
+    rows: dict[str, int] = {}
+    for ch in rd.stream().to_chunks():
+        rows[str(ch.entity_path)] = rows.get(str(ch.entity_path), 0) + ch.num_rows
+    for ent in (
+        "/world/robots",
+        "/world/heading",
+        "/world/edges",
+        "/world/arena",
+        "/world/human",
+        "/world/trails",
+        "/series/h/cm",
+        "/series/h/oa",
+        "/series/u_dev",
+        "/series/iterations",
+        "/series/step_ms",
+        "/series/age_ms/pose_to_cmd",
+    ):
+        assert ent in rows, f"{ent} missing: {sorted(rows)}"
+    # rate-limited (10 Hz of wall time over about 4-8 s), but more than a handful of frames
+    assert 10 <= rows["/world/robots"] <= 200, rows["/world/robots"]
+
+
+# ------------------------------------------------------------------ failures
+
+
+def test_killing_an_agent_mid_run_is_reported_the_others_stay_safe_and_nothing_survives(
+    tmp_path, scratch_env, launches
+):
+    rec = tmp_path / "rec"
+    la = Launch(
+        tmp_path,
+        str(K5),
+        "--method",
+        "admm",
+        "--iterations",
+        "5",
+        "--duration",
+        "10",
+        "--record",
+        str(rec),
+        "--after-failure",
+        "1.5",
+        env=scratch_env,
+    )
+    launches.append(la)
+    la.wait_for("running")
+    time.sleep(1.5)  # about 1.5 s of sim time
+    victim = la.pids()["agent"][3]  # robot 4: a leaf of the star, not the human's robot
+    os.kill(victim, signal.SIGKILL)
+    rc = la.wait()
+    err = la.stderr()
+    assert rc == 3, err
+    assert f"agent-4 (pid {victim}) exited early: killed by signal 9 (SIGKILL)" in err, err
+    s = json.loads((rec / "summary.json").read_text())
+    assert s["failure"]["name"] == "agent-4" and s["failure"]["returncode"] == -9
+    tr = np.load(rec / "trace.npz")
+    got = tr["cmd_received"]
+    # the tick robot 4 went silent for good, and what the others did after it
+    k_kill = int(np.flatnonzero(got[:, 3])[-1]) + 1
+    # the others stay safe until shutdown: no violated row from the kill on. (The start of
+    # k5_huil is tested by the main run: cm:2-3 starts exactly at h = 0, see the report there.)
+    from cbfmix.record import counted
+
+    bad = counted(tr["h"]) & (tr["h"] < -s["tolerance"])
+    assert not bad[k_kill:].any(), violation_report(s)
+    after = got[k_kill:]
+    assert len(after) >= 40, "the others ran at least ~1 s (the --after-failure time) after"
+    others = [0, 1, 2, 4]
+    assert after[:, others].mean() > 0.5, "the other agents kept commanding"
+    # the simulator's command watchdog stopped the orphaned robot: within 0.3 s of sim time
+    # (the watchdog is 2 periods of wall time, but a starved simulator catches up on sim time
+    # in bursts of up to 0.2 s, during which a command looks fresh for longer)
+    p4 = tr["p"][k_kill + 15 :, 3]
+    assert np.abs(p4 - p4[0]).max() < 1e-9, "robot 4 kept moving without its agent"
+    assert shutdown_seconds(err) < SHUTDOWN_WITHIN
+    assert survivors(la) == []
+
+
+def test_startup_timeout_names_the_processes_that_did_not_come_up(tmp_path, scratch_env, launches):
+    la = Launch(tmp_path, str(K5), "--duration", "2", "--startup-timeout", "0.3", env=scratch_env)
+    launches.append(la)
+    rc = la.wait(60)
+    err = la.stderr()
+    assert rc == 3, err
+    m = re.search(r"start-up timeout after 0.3 s: no liveliness token from (.*)", err)
+    assert m, err
+    assert "agent-" in m.group(1) and "log " in m.group(1)
+    assert survivors(la) == []
+
+
+def test_sigint_stops_the_swarm_within_2_s_exits_130_and_leaves_no_process(
+    tmp_path, scratch_env, launches
+):
+    la = Launch(tmp_path, str(K5), "--method", "half", "--duration", "30", env=scratch_env)
+    launches.append(la)
+    la.wait_for("running")
+    time.sleep(0.5)
+    la.proc.send_signal(signal.SIGINT)
+    rc = la.wait(60)
+    err = la.stderr()
+    assert rc == 130, err
+    assert "interrupted" in err
+    assert shutdown_seconds(err) < SHUTDOWN_WITHIN
+    assert survivors(la) == []
+    assert "scenario k5_huil  method half" in la.stdout()  # the partial run is summarised
+
+
+# ------------------------------------------------------------------ pieces without processes
+
+
+def test_rerun_sinks_parse_and_children_get_their_own_sink():
+    from cbfmix.viz import Sink, VizError, child_sink, parse_sink
+
+    assert parse_sink("off") == Sink("off") and not parse_sink(None).enabled
+    assert parse_sink("save:a/run.rrd") == Sink("save", "a/run.rrd")
+    assert parse_sink("connect:rerun+http://127.0.0.1:9876/proxy").target.endswith("/proxy")
+    assert parse_sink("serve").kind == "serve"
+    for bad in ("save:", "spawn", "connect"):
+        with pytest.raises(VizError):
+            parse_sink(bad)
+    assert child_sink(Sink("save", "out/run.rrd"), "agent-3") == "save:out/run.agent-3.rrd"
+    assert child_sink(Sink("serve"), "sim", "rerun+http://127.0.0.1:1/proxy").startswith("connect:")
+    assert child_sink(Sink("off"), "sim") == "off"
+
+
+def test_a_disabled_world_logger_imports_nothing_and_is_never_due():
+    code = (
+        "import sys; from cbfmix.scenario import load_scenario; from cbfmix.viz import "
+        "WorldLogger, Sink; w = WorldLogger(load_scenario(sys.argv[1]), Sink('off'), 'x'); "
+        "assert not w.due() and not w.enabled; w.frame(tick=0, t=0, p=None, yaw=None); "
+        "assert 'rerun' not in sys.modules, 'rerun imported'"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code, str(K5)], capture_output=True, text=True, timeout=60
+    )
+    assert r.returncode == 0, r.stderr
+
+
+def test_record_from_traffic_uses_truth_at_tick_steps_and_counts_missing_commands():
+    from cbfmix.scenario import load_scenario
+    from cbfmix.swarm import Collected, build_record
+
+    scn = load_scenario(K5)
+    sub, N = scn.substeps, scn.n
+    d = Collected()
+    for step in range(0, 3 * sub + 1):
+        p = scn.start + 0.01 * step
+        d.truth[step] = (p, np.zeros(N), np.zeros((0, 2)), 0.0, 0.0) if step % sub == 0 else None
+    d.truth = {k: v for k, v in d.truth.items() if v is not None}
+    for k in range(3):
+        for rid in range(1, N + 1):
+            if (rid, k) == (2, 1):
+                continue  # one missing command
+            d.cmd[(rid, k)] = (0.1 * rid, 0.0, 0, 10.0 + k, 10.0 + k - 0.004)
+            d.tel[(rid, k)] = {
+                "status": 0,
+                "iterations": 5,
+                "step_us": 3000.0,
+                "u": [0.1 * rid, 0.0],
+                "u_ref": [0.2, 0.0],
+                "compute_us": 100.0,
+                "missing": [],
+                "recv": 0.0,
+            }
+    rec = build_record(scn, "admm", d, ticks=10)
+    assert rec.steps == 4  # truth up to step 3 * substeps: ticks 0..3
+    np.testing.assert_allclose(rec.p[2], scn.start + 0.01 * 2 * sub)
+    assert rec.status[1, 1] == 2 and rec.status[0, 1] == 0  # missing -> STOPPED (counted)
+    assert rec.extra_summary["missing_commands"] == 1 + N  # tick 3 has no commands at all
+    np.testing.assert_allclose(rec.extra_arrays["pose_to_cmd_ms"][0], 4.0, atol=1e-6)
+    from cbfmix.core.rows import RowBuilder
+
+    np.testing.assert_allclose(rec.h[1], RowBuilder(scn).values(rec.p[1]))
+    assert rec.summary()["violations"] == 0
