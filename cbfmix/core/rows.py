@@ -7,6 +7,12 @@ OA). It is stored in agent-block form: robot ``i`` with its 1x2 block ``gi`` and
 
 Row order (the index into ``names``) is fixed per scenario: CM per edge, OA per pair, arena
 (4 per robot), wedge (2 per robot), obstacle k x robot, extra agent k x robot.
+
+Implementation note (speed): the builder runs every control tick, at 50 Hz and more, so
+everything that does not depend on the positions (index arrays, families, robot numbers, the
+constant gradients of arena and wedge rows, per-row constants) is computed once in the
+constructor, and a build fills preallocated output arrays slice by slice instead of
+concatenating many small arrays. The values are the same formulas as :mod:`barriers`.
 """
 
 from __future__ import annotations
@@ -16,7 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from cbfmix.core import barriers as bar
-from cbfmix.scenario import Scenario, Safety
+from cbfmix.scenario import Safety, Scenario
+
+KDTREE_MIN_ROBOTS = 40  # all-pairs OA above this many robots: candidate pairs from a KD-tree
 
 
 @dataclass
@@ -42,17 +50,31 @@ class Rows:
         return int(self.index.shape[0])
 
     def take(self, sel: np.ndarray) -> Rows:
+        """The rows selected by ``sel`` (a boolean mask or integer positions), as fresh arrays."""
+        if isinstance(sel, slice):
+            sel = np.arange(len(self))[sel]
+        sel = np.asarray(sel)
+        if sel.dtype == bool:
+            sel = sel.nonzero()[0]
+        elif sel.size == 0:
+            sel = sel.astype(np.intp)
         return Rows(
-            self.index[sel], self.family[sel], self.i[sel], self.gi[sel], self.j[sel],
-            self.gj[sel], self.h[sel], self.b[sel],
+            self.index.take(sel), self.family.take(sel), self.i.take(sel),
+            self.gi.take(sel, axis=0), self.j.take(sel), self.gj.take(sel, axis=0),
+            self.h.take(sel), self.b.take(sel),
         )  # fmt: skip
 
     def lhs(self, u: np.ndarray) -> np.ndarray:
         """A u + b for a command ``u`` (N, 2): >= 0 means the row holds."""
-        val = np.einsum("rk,rk->r", self.gi, u[self.i]) + self.b
-        two = self.j >= 0
-        if two.any():
-            val[two] += np.einsum("rk,rk->r", self.gj[two], u[self.j[two]])
+        ui = u.take(self.i, axis=0)
+        val = ui[:, 0] * self.gi[:, 0]
+        val += ui[:, 1] * self.gi[:, 1]
+        val += self.b
+        two = (self.j >= 0).nonzero()[0]
+        if len(two):
+            uj = u.take(self.j.take(two), axis=0)
+            gj = self.gj.take(two, axis=0)
+            val[two] += uj[:, 0] * gj[:, 0] + uj[:, 1] * gj[:, 1]
         return val
 
     def dense_A(self, n: int) -> np.ndarray:
@@ -84,15 +106,18 @@ class RowBuilder:
         s = self.safety
         n = self.n
         self.cm_pairs = scenario.edges.copy() if s.cm_radius is not None else np.zeros((0, 2), int)
+        self.cm_pairs = self.cm_pairs.astype(np.int64).reshape(-1, 2)
         if s.oa_radius is None:
             self.oa_pairs = np.zeros((0, 2), dtype=np.int64)
         elif s.oa_pairs == "all":
             self.oa_pairs = all_pairs(n)
         else:
-            self.oa_pairs = scenario.edges.copy()
+            self.oa_pairs = scenario.edges.copy().astype(np.int64).reshape(-1, 2)
         self.extras = scenario.extras
         self.extra_speed = (
-            np.array([e.max_speed for e in self.extras]) if self.extras else np.zeros((0, 2))
+            np.array([e.max_speed for e in self.extras], dtype=float)
+            if self.extras
+            else np.zeros((0, 2))
         )
         self.n_arena = 4 * n if s.arena is not None else 0
         self.n_wedge = 2 * n if s.wedge is not None else 0
@@ -103,10 +128,84 @@ class RowBuilder:
         self.offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self.m = int(self.offsets[-1])
         self._names: list[str] | None = None
-        self._families = np.repeat(np.arange(6), counts)
+        self._families = np.repeat(np.arange(6), counts).astype(np.int64)
         self._robots = np.arange(n)
         # For pruning: only possible with a speed bound.
         self.max_speed = s.max_speed
+        self._use_kdtree = s.oa_pairs == "all" and len(self.oa_pairs) > 0 and n > KDTREE_MIN_ROBOTS
+        self._precompute()
+
+    def _precompute(self) -> None:
+        """Everything that does not depend on the positions."""
+        s, n, o = self.safety, self.n, self.offsets
+        ncm = len(self.cm_pairs)
+        # CM rows: h = r^2 - |d|^2, gi = -2 d ; OA rows: h = |d|^2 - r^2, gi = 2 d ; gj = -gi.
+        self._cm_i, self._cm_j = self.cm_pairs[:, 0].copy(), self.cm_pairs[:, 1].copy()
+        r_cm2 = 0.0 if s.cm_radius is None else s.cm_radius * s.cm_radius
+        r_oa2 = 0.0 if s.oa_radius is None else s.oa_radius * s.oa_radius
+        self._r_cm2, self._r_oa2 = r_cm2, r_oa2
+        self._cm_sign = np.full(ncm, -1.0)
+        self._cm_k = np.full(ncm, r_cm2)
+        self._cm_s2 = np.full((ncm, 1), -2.0)
+        pi = np.concatenate([self.cm_pairs[:, 0], self.oa_pairs[:, 0]])
+        pj = np.concatenate([self.cm_pairs[:, 1], self.oa_pairs[:, 1]])
+        npair = len(pi)
+        self._npair = npair
+        self._pair_i, self._pair_j = pi, pj
+        noa = len(self.oa_pairs)
+        self._pair_sign = np.concatenate([self._cm_sign, np.ones(noa)])  # h = sign |d|^2 + k
+        self._pair_k = np.concatenate([self._cm_k, np.full(noa, -r_oa2)])
+        self._pair_s2 = np.concatenate([self._cm_s2, np.full((noa, 1), 2.0)])  # gi = s2 d
+        self._pair_s2 = np.ascontiguousarray(np.broadcast_to(self._pair_s2, (npair, 2)))
+        # Linear individual rows (arena): h = c0 + g . p_i, g constant.
+        robots = self._robots
+        if s.arena is not None:
+            A = s.arena
+            self._arena_i = np.repeat(robots, 4)
+            walls = np.array([[-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
+            self._arena_g = np.tile(walls, (n, 1))
+            # h (N, 4) = p[:, (x, x, y, y)] * (-1, 1, -1, 1) + (x_max, -x_min, y_max, -y_min),
+            # i.e. exactly x_max - x, x - x_min, y_max - y, y - y_min.
+            self._arena_cols = np.array([0, 0, 1, 1])
+            self._arena_sign = np.array([-1.0, 1.0, -1.0, 1.0])
+            self._arena_c0 = np.array([A.x_max, -A.x_min, A.y_max, -A.y_min])
+        if s.wedge is not None:
+            k = s.wedge.slope
+            self._wedge_i = np.repeat(robots, 2)
+            self._wedge_g = np.tile(np.array([[-k, -1.0], [-k, 1.0]]), (n, 1))
+        # Fixed layout of the individual rows (everything after the pair rows).
+        nind = self.m - int(o[bar.ARENA])
+        self._nind = nind
+        ind_i = [np.zeros(0, dtype=np.int64)]
+        if s.arena is not None:
+            ind_i.append(self._arena_i)
+        if s.wedge is not None:
+            ind_i.append(self._wedge_i)
+        ind_i += [robots] * (len(s.obstacles) + len(self.extras))
+        self._ind_i = np.concatenate(ind_i).astype(np.int64)
+        self._ind_index = np.arange(int(o[bar.ARENA]), self.m, dtype=np.int64)
+        self._ind_family = self._families[int(o[bar.ARENA]) :].copy()
+        # Constant part of gi of the individual rows (arena, wedge); obstacle/extra: per call.
+        self._ind_gconst = np.zeros((nind, 2))
+        a0 = 0
+        if s.arena is not None:
+            self._ind_gconst[a0 : a0 + 4 * n] = self._arena_g
+            a0 += 4 * n
+        if s.wedge is not None:
+            self._ind_gconst[a0 : a0 + 2 * n] = self._wedge_g
+        # Full-layout constants (every row, in order).
+        self._all_index = np.arange(self.m, dtype=np.int64)
+        self._all_i = np.concatenate([pi, self._ind_i]).astype(np.int64)
+        self._all_j = np.concatenate([pj, np.full(nind, -1, dtype=np.int64)]).astype(np.int64)
+        # Pruning bound of the individual rows when all of them have constant gradients.
+        self._bound_const = None
+        if self.max_speed is not None and not s.obstacles and not self.extras:
+            g = np.abs(self._ind_gconst)
+            self._bound_const = (g[:, 0] + g[:, 1]) * self.max_speed
+        self._all_ints = np.stack([self._all_index, self._families, self._all_i, self._all_j])
+        self._pair_ij = np.concatenate([pi, pj]).astype(np.int64)
+        # For the KD-tree path: the CM part alone.
+        self._cm_index = np.arange(ncm, dtype=np.int64)
 
     # ------------------------------------------------------------------ naming
 
@@ -125,7 +224,9 @@ class RowBuilder:
                 nm += [f"arena:{i + 1}:{w}" for i in range(self.n) for w in bar.ARENA_WALLS]
             if s.wedge is not None:
                 nm += [f"wedge:{i + 1}:{w}" for i in range(self.n) for w in bar.WEDGE_SIDES]
-            nm += [f"obstacle:{k + 1}:{i + 1}" for k in range(len(s.obstacles)) for i in range(self.n)]
+            nm += [
+                f"obstacle:{k + 1}:{i + 1}" for k in range(len(s.obstacles)) for i in range(self.n)
+            ]
             nm += [f"extra:{k + 1}:{i + 1}" for k in range(len(self.extras)) for i in range(self.n)]
             self._names = nm
         return self._names
@@ -133,12 +234,26 @@ class RowBuilder:
     # ------------------------------------------------------------------ building
 
     def build(self, p: np.ndarray, extra_p: np.ndarray | None = None) -> Rows:
-        """Every row of the scenario at positions ``p`` (N, 2) and extra agents ``extra_p`` (E, 2)."""
-        return self._build(p, extra_p, self.oa_pairs, np.arange(len(self.oa_pairs)))
+        """Every row of the scenario at positions ``p`` (N, 2), extra agents ``extra_p`` (E, 2)."""
+        p = np.asarray(p, dtype=float)
+        if self.m == 0:
+            self._check_extra(extra_p)
+            return Rows.empty()
+        gi, hb = self._values(p, extra_p, self._pair_i, self._pair_j, None)
+        gj = np.zeros((len(gi), 2))
+        np.negative(gi[: self._npair], out=gj[: self._npair])
+        return Rows(
+            self._all_index.copy(), self._families.copy(), self._all_i.copy(), gi,
+            self._all_j.copy(), gj, hb[0], hb[1],
+        )  # fmt: skip
 
     def values(self, p: np.ndarray, extra_p: np.ndarray | None = None) -> np.ndarray:
-        """Plain barrier values h (M,) in row order."""
-        return self.build(p, extra_p).h
+        """Plain barrier values h (M,) in row order (the same numbers as ``build(...).h``)."""
+        p = np.asarray(p, dtype=float)
+        if self.m == 0:
+            self._check_extra(extra_p)
+            return np.zeros(0)
+        return self._values(p, extra_p, self._pair_i, self._pair_j, None)[1][0]
 
     def build_active(self, p: np.ndarray, extra_p: np.ndarray | None = None) -> Rows:
         """Only the rows that some command within the speed bound could make active.
@@ -146,17 +261,59 @@ class RowBuilder:
         A row with ``b_r >= max_speed * (|gi|_1 + |gj|_1)`` holds for every command in the box
         ``|u_x|, |u_y| <= max_speed``, so it cannot be active and dropping it is exact. Without
         ``safety.max_speed`` every row is returned. For all-pairs collision avoidance a KD-tree
-        finds the candidate pairs, so far-apart pairs are never even evaluated.
+        finds the candidate pairs, so far-apart pairs are never even evaluated. The rows keep
+        the scenario's order.
         """
+        return self._active(p, extra_p)[0]
+
+    def _active(self, p: np.ndarray, extra_p: np.ndarray | None) -> tuple[Rows, int]:
+        """:meth:`build_active` and the number of two-robot rows, which come first."""
         if self.max_speed is None:
-            return self.build(p, extra_p)
-        if self.safety.oa_pairs == "all" and len(self.oa_pairs) > 0 and self.n > 40:
+            return self.build(p, extra_p), self._npair
+        p = np.asarray(p, dtype=float)
+        if self.m == 0:
+            self._check_extra(extra_p)
+            return Rows.empty(), 0
+        if self._use_kdtree:
             pairs, idx = self._candidate_pairs(p)
-            rows = self._build(p, extra_p, pairs, idx)
+            ncm = len(self.cm_pairs)
+            npair = ncm + len(pairs)
+            pi = np.concatenate([self._cm_i, pairs[:, 0]])
+            pj = np.concatenate([self._cm_j, pairs[:, 1]])
+            gi, hb = self._values(p, extra_p, pi, pj, len(pairs))
+            ints = np.empty((4, npair + self._nind), dtype=np.int64)
+            ints[:, npair:] = self._all_ints[:, self._npair :]
+            ints[0, :ncm] = self._cm_index
+            ints[0, ncm:npair] = self.offsets[bar.OA] + idx
+            ints[1, :ncm] = bar.CM
+            ints[1, ncm:npair] = bar.OA
+            ints[2, :npair] = pi
+            ints[3, :npair] = pj
         else:
-            rows = self.build(p, extra_p)
-        bound = self.max_speed * (np.abs(rows.gi).sum(axis=1) + np.abs(rows.gj).sum(axis=1))
-        return rows.take(rows.b < bound)
+            gi, hb = self._values(p, extra_p, self._pair_i, self._pair_j, None)
+            npair = self._npair
+            ints = self._all_ints
+        # bound = max_speed * (|gi|_1 + |gj|_1); |gj|_1 = |gi|_1 on pair rows, 0 on the others.
+        if self._bound_const is None:
+            ag = np.abs(gi)
+            l1 = ag[:, 0] + ag[:, 1]
+            l1[:npair] *= 2.0
+            l1 *= self.max_speed
+        else:  # individual rows with constant gradients only: their bound is a constant
+            l1 = np.empty(len(gi))
+            ag = np.abs(gi[:npair])
+            np.add(ag[:, 0], ag[:, 1], out=l1[:npair])
+            l1[:npair] *= 2.0 * self.max_speed  # exact: scaling by 2 commutes
+            l1[npair:] = self._bound_const
+        keep = hb[1] < l1
+        sel = keep.nonzero()[0]
+        kp = int(np.count_nonzero(keep[:npair]))
+        isel = ints.take(sel, axis=1)
+        hbs = hb.take(sel, axis=1)
+        gis = gi.take(sel, axis=0)
+        gjs = np.zeros((len(sel), 2))
+        np.negative(gis[:kp], out=gjs[:kp])
+        return Rows(isel[0], isel[1], isel[2], gis, isel[3], gjs, hbs[0], hbs[1]), kp
 
     def _candidate_pairs(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from scipy.spatial import cKDTree
@@ -173,78 +330,96 @@ class RowBuilder:
         n = self.n
         i, j = pairs[:, 0], pairs[:, 1]
         idx = i * n - (i * (i + 1)) // 2 + (j - i - 1)
-        return pairs, idx
+        # Keep the rows in the scenario's order (sorted by row index), as the full build does.
+        order = np.argsort(idx, kind="stable")
+        return pairs[order], idx[order]
 
-    def _build(
+    def _check_extra(self, extra_p) -> None:
+        if self.extras and (extra_p is None or len(extra_p) != len(self.extras)):
+            raise ValueError(f"need {len(self.extras)} extra-agent positions")
+
+    def _values(
         self,
         p: np.ndarray,
         extra_p: np.ndarray | None,
-        oa_pairs: np.ndarray,
-        oa_idx: np.ndarray,
-    ) -> Rows:
+        pi: np.ndarray,
+        pj: np.ndarray,
+        n_oa_sel: int | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """gi (m, 2) and [h, b] (2, m) for the pair rows (pi, pj), then every individual row.
+
+        On the pair rows gj = -gi (the callers fill it); on the others gj = 0.
+
+        ``n_oa_sel`` None means the pair rows are the scenario's CM and OA rows; otherwise the
+        CM rows followed by ``n_oa_sel`` OA rows (candidate pairs).
+        """
         s = self.safety
         n = self.n
-        a = self.alpha
-        fam, ri, gi, rj, gj, h, rob, idx = [], [], [], [], [], [], [], []
-
-        def add(f, i, g_i, j, g_j, hv, robust, index):
-            fam.append(np.full(len(hv), f, dtype=np.int64))
-            ri.append(i)
-            gi.append(g_i)
-            rj.append(j)
-            gj.append(g_j)
-            h.append(hv)
-            rob.append(robust)
-            idx.append(index)
-
-        if len(self.cm_pairs):
-            e = self.cm_pairs
-            hv, g1, g2 = bar.communication(p[e[:, 0]], p[e[:, 1]], s.cm_radius)
-            add(bar.CM, e[:, 0], g1, e[:, 1], g2, hv, 0.0, self.offsets[bar.CM] + np.arange(len(e)))
-        if len(oa_pairs):
-            e = oa_pairs
-            hv, g1, g2 = bar.collision(p[e[:, 0]], p[e[:, 1]], s.oa_radius)
-            add(bar.OA, e[:, 0], g1, e[:, 1], g2, hv, 0.0, self.offsets[bar.OA] + oa_idx)
-        none = np.full(n, -1, dtype=np.int64)
-        zeros = np.zeros((n, 2))
-        if s.arena is not None:
-            A = s.arena
-            hv, g = bar.arena(p, A.x_min, A.x_max, A.y_min, A.y_max)
-            add(
-                bar.ARENA, np.repeat(self._robots, 4), np.tile(g, (n, 1)), np.repeat(none, 4),
-                np.repeat(zeros, 4, axis=0), hv.ravel(), 0.0,
-                self.offsets[bar.ARENA] + np.arange(4 * n),
-            )  # fmt: skip
-        if s.wedge is not None:
-            hv, g = bar.wedge(p, s.wedge.slope, s.wedge.offset)
-            add(
-                bar.WEDGE, np.repeat(self._robots, 2), np.tile(g, (n, 1)), np.repeat(none, 2),
-                np.repeat(zeros, 2, axis=0), hv.ravel(), 0.0,
-                self.offsets[bar.WEDGE] + np.arange(2 * n),
-            )  # fmt: skip
-        for k, ob in enumerate(s.obstacles):
-            hv, g = bar.disk(p, ob.center, ob.radius)
-            add(bar.OBSTACLE, self._robots, g, none, zeros, hv, 0.0,
-                self.offsets[bar.OBSTACLE] + k * n + self._robots)  # fmt: skip
-        if self.extras:
-            if extra_p is None or len(extra_p) != len(self.extras):
-                raise ValueError(f"need {len(self.extras)} extra-agent positions")
-            for k, ex in enumerate(self.extras):
-                hv, g = bar.disk(p, extra_p[k], ex.radius)
-                robust = bar.extra_robust_term(p, extra_p[k], self.extra_speed[k])
-                add(bar.EXTRA, self._robots, g, none, zeros, hv, robust,
-                    self.offsets[bar.EXTRA] + k * n + self._robots)  # fmt: skip
-        if not fam:
-            return Rows.empty()
-        hcat = np.concatenate(h)
-        robust = np.concatenate([np.broadcast_to(r, hh.shape) for r, hh in zip(rob, h)])
-        return Rows(
-            index=np.concatenate(idx),
-            family=np.concatenate(fam),
-            i=np.concatenate(ri),
-            gi=np.concatenate(gi),
-            j=np.concatenate(rj),
-            gj=np.concatenate(gj),
-            h=hcat,
-            b=a * (hcat - self.margin) - robust,
-        )
+        self._check_extra(extra_p)
+        npair = len(pi)
+        m = npair + self._nind
+        gi = np.empty((m, 2))
+        hb = np.empty((2, m))
+        h = hb[0]
+        if npair:
+            if n_oa_sel is None:
+                sign, k, s2 = self._pair_sign, self._pair_k, self._pair_s2
+            else:
+                sign = np.concatenate([self._cm_sign, np.ones(n_oa_sel)])
+                k = np.concatenate([self._cm_k, np.full(n_oa_sel, -self._r_oa2)])
+                s2 = np.concatenate([self._cm_s2, np.full((n_oa_sel, 1), 2.0)])
+            if n_oa_sel is None:
+                pp = p.take(self._pair_ij, axis=0)
+                d = pp[:npair]
+                d -= pp[npair:]
+            else:
+                d = p.take(pi, axis=0)
+                d -= p.take(pj, axis=0)
+            hp = h[:npair]
+            sq = d * d
+            np.add(sq[:, 0], sq[:, 1], out=hp)  # |d|^2 (bitwise what the einsum in barriers gives)
+            hp *= sign  # exact: -|d|^2 for CM, |d|^2 for OA
+            hp += k  # r^2 - |d|^2 (CM), |d|^2 - r^2 (OA)
+            np.multiply(d, s2, out=gi[:npair])
+        if self._nind:
+            hi = h[npair:]
+            gii = gi[npair:]
+            gii[:] = self._ind_gconst
+            a0 = 0
+            if s.arena is not None:
+                na = 4 * n
+                ha = hi[:na].reshape(n, 4)
+                np.multiply(p.take(self._arena_cols, axis=1), self._arena_sign, out=ha)
+                ha += self._arena_c0
+                a0 = na
+            if s.wedge is not None:
+                hw, _ = bar.wedge(p, s.wedge.slope, s.wedge.offset)
+                hi[a0 : a0 + 2 * n] = hw.ravel()
+                a0 += 2 * n
+            for ob in s.obstacles:
+                hv, g = bar.disk(p, ob.center, ob.radius)
+                hi[a0 : a0 + n] = hv
+                gii[a0 : a0 + n] = g
+                a0 += n
+            e0 = a0
+            if self.extras:
+                ep = np.asarray(extra_p, dtype=float)
+                for kx, ex in enumerate(self.extras):
+                    hv, g = bar.disk(p, ep[kx], ex.radius)
+                    hi[a0 : a0 + n] = hv
+                    gii[a0 : a0 + n] = g
+                    a0 += n
+        b = hb[1]
+        if self.margin:
+            np.subtract(h, self.margin, out=b)
+            b *= self.alpha
+        elif self.alpha == 1.0:
+            b[:] = h  # the same as 1 * (h - 0)
+        else:
+            np.multiply(h, self.alpha, out=b)  # the same as alpha * (h - 0)
+        if self._nind and self.extras:
+            off = npair + e0
+            for kx in range(len(self.extras)):
+                b[off : off + n] -= bar.extra_robust_term(p, ep[kx], self.extra_speed[kx])
+                off += n
+        return gi, hb

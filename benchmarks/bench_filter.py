@@ -1,0 +1,574 @@
+"""Benchmark of the centralized safety filter: step time (build + solve) p50/p99 per case.
+
+    python benchmarks/bench_filter.py             # full run, prints one markdown table
+    python benchmarks/bench_filter.py --quick     # smoke run (few states, one repeat)
+
+Cases (every state set is seeded, so runs are comparable):
+
+- ``k5``: config/scenarios/k5_huil.yaml, states sampled along a closed-loop run of it;
+- ``tree21``: the 21-robot tree (K21 formation, E21 edges, algorithms.md section 4, S13b) with
+  CM 2, OA 1.1, arena +-15, max_speed 2, a human on robot 21 driving a rectangle; states
+  along a closed-loop run from a shrunken, jittered formation;
+- ``grid100`` / ``grid1000``: a 4-neighbour grid (degree <= 4), CM + OA on the edges, arena,
+  max_speed; jittered formations with u_ref = nominal + a random push;
+- ``allpairs50`` / ``allpairs100`` / ``allpairs1000``: OA between all pairs, robots on a
+  jittered grid, references pointing at the centre at full speed, max_speed set.
+
+For k5 and tree21 the same QP (all rows, box bounds) is also solved the way the thesis code
+does it: ``scipy.optimize.minimize`` with a callable objective, no gradient and a
+``LinearConstraint`` (SLSQP with finite differences), timed the same way (build + solve).
+The step time never includes building the reference; it is what ``CentralizedFilter.step``
+costs. Timings are wall-clock (``time.perf_counter``) on whatever else the machine is doing,
+so compare medians over several runs.
+"""
+
+from __future__ import annotations
+
+import os
+
+# One BLAS thread, set before numpy loads (unless the caller chose): the filter is single-
+# threaded, and OpenBLAS's threads on a busy 2-core machine made SLSQP up to 10x slower.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import importlib  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+import warnings  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from cbfmix.core.mixer import Mixer  # noqa: E402
+from cbfmix.core.rows import RowBuilder  # noqa: E402
+from cbfmix.scenario import Scenario, load_scenario, parse_scenario  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+K5_FILE = ROOT / "config" / "scenarios" / "k5_huil.yaml"
+
+# --------------------------------------------------------------------------- scenarios
+
+
+def k21_shape() -> np.ndarray:
+    """K21 (algorithms.md section 4): x = 0 for y = 10..-10, then two diagonal arms."""
+    path = [(0.0, float(y)) for y in range(10, -11, -2)]  # robots 1-11
+    up = [(float(v), float(v)) for v in (10, 8, 6, 4, 2)]  # robots 12-16
+    down = [(float(v), -float(v)) for v in (2, 4, 6, 8, 10)]  # robots 17-21
+    return np.array(path + up + down)
+
+
+def e21_edges() -> list[list[int]]:
+    """E21: path 1-...-11; arm 12-13-14-15-16-6; arm 6-17-18-19-20-21 (1-based, 20 edges)."""
+    e = [[k, k + 1] for k in range(1, 11)]
+    e += [[12, 13], [13, 14], [14, 15], [15, 16], [16, 6]]
+    e += [[6, 17], [17, 18], [18, 19], [19, 20], [20, 21]]
+    return e
+
+
+def tree21_scenario(seed: int = 0) -> Scenario:
+    shape = k21_shape()
+    rng = np.random.default_rng(seed)
+    # Start inside the CM radius (the formation's arm edges, 2.83 m, exceed CM 2 m on purpose:
+    # the filter keeps holding them, as in the thesis's scaling test).
+    start = 0.7 * shape + rng.normal(0.0, 0.05, shape.shape)
+    rect = [
+        {"t": 5, "v": [0, 1]}, {"t": 10, "v": [-1, 0]}, {"t": 15, "v": [0, -1]},
+        {"t": 20, "v": [1, 0]}, {"t": 25, "v": [0, 0]},
+    ]  # fmt: skip
+    return parse_scenario(
+        {
+            "name": "bench_tree21",
+            "robots": {"start": start.tolist()},
+            "formation": {"shape": shape.tolist(), "edges": e21_edges(), "gain": 1.0},
+            "safety": {
+                "alpha": 1.0,
+                "communication": {"radius": 2.0},
+                "collision": {"radius": 1.1, "pairs": "edges"},
+                "arena": {"x": [-15.0, 15.0], "y": [-15.0, 15.0]},
+                "max_speed": 2.0,
+            },
+            "human": {"robot": 21, "input": {"script": rect}},
+            "control": {"rate_hz": 50},
+            "sim": {"rate_hz": 50, "duration_s": 30},
+        },
+        source="bench:tree21",
+    )
+
+
+def grid_points(n: int, spacing: float) -> tuple[np.ndarray, int, int]:
+    """n points on a near-square grid (row-major), its columns and rows."""
+    cols = int(np.ceil(np.sqrt(n)))
+    rows = int(np.ceil(n / cols))
+    k = np.arange(n)
+    pts = np.stack([k % cols, k // cols], axis=1).astype(float) * spacing
+    return pts, cols, rows
+
+
+def grid_edges(n: int, cols: int) -> list[list[int]]:
+    """4-neighbour grid edges (degree <= 4), 1-based."""
+    e = []
+    for k in range(n):
+        if (k + 1) % cols and k + 1 < n:
+            e.append([k + 1, k + 2])
+        if k + cols < n:
+            e.append([k + 1, k + cols + 1])
+    return e
+
+
+GRID_SPACING = 1.0  # [m]
+GRID_CM, GRID_OA, GRID_VMAX = 1.5, 0.5, 1.0  # [m], [m], [m/s]
+ALLPAIRS_SPACING, ALLPAIRS_OA, ALLPAIRS_VMAX = 1.0, 0.5, 0.5  # [m], [m], [m/s]
+
+
+def grid_scenario(n: int) -> Scenario:
+    pts, cols, rows = grid_points(n, GRID_SPACING)
+    lo = -1.0
+    return parse_scenario(
+        {
+            "name": f"bench_grid{n}",
+            "robots": {"start": pts.tolist()},
+            "formation": {"shape": pts.tolist(), "edges": grid_edges(n, cols)},
+            "safety": {
+                "alpha": 1.0,
+                "communication": {"radius": GRID_CM},
+                "collision": {"radius": GRID_OA},
+                "arena": {
+                    "x": [lo, (cols - 1) * GRID_SPACING + 1.0],
+                    "y": [lo, (rows - 1) * GRID_SPACING + 1.0],
+                },
+                "max_speed": GRID_VMAX,
+            },
+            "control": {"rate_hz": 50},
+            "sim": {"rate_hz": 50, "duration_s": 1},
+        },
+        source=f"bench:grid{n}",
+    )
+
+
+def allpairs_scenario(n: int) -> Scenario:
+    pts, cols, rows = grid_points(n, ALLPAIRS_SPACING)
+    return parse_scenario(
+        {
+            "name": f"bench_allpairs{n}",
+            "robots": {"start": pts.tolist()},
+            "formation": {"shape": pts.tolist(), "edges": grid_edges(n, cols)},
+            "safety": {
+                "alpha": 1.0,
+                "collision": {"radius": ALLPAIRS_OA, "pairs": "all"},
+                "arena": {
+                    "x": [-1.0, (cols - 1) * ALLPAIRS_SPACING + 1.0],
+                    "y": [-1.0, (rows - 1) * ALLPAIRS_SPACING + 1.0],
+                },
+                "max_speed": ALLPAIRS_VMAX,
+            },
+            "control": {"rate_hz": 50},
+            "sim": {"rate_hz": 50, "duration_s": 1},
+        },
+        source=f"bench:allpairs{n}",
+    )
+
+
+# --------------------------------------------------------------------------- states
+
+
+@dataclass
+class StateSet:
+    """Inputs to ``CentralizedFilter.step``: positions, extra-agent positions, references."""
+
+    p: list[np.ndarray]
+    extra_p: list[np.ndarray | None]
+    u_ref: list[np.ndarray]
+
+    def __len__(self) -> int:
+        return len(self.p)
+
+
+def closed_loop_states(scenario: Scenario, ticks: int, filter_cls) -> StateSet:
+    """States along a closed-loop run (p' = u, command held for one control period)."""
+    mixer = Mixer(scenario)
+    filt = filter_cls(scenario)
+    dt = 1.0 / scenario.control.rate_hz
+    p = np.array(scenario.start, dtype=float)
+    ep = np.array([e.start for e in scenario.extras], dtype=float).reshape(-1, 2)
+    human = scenario.human
+    out = StateSet([], [], [])
+    for k in range(ticks):
+        t = k * dt
+        u_nom = mixer.nominal(p)
+        u_ref = mixer.reference(u_nom, human.script.at(t) if human is not None else None)
+        e = ep.copy() if len(ep) else None
+        out.p.append(p.copy())
+        out.extra_p.append(e)
+        out.u_ref.append(u_ref)
+        u = filt.step(p, e, u_ref).u
+        p = p + dt * u
+        if len(ep):
+            ep = ep + dt * np.array([x.script.at(t) for x in scenario.extras]).reshape(-1, 2)
+    return out
+
+
+def jittered_states(
+    scenario: Scenario, count: int, seed: int, jitter: float, push: float
+) -> StateSet:
+    """Formation plus N(0, jitter) on every coordinate; u_ref = nominal + N(0, push)."""
+    rng = np.random.default_rng(seed)
+    mixer = Mixer(scenario)
+    shape = np.asarray(scenario.shape, dtype=float)
+    out = StateSet([], [], [])
+    for _ in range(count):
+        p = shape + rng.normal(0.0, jitter, shape.shape)
+        out.p.append(p)
+        out.extra_p.append(None)
+        out.u_ref.append(mixer.nominal(p) + rng.normal(0.0, push, shape.shape))
+    return out
+
+
+def converging_states(scenario: Scenario, count: int, seed: int, jitter: float) -> StateSet:
+    """Jittered grid; every reference points at the team's centre at full speed."""
+    rng = np.random.default_rng(seed)
+    shape = np.asarray(scenario.shape, dtype=float)
+    vmax = float(scenario.safety.max_speed)
+    out = StateSet([], [], [])
+    for _ in range(count):
+        p = shape + rng.normal(0.0, jitter, shape.shape)
+        d = p.mean(axis=0) - p
+        nrm = np.linalg.norm(d, axis=1, keepdims=True)
+        out.p.append(p)
+        out.extra_p.append(None)
+        out.u_ref.append(vmax * d / np.maximum(nrm, 1e-9))
+    return out
+
+
+# --------------------------------------------------------------------------- reference solvers
+
+
+def slsqp_step(builder: RowBuilder, weights: np.ndarray, vmax: float | None, p, extra_p, u_ref):
+    """The thesis's way: scipy ``minimize`` with a callable objective, no gradient, all rows."""
+    from scipy.optimize import LinearConstraint, minimize
+
+    rows = builder.build(p, extra_p)
+    n = builder.n
+    A = rows.dense_A(n)
+    ur = np.asarray(u_ref, dtype=float).ravel()
+    w = np.repeat(weights, 2)
+
+    def cost(u):
+        d = u - ur
+        return float(np.sum(w * d * d))
+
+    bounds = None if vmax is None else [(-vmax, vmax)] * (2 * n)
+    x0 = ur  # the reference, as the thesis code starts from u_nom (SLSQP clips it into the bounds)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = minimize(cost, x0, constraints=[LinearConstraint(A, -rows.b, np.inf)], bounds=bounds)
+    return res.x.reshape(n, 2)
+
+
+def exact_step(builder: RowBuilder, weights: np.ndarray, vmax: float | None, p, extra_p, u_ref):
+    """The exact QP solution (daqp, an active-set solver) over all rows; None if unavailable."""
+    try:
+        import daqp
+    except ImportError:  # pragma: no cover - daqp is a dev dependency
+        return None
+    rows = builder.build(p, extra_p)
+    n = builder.n
+    A = np.ascontiguousarray(rows.dense_A(n))
+    w = np.repeat(weights, 2)
+    H = np.diag(2.0 * w)
+    f = -2.0 * w * np.asarray(u_ref, dtype=float).ravel()
+    big = np.full(len(rows), 1e30)
+    if vmax is not None:  # daqp: the first len(bupper) - len(A) entries are simple bounds
+        bu = np.concatenate([np.full(2 * n, vmax), big])
+        bl = np.concatenate([np.full(2 * n, -vmax), -rows.b])
+    else:
+        bu, bl = big, -rows.b
+    x, _, flag, _ = daqp.solve(H, f, A, bu, bl)
+    if flag < 1:
+        return None
+    return np.asarray(x).reshape(n, 2)
+
+
+# --------------------------------------------------------------------------- runner
+
+
+@dataclass
+class CaseSpec:
+    name: str
+    n: int
+    make: object  # () -> (Scenario, StateSet)
+    backends: tuple[str, ...]
+    slsqp: bool = False
+    exact_check: bool = True
+
+
+@dataclass
+class Result:
+    case: str
+    n: int
+    backend: str
+    rows_total: int
+    rows_sent_mean: float
+    rows_sent_max: int
+    qp_rows_mean: float | None
+    p50_us: float
+    p99_us: float
+    mean_us: float
+    iters_mean: float
+    nonzero_status: int
+    states: int
+    slsqp_p50_us: float | None = None
+    slsqp_ratio: float | None = None
+    slsqp_mean_ratio: float | None = None
+    slsqp_max_du: float | None = None
+    exact_max_du: float | None = None
+    extra: dict = field(default_factory=dict)
+
+
+def load_filter_cls(module: str):
+    return importlib.import_module(module).CentralizedFilter
+
+
+def cases(quick: bool, filter_cls) -> list[CaseSpec]:
+    ticks = 150 if quick else 1500
+    jit = 40 if quick else 200
+
+    def k5():
+        sc = load_scenario(K5_FILE)
+        return sc, closed_loop_states(sc, ticks, filter_cls)
+
+    def tree21():
+        sc = tree21_scenario()
+        return sc, closed_loop_states(sc, ticks, filter_cls)
+
+    def grid(n, count):
+        def make():
+            sc = grid_scenario(n)
+            return sc, jittered_states(sc, count, seed=n, jitter=0.1, push=0.3)
+
+        return make
+
+    def allpairs(n, count):
+        def make():
+            sc = allpairs_scenario(n)
+            return sc, converging_states(sc, count, seed=n, jitter=0.1)
+
+        return make
+
+    big = 10 if quick else 50
+    # "auto" is the default (sparse=None): dense when at most DENSE_MAX_ROBOTS robots are in
+    # the QP, so for N <= 40 it is the dense back end.
+    return [
+        CaseSpec("k5", 5, k5, ("auto", "sparse"), slsqp=True),
+        CaseSpec("tree21", 21, tree21, ("auto", "sparse"), slsqp=True),
+        CaseSpec("grid100", 100, grid(100, jit), ("auto", "dense", "sparse")),
+        CaseSpec("grid1000", 1000, grid(1000, big), ("auto", "sparse"), exact_check=False),
+        CaseSpec("allpairs50", 50, allpairs(50, jit), ("auto", "dense", "sparse")),
+        CaseSpec("allpairs100", 100, allpairs(100, jit), ("auto", "dense", "sparse")),
+        CaseSpec("allpairs1000", 1000, allpairs(1000, big), ("auto", "sparse"), exact_check=False),
+    ]
+
+
+def time_filter(filt, states: StateSet, repeats: int):
+    """Per-call wall time of ``filt.step`` over the states, ``repeats`` passes, after a warm-up."""
+    for k in range(min(5, len(states))):
+        filt.step(states.p[k], states.extra_p[k], states.u_ref[k])
+    times, sent, qp, iters, nonzero, us = [], [], [], [], 0, []
+    for r in range(repeats):
+        for k in range(len(states)):
+            p, e, ur = states.p[k], states.extra_p[k], states.u_ref[k]
+            t0 = time.perf_counter()
+            res = filt.step(p, e, ur)
+            times.append(time.perf_counter() - t0)
+            if r == 0:
+                sent.append(len(res.rows))
+                qp.append(res.info.get("qp_rows", len(res.rows)))
+                iters.append(res.iterations)
+                nonzero += int(np.count_nonzero(res.status))
+                us.append(res.u.copy())
+    return np.array(times) * 1e6, np.array(sent), np.array(qp), np.array(iters), nonzero, us
+
+
+def run_case(
+    spec: CaseSpec,
+    *,
+    repeats: int = 3,
+    filter_cls=None,
+    slsqp_states: int = 300,
+    exact_states: int = 100,
+    max_states: int | None = None,
+    built: tuple | None = None,
+) -> list[Result]:
+    """Time every back end of one case; returns one Result per back end."""
+    filter_cls = filter_cls or load_filter_cls("cbfmix.core.centralized")
+    sc, states = built if built is not None else spec.make()
+    if max_states is not None:
+        k = max_states
+        states = StateSet(states.p[:k], states.extra_p[:k], states.u_ref[:k])
+    builder = RowBuilder(sc)
+    weights = sc.weights()
+    vmax = sc.safety.max_speed
+    out: list[Result] = []
+    for backend in spec.backends:
+        filt = filter_cls(sc, sparse={"auto": None, "dense": False, "sparse": True}[backend])
+        t, sent, qp, iters, nonzero, us = time_filter(filt, states, repeats)
+        res = Result(
+            case=spec.name, n=sc.n, backend=backend, rows_total=builder.m,
+            rows_sent_mean=float(sent.mean()), rows_sent_max=int(sent.max()),
+            qp_rows_mean=float(qp.mean()),
+            p50_us=float(np.percentile(t, 50)), p99_us=float(np.percentile(t, 99)),
+            mean_us=float(t.mean()),
+            iters_mean=float(iters.mean()), nonzero_status=nonzero, states=len(states),
+        )  # fmt: skip
+        if spec.exact_check:
+            idx = _spread(len(states), exact_states)
+            du = []
+            for k in idx:
+                x = exact_step(
+                    builder, weights, vmax, states.p[k], states.extra_p[k], states.u_ref[k]
+                )
+                if x is not None:
+                    du.append(float(np.abs(x - us[k]).max()))
+            res.exact_max_du = max(du) if du else None
+        out.append(res)
+    if spec.slsqp:
+        idx = _spread(len(states), slsqp_states)
+        ts, xs = [], []
+        for k in idx:
+            t0 = time.perf_counter()
+            x = slsqp_step(builder, weights, vmax, states.p[k], states.extra_p[k], states.u_ref[k])
+            ts.append(time.perf_counter() - t0)
+            xs.append(x)
+        ts = np.array(ts) * 1e6
+        filt = filter_cls(sc)  # agreement with the default back end on the same states
+        gap = max(
+            float(np.abs(filt.step(states.p[k], states.extra_p[k], states.u_ref[k]).u - x).max())
+            for k, x in zip(idx, xs, strict=True)
+        )
+        for r in out:
+            r.slsqp_p50_us = float(np.percentile(ts, 50))
+            r.slsqp_ratio = r.slsqp_p50_us / r.p50_us
+            r.slsqp_mean_ratio = float(ts.mean()) / r.mean_us
+            r.slsqp_max_du = gap
+    return out
+
+
+def _spread(total: int, count: int) -> np.ndarray:
+    if total <= count:
+        return np.arange(total)
+    return np.unique(np.linspace(0, total - 1, count).round().astype(int))
+
+
+# --------------------------------------------------------------------------- report
+
+
+def machine_info() -> list[str]:
+    import piqp
+    import scipy
+
+    cpu = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        from importlib.metadata import version
+
+        import daqp  # noqa: F401
+
+        daqp_v = version("daqp")
+    except Exception:  # pragma: no cover
+        daqp_v = "not installed"
+    load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
+    return [
+        f"- CPU: {cpu}, {os.cpu_count()} logical cores; load average at start: {load}",
+        f"- Python {platform.python_version()}, numpy {np.__version__}, scipy {scipy.__version__}, "
+        f"piqp {piqp.__version__}, daqp {daqp_v}",
+        f"- BLAS threads: OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}; "
+        f"{time.strftime('%Y-%m-%d %H:%M:%S')}",
+    ]
+
+
+def fmt(x, spec: str = ".0f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def table(results: list[Result]) -> list[str]:
+    head = (
+        "| case | N | back end | rows total | after pruning (mean / max) | in the QP (mean) "
+        "| p50 [us] | p99 [us] | mean [us] | PIQP iters | status != 0 | max abs(u - u_exact) "
+        "| SLSQP p50 [us] | SLSQP / PIQP p50 (mean) | max abs(u_slsqp - u) |"
+    )
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in results:
+        ratio = "-" if r.slsqp_ratio is None else f"{r.slsqp_ratio:.0f} ({r.slsqp_mean_ratio:.0f})"
+        lines.append(
+            f"| {r.case} | {r.n} | {r.backend} | {r.rows_total} "
+            f"| {r.rows_sent_mean:.1f} / {r.rows_sent_max} | {fmt(r.qp_rows_mean, '.1f')} "
+            f"| {r.p50_us:.0f} | {r.p99_us:.0f} | {r.mean_us:.0f} | {r.iters_mean:.1f} "
+            f"| {r.nonzero_status} | {fmt(r.exact_max_du, '.1e')} | {fmt(r.slsqp_p50_us)} "
+            f"| {ratio} "
+            f"| {fmt(r.slsqp_max_du, '.1e')} |"
+        )
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="few states and one repeat (a smoke run)")
+    ap.add_argument(
+        "--repeats", type=int, default=None,
+        help="timed passes over the states (default 3; 1 with --quick)",
+    )  # fmt: skip
+    ap.add_argument(
+        "--cases", nargs="*", default=None, help="only these cases (k5 tree21 grid100 ...)"
+    )
+    ap.add_argument(
+        "--impl", default="cbfmix.core.centralized",
+        help="module to import CentralizedFilter from (to compare against another copy)",
+    )  # fmt: skip
+    ap.add_argument("--json", metavar="FILE", help="also write the raw results to FILE (JSON)")
+    args = ap.parse_args(argv)
+    repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)
+    filter_cls = load_filter_cls(args.impl)
+    specs = cases(args.quick, filter_cls)
+    if args.cases:
+        unknown = set(args.cases) - {s.name for s in specs}
+        if unknown:
+            ap.error(f"unknown case(s): {', '.join(sorted(unknown))}")
+        specs = [s for s in specs if s.name in args.cases]
+    print("# cbfmix filter benchmark" + (" (--quick)" if args.quick else ""))
+    print()
+    for line in machine_info():
+        print(line)
+    print(f"- filter: {args.impl}.CentralizedFilter; repeats: {repeats}")
+    print()
+    results: list[Result] = []
+    for spec in specs:
+        print(f"running {spec.name} ...", file=sys.stderr, flush=True)
+        results += run_case(
+            spec, repeats=repeats, filter_cls=filter_cls,
+            slsqp_states=60 if args.quick else 300, exact_states=20 if args.quick else 100,
+        )  # fmt: skip
+    for line in table(results):
+        print(line)
+    if args.json:
+        import dataclasses
+        import json
+
+        raw = {
+            "machine": machine_info(), "impl": args.impl, "quick": args.quick,
+            "repeats": repeats, "results": [dataclasses.asdict(r) for r in results],
+        }  # fmt: skip
+        with open(args.json, "w") as fh:
+            json.dump(raw, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

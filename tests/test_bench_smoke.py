@@ -1,0 +1,50 @@
+"""Smoke test of benchmarks/bench_filter.py: its smallest case runs and agrees with the oracles.
+
+A correctness check only; timings are never asserted (the test machine is shared and noisy).
+"""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_filter.py"
+
+
+def _load():
+    name = "cbfmix_bench_filter"  # benchmarks/ is not a package; dataclasses need sys.modules
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, BENCH)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        spec.loader.exec_module(mod)
+    return sys.modules[name]
+
+
+def test_smallest_case_runs_and_agrees_with_slsqp_and_the_exact_qp():
+    bf = _load()
+    specs = bf.cases(True, bf.load_filter_cls("cbfmix.core.centralized"))
+    k5 = next(s for s in specs if s.name == "k5")
+    results = bf.run_case(k5, repeats=1, max_states=8, slsqp_states=4, exact_states=8)
+    assert [r.backend for r in results] == list(k5.backends)
+    for r in results:
+        assert r.states == 8 and r.rows_total == 28
+        assert 0 < r.rows_sent_max <= r.rows_total
+        assert r.nonzero_status == 0
+        assert np.isfinite([r.p50_us, r.p99_us, r.mean_us]).all()
+        assert r.exact_max_du is not None and r.exact_max_du < 1e-6
+        assert r.slsqp_max_du is not None and r.slsqp_max_du < 1e-3  # SLSQP: default tolerances
+    lines = bf.table(results)
+    assert lines[0].startswith("| case |") and len(lines) == 2 + len(results)
+
+
+def test_benchmark_scenarios_are_valid_and_sized_as_documented():
+    bf = _load()
+    tree = bf.tree21_scenario()
+    assert tree.n == 21 and len(tree.edges) == 20
+    grid = bf.grid_scenario(100)
+    degree = np.bincount(grid.edges.ravel(), minlength=grid.n)
+    assert grid.n == 100 and degree.max() <= 4
+    allp = bf.allpairs_scenario(50)
+    assert allp.safety.oa_pairs == "all" and allp.safety.max_speed is not None
