@@ -16,30 +16,15 @@ are in :mod:`cbfmix.mocap_bridge.source`. Liveliness token ``Keys.alive("mocap",
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 from cbfmix.protocol import Keys, encode
 from cbfmix.scenario import load_scenario
+from cbfmix.signals import stop_on_signals
 
 SOURCES = ("sim",)  # "qualisys" later: a QueuedSource fed by qtm_rt in an asyncio thread
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """An event set by SIGTERM or SIGINT (handlers restored on exit); main thread only."""
-    ev = threading.Event()
-    old = {sig: signal.signal(sig, lambda *_: ev.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield ev
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

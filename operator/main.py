@@ -14,30 +14,16 @@ script`` plays ``human.input.script`` at that sim time; ``--input keyboard`` is 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager, nullcontext
+from contextlib import nullcontext
 from pathlib import Path
 
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
 from cbfmix.scenario import Keyboard, load_scenario
+from cbfmix.signals import stop_on_signals
 
 DEFAULT_RATE_HZ = 50.0
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """An event set by SIGTERM or SIGINT (handlers restored on exit); main thread only."""
-    ev = threading.Event()
-    old = {sig: signal.signal(sig, lambda *_: ev.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield ev
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

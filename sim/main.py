@@ -20,12 +20,8 @@ ends the process (exit 0), as do SIGTERM and SIGINT. Liveliness token ``Keys.ali
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +29,7 @@ from cbfmix.sim.plant import Plant
 
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
 from cbfmix.scenario import Scenario, load_scenario
+from cbfmix.signals import stop_on_signals
 
 DEFAULT_CMD_TIMEOUT = 0.25  # [s] wall
 MAX_LAG = 0.2  # [s] wall: further behind than this, the pacer rebases instead of bursting steps
@@ -123,24 +120,6 @@ class SimNode:
             "yaw": [float(x) for x in pl.yaw.ravel()],
             "extra": [float(x) for x in pl.extra_p.ravel()],
         }
-
-
-@contextmanager
-def stop_on_signals() -> Iterator[threading.Event]:
-    """An event set by SIGTERM or SIGINT (handlers restored on exit); main thread only."""
-    ev = threading.Event()
-    old = {}
-
-    def handler(signum, frame):  # noqa: ARG001
-        ev.set()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        old[sig] = signal.signal(sig, handler)
-    try:
-        yield ev
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
