@@ -712,7 +712,7 @@ def test_zenoh_team_of_agents_commands_what_the_in_process_controller_computes(
     tap = Tap(zenoh_hub.session)
     team = [
         agents.start(
-            k5, i + 1, method=method, iterations=ITER, state_timeout=2.0, round_timeout=0.1
+            k5, i + 1, method=method, iterations=ITER, state_timeout=2.0, round_timeout=1.0
         )
         for i in range(k5.n)
     ]

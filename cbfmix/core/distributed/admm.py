@@ -289,9 +289,6 @@ class AdmmSolver(EdgeSolver):
         self.iters += 1
         return self._up()
 
-    def residual(self) -> float:
-        return max(self._res.values(), default=0.0)
-
     def closing(self, inbox: list[Message]) -> list[Message]:
         self._accept(inbox)
         self.r += 1

@@ -304,6 +304,10 @@ class EdgeSolver:
                     self._acked[j] = a
                     self._hist[j] = {k: p for k, p in self._hist[j].items() if k >= a}
 
+    def residual(self) -> float:
+        """This robot's stopping measure (``_res`` is kept by each method)."""
+        return max(self._res.values(), default=0.0)
+
     def expected_senders(self) -> set[int]:
         """Who the next inbox should hold messages from: after an even step (begin, up rounds)
         the partners of the edges this robot owns send up; after an odd one (down rounds,
@@ -642,9 +646,6 @@ class DualSolver(EdgeSolver):
         self.u = self._primal()
         self.iters += 1
         return self._up()
-
-    def residual(self) -> float:
-        return max(self._res.values(), default=0.0)
 
     def closing(self, inbox: list[Message]) -> list[Message]:
         self._accept(inbox)
