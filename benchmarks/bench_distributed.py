@@ -35,7 +35,9 @@ SCENARIOS = {
     "s9_k3_huil": "K3 HuIL (S9)",
     "s13b_k21_tree": "21-robot tree (S13b)",
 }
-RUNS = [("half", None), ("consensus", None)] + [(m, k) for m in ("dual", "admm") for k in (1, 3, 10)]
+RUNS = [("half", None), ("consensus", None)] + [
+    (m, k) for m in ("dual", "admm") for k in (1, 3, 10)
+]
 
 
 def run_one(path: Path, method: str, k: int | None, duration: float, drop: float) -> dict:
@@ -62,26 +64,36 @@ def run_one(path: Path, method: str, k: int | None, duration: float, drop: float
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--quick", action="store_true", help="SML K5 HuIL only, 10 s")
-    ap.add_argument("--duration", type=float, default=None, help="sim seconds per run (default 30, quick 10)")
+    ap.add_argument(
+        "--duration", type=float, default=None, help="sim seconds per run (default 30, quick 10)"
+    )
     ap.add_argument("--drop", type=float, default=0.0, help="message loss probability")
     ap.add_argument("--scenario", action="append", default=None, help="scenario stem (repeatable)")
     args = ap.parse_args(argv)
     names = args.scenario or (["s6_sml_k5_huil"] if args.quick else list(SCENARIOS))
     duration = args.duration or (10.0 if args.quick else 30.0)
+    from importlib.metadata import version
+
     import numpy
     import piqp  # noqa: F401
 
-    from importlib.metadata import version
-
-    print(f"# distributed methods vs centralized ({platform.processor() or platform.machine()}, "
-          f"{__import__('os').cpu_count()} cores, python {platform.python_version()}, "
-          f"numpy {numpy.__version__}, piqp {version('piqp')})")
-    print(f"# closed loop, {duration:g} s per run, drop {args.drop:g}; gap = max_i |u_i - u_central_i| per tick")
+    print(
+        f"# distributed methods vs centralized ({platform.processor() or platform.machine()}, "
+        f"{__import__('os').cpu_count()} cores, python {platform.python_version()}, "
+        f"numpy {numpy.__version__}, piqp {version('piqp')})"
+    )
+    print(
+        f"# closed loop, {duration:g} s per run, drop {args.drop:g}; gap = max_i |u_i - u_central_i| per tick"
+    )
     print()
-    print("| scenario | method | K | gap max | gap p50 | iters p50 | msgs/robot/tick p50 (max) "
-          "| bytes/robot/tick p50 (max) | violations | fallbacks | compute/robot/tick p50 (p99) [us] |")
+    print(
+        "| scenario | method | K | gap max | gap p50 | iters p50 | msgs/robot/tick p50 (max) "
+        "| bytes/robot/tick p50 (max) | violations | fallbacks | compute/robot/tick p50 (p99) [us] |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         path = ROOT / "config" / "scenarios" / f"{name}.yaml"
