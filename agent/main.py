@@ -10,9 +10,9 @@ next deadline.
 
 Start-up: publishers, then subscribers, then the liveliness token ``{ns}/alive/agent/{id}``,
 so a process that sees the token knows the agent is subscribed. Shutdown (SIGINT, SIGTERM,
-an exception, or :meth:`ZenohAgent.stop` from a test): the zero command first (the process
-that owns the actuators owns the fail-safe), then the token is undeclared and the session
-closed. A clean signal stop exits 0.
+the ``--parent-pid`` process gone, an exception, or :meth:`ZenohAgent.stop` from a test): the
+zero command first (the process that owns the actuators owns the fail-safe), then the token
+is undeclared and the session closed. A clean signal stop exits 0.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from cbfmix.agent.node import (
     AgentNode,
 )
 
-from cbfmix import transport
+from cbfmix import signals, transport
 from cbfmix.protocol import Keys
 from cbfmix.scenario import load_scenario
 
@@ -261,11 +261,20 @@ def run(args: argparse.Namespace) -> int:
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):
             old[sig] = signal.signal(sig, lambda *_: agent.stop())
+    # --parent-pid: the parent's exit stops the agent as SIGTERM does (cbfmix.signals)
+    watch = signals.watch_parent(
+        args.parent_pid,
+        agent.stop,
+        exit_after=signals.PARENT_GRACE,
+        name=f"cbfmix agent {args.robot}",
+    )
     try:
         return agent.serve()
     except Exception:  # noqa: BLE001 - report, but the session is already closed
         traceback.print_exc()
         return 1
     finally:
+        if watch is not None:
+            watch.cancel()
         for sig, h in old.items():
             signal.signal(sig, h)

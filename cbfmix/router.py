@@ -2,18 +2,17 @@
 
 Routes peers and clients (pub/sub and liveliness) between its listen endpoints (default
 ``tcp/127.0.0.1:7447``; multicast scouting off). It declares ``Keys.alive("router", 0)``, prints
-``cbfmix router: listening on ...`` once the session is open, runs until SIGINT or SIGTERM,
-closes its session and exits 0.
+``cbfmix router: listening on ...`` once the session is open, runs until SIGINT or SIGTERM
+(or, with ``--parent-pid PID``, until that process is gone), closes its session and exits 0.
 """
 
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 
 from cbfmix.protocol import Keys
+from cbfmix.signals import stop_on_signals
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
@@ -40,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="a Zenoh JSON5 config file (overrides the flags)",
     )
+    from cbfmix.transport import add_parent_pid_argument
+
+    add_parent_pid_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -51,12 +53,11 @@ def run(args: argparse.Namespace) -> int:
     conf = transport.make_config(
         mode="router", listen=listen, connect=args.connect or [], config_file=args.zenoh_config
     )
-    stop = threading.Event()
-    old = {
-        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)
-    }
     try:
-        with transport.open_session(conf) as session:
+        with (
+            stop_on_signals(args.parent_pid, name="cbfmix router") as stop,
+            transport.open_session(conf) as session,
+        ):
             token = session.liveliness().declare_token(Keys(args.namespace).alive("router", 0))
             print(f"cbfmix router: listening on {', '.join(listen)}", file=sys.stderr, flush=True)
             try:
@@ -70,8 +71,5 @@ def run(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    finally:
-        for sig, h in old.items():
-            signal.signal(sig, h)
     print("cbfmix router: stopped", file=sys.stderr, flush=True)
     return 0

@@ -14,8 +14,12 @@ first, the router last), SIGKILL after a grace period, every child reaped, withi
 same shutdown runs on Ctrl-C / SIGTERM and when a child exits early (the launcher names it,
 its exit code and the last lines of its log, and exits non-zero; ``--after-failure S`` keeps
 the others running and recorded S seconds first). The simulator gets ``--cmd-timeout`` of two
-control periods (see ``CMD_TIMEOUT_PERIODS``). A launcher killed with SIGKILL cannot clean
-up: its children then run on until stopped (``--pids-file`` lists them).
+control periods (see ``CMD_TIMEOUT_PERIODS``). Every child also gets ``--parent-pid`` (the
+launcher's pid): a launcher killed with SIGKILL cannot clean up, so each child watches it and
+stops as on SIGTERM (zero command, token undeclared, session closed) within about 0.5 s of
+its death, exiting hard 3 s later if that hangs (:mod:`cbfmix.signals`). The ``--rerun
+serve`` viewer (the ``rerun`` binary) has no such flag and outlives a SIGKILLed launcher
+(``--pids-file`` lists it).
 
 While it runs it collects the run from the Zenoh traffic (truth, commands, telemetry, human
 commands) and builds the foundation record (:class:`cbfmix.record.Record`) at control ticks:
@@ -762,6 +766,7 @@ class Launcher:
 
         url = self.server.grpc_url if self.server is not None else None
         out = [
+            *self._parent(),
             "--connect",
             self.endpoint,
             "--namespace",
@@ -774,6 +779,11 @@ class Launcher:
         if self.zenoh_file is not None:
             out += ["--zenoh-config", str(self.zenoh_file)]
         return out
+
+    def _parent(self) -> list[str]:
+        """``--parent-pid`` for every child: each stops cleanly once this launcher is gone, even
+        killed with SIGKILL (:mod:`cbfmix.signals`); a launcher that can clean up still does."""
+        return ["--parent-pid", str(os.getpid())]
 
     def _zenoh_config(self) -> Path | None:
         """Client mode: a JSON5 config for every child (the processes have no mode flag)."""
@@ -791,7 +801,7 @@ class Launcher:
                 "router",
                 "router",
                 0,
-                ["router", "--listen", self.endpoint, "--namespace", self.keys.ns],
+                ["router", "--listen", self.endpoint, "--namespace", self.keys.ns, *self._parent()],
                 d / "router.log",
             )
         ]

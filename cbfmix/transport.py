@@ -8,6 +8,7 @@ leaked one, because a process with an open session and a callback subscriber han
 
 from __future__ import annotations
 
+import argparse
 import atexit
 import json
 import socket
@@ -111,9 +112,44 @@ def add_common_arguments(p) -> None:
         "--listen", action="append", default=None, metavar="ENDPOINT",
         help="Zenoh endpoint to listen on (repeatable; default tcp/127.0.0.1:0)",
     )  # fmt: skip
-    p.add_argument("--zenoh-config", default=None, metavar="FILE", help="a Zenoh JSON5 config file (overrides the flags)")
-    p.add_argument("--rerun", default="off", metavar="off|save:FILE|connect:URL", help="log to Rerun (default off)")
-    p.add_argument("--recording-id", default=None, help="Rerun recording id shared by a run's processes")
+    p.add_argument(
+        "--zenoh-config",
+        default=None,
+        metavar="FILE",
+        help="a Zenoh JSON5 config file (overrides the flags)",
+    )
+    p.add_argument(
+        "--rerun",
+        default="off",
+        metavar="off|save:FILE|connect:URL",
+        help="log to Rerun (default off)",
+    )
+    p.add_argument(
+        "--recording-id", default=None, help="Rerun recording id shared by a run's processes"
+    )
+    add_parent_pid_argument(p)
+
+
+def _pid(text: str) -> int:
+    try:
+        pid = int(text)
+    except ValueError:
+        pid = 0
+    if pid <= 0:
+        raise argparse.ArgumentTypeError(f"must be a process id (an integer > 0), got {text!r}")
+    return pid
+
+
+def add_parent_pid_argument(p) -> None:
+    """``--parent-pid PID``: stop cleanly once that process is gone (see :mod:`cbfmix.signals`).
+
+    Every process command takes it (through :func:`add_common_arguments`, the router directly);
+    ``cbfmix swarm`` passes its own pid so that no child outlives a killed launcher.
+    """
+    p.add_argument(
+        "--parent-pid", type=_pid, default=None, metavar="PID",
+        help="stop cleanly (as on SIGTERM) once process PID is gone (default: never)",
+    )  # fmt: skip
 
 
 def session_config(args, *, mode: str = "peer") -> zenoh.Config:

@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     )
     published = 0
     with (
-        stop_on_signals() as stop,
+        stop_on_signals(args.parent_pid, name="cbfmix mocap") as stop,
         transport.open_session(transport.session_config(args)) as session,
     ):
         source = SimSource(session, keys, scn)

@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     tty_out = sys.stderr.isatty()
     seq = 0
     with (
-        stop_on_signals() as stop,
+        stop_on_signals(args.parent_pid, name="cbfmix operator") as stop,
         transport.open_session(transport.session_config(args)) as session,
     ):
         pub = session.declare_publisher(keys.human(rid))

@@ -175,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         end_step = int(round(args.duration * scn.sim.rate_hz))
     rebased = 0
     with (
-        stop_on_signals() as stop,
+        stop_on_signals(args.parent_pid, name="cbfmix sim") as stop,
         transport.open_session(transport.session_config(args)) as session,
     ):
         # channel handlers: no Python callback threads; the paced loop drains them every step

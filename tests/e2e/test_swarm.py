@@ -411,7 +411,59 @@ def test_sigint_stops_the_swarm_within_2_s_exits_130_and_leaves_no_process(
     assert "scenario k5_huil  method half" in la.stdout()  # the partial run is summarised
 
 
+ORPHAN_GONE_WITHIN = 5.0  # [s] each child polls its parent every 0.2 s, then stops cleanly
+
+
+def test_sigkilled_launcher_leaves_no_process_every_child_stops_cleanly_by_itself(
+    tmp_path, scratch_env, launches
+):
+    """SIGKILL cannot be caught: the children notice the launcher is gone (``--parent-pid``)
+    and stop on their own normal path (no hard exit), all within a few seconds."""
+    la = Launch(tmp_path, str(K5), "--method", "half", "--duration", "30", env=scratch_env)
+    launches.append(la)
+    la.wait_for("running")
+    pids = la.all_pids()
+    assert len(pids) == 9, la.pids()  # router, sim, mocap, operator, 5 agents
+    os.kill(la.proc.pid, signal.SIGKILL)  # the launcher only: every child has its own group
+    la.proc.wait(10)
+    t_kill = time.monotonic()
+
+    def alive() -> list[int]:
+        out = []
+        for pid in pids:
+            try:
+                if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                    out.append(pid)
+            except psutil.NoSuchProcess:
+                pass
+        return out
+
+    while alive() and time.monotonic() - t_kill < ORPHAN_GONE_WITHIN:
+        time.sleep(0.05)
+    assert alive() == [], f"still running {time.monotonic() - t_kill:.1f} s after the kill"
+    assert survivors(la) == []
+    for log in sorted((tmp_path / "logs").glob("*.log")):
+        text = log.read_text(errors="replace")
+        assert f"parent process {la.proc.pid} is gone: stopping" in text, (log.name, text[-2000:])
+        assert "after the parent's exit: exiting" not in text, (log.name, text[-2000:])
+    logs = {f.name: f.read_text(errors="replace") for f in (tmp_path / "logs").glob("*.log")}
+    assert "cbfmix router: stopped" in logs["router.log"]
+    assert "cbfmix sim: stopped at" in logs["sim.log"]
+
+
 # ------------------------------------------------------------------ pieces without processes
+
+
+def test_the_launcher_gives_every_child_its_pid_as_parent_pid(tmp_path):
+    from cbfmix.cli import build_parser
+    from cbfmix.swarm import Launcher
+
+    args = build_parser("swarm").parse_args(["swarm", str(K5), "--log-dir", str(tmp_path)])
+    kids = Launcher(args)._plan()
+    assert {c.kind for c in kids} == {"router", "sim", "operator", "agent", "mocap"}
+    for c in kids:
+        i = c.argv.index("--parent-pid")
+        assert c.argv[i + 1] == str(os.getpid()), c.argv
 
 
 def test_rerun_sinks_parse_and_children_get_their_own_sink():
