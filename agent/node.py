@@ -19,7 +19,8 @@ fell behind jumps to the newest clock):
    DEGRADED, no solver messages this tick (see docs/protocol.md for why); a formation-only
    neighbour missing only loses its formation term (status DEGRADED if otherwise OK);
 4. the solver's tick protocol exactly as :class:`cbfmix.team.DistributedController` runs it:
-   ``begin``, ``phases`` x K ``round``, ``closing``, ``finish``; the inbox of step s holds the
+   ``begin``, ``phases`` x K ``round``, ``closings`` x ``closing``, ``finish``; the inbox of
+   step s holds the
    messages of this tick with round <= s - 1 not delivered yet; a step starts as soon as every
    expected sender is known to be past round s - 1 (or at tick > k), else at its deadline;
 5. publish the command (world frame, ``wz = -yaw``) and then the telemetry.
@@ -149,10 +150,10 @@ class AgentNode:
         self.view = robot_view(scenario, self.i, **opts)
         self.solver = SOLVERS[method](self.view, **opts)
         phases = int(getattr(self.solver, "phases", 0))
-        self.plan = (["round"] * (phases * self.iterations) if phases else []) + [
-            "closing",
-            "finish",
-        ]
+        closings = int(getattr(self.solver, "closings", 1))
+        self.plan = (["round"] * (phases * self.iterations) if phases else []) + (
+            ["closing"] * closings + ["finish"]
+        )
         self._expected_fn = getattr(self.solver, "expected_senders", None)
         # a solver that declares it handles a missing coupling neighbour conservatively itself
         # gets the observation without it; every other one makes the robot stop (DEGRADED)

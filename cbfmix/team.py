@@ -45,7 +45,9 @@ class DistributedController:
     ):
         _load_methods()
         if method not in SOLVERS:
-            raise CbfmixError(f"unknown distributed method {method!r} (available: {', '.join(sorted(SOLVERS))})")
+            raise CbfmixError(
+                f"unknown distributed method {method!r} (available: {', '.join(sorted(SOLVERS))})"
+            )
         self.scenario = scenario
         self.name = method
         opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
@@ -105,8 +107,9 @@ class DistributedController:
                 done += 1
                 if self.tol is not None and max(s.residual() for s in self.solvers) < self.tol:
                     break
-        inb = bus.deliver([m for o in outs for m in o])
-        outs = each(lambda i, s, inb=inb: s.closing(inb[i]))
+        for _ in range(int(getattr(self.solvers[0], "closings", 1))):
+            inb = bus.deliver([m for o in outs for m in o])
+            outs = each(lambda i, s, inb=inb: s.closing(inb[i]))
         inb = bus.deliver([m for o in outs for m in o])
         res = each(lambda i, s, inb=inb: s.finish(inb[i]))
         wall = time.perf_counter() - t0

@@ -54,7 +54,9 @@ def _reachable(obj, seen=None, depth=0):
             if hasattr(obj, slot):
                 children.append(getattr(obj, slot))
     for c in children:
-        if type(c).__module__.startswith(("piqp", "builtins")) and not isinstance(c, (dict, list, tuple, set)):
+        if type(c).__module__.startswith(("piqp", "builtins")) and not isinstance(
+            c, (dict, list, tuple, set)
+        ):
             continue
         _reachable(c, seen, depth + 1)
     return seen
@@ -83,8 +85,12 @@ def test_solvers_reach_no_scenario_and_no_other_solver(method):
         objs = _reachable(s)
         for o in objs.values():
             assert not isinstance(o, Scenario), f"robot {i + 1}'s solver reaches the whole scenario"
-            assert not isinstance(o, RowBuilder), f"robot {i + 1}'s solver holds a team-wide row builder"
-            assert not isinstance(o, DistributedController), f"robot {i + 1}'s solver reaches the team"
+            assert not isinstance(o, RowBuilder), (
+                f"robot {i + 1}'s solver holds a team-wide row builder"
+            )
+            assert not isinstance(o, DistributedController), (
+                f"robot {i + 1}'s solver reaches the team"
+            )
             if o is not s and type(o) is type(s):
                 pytest.fail(f"robot {i + 1}'s solver reaches another robot's solver")
 
@@ -100,7 +106,13 @@ def test_a_view_holds_nothing_about_non_neighbours():
         "safety": {"alpha": 1.0, "communication": {"radius": 3.0}, "collision": {"radius": 0.9}},
         "control": {"rate_hz": 50}, "sim": {"rate_hz": 200, "duration_s": 1},
     }  # fmt: skip
-    d2 = {**d, "formation": {**d["formation"], "shape": [*d["formation"]["shape"][:3], [7.0, 7.0], [2, -2]]}}
+    d2 = {
+        **d,
+        "formation": {
+            **d["formation"],
+            "shape": [*d["formation"]["shape"][:3], [7.0, 7.0], [2, -2]],
+        },
+    }
     a, b = robot_view(parse_scenario(d), 0), robot_view(parse_scenario(d2), 0)
     for f in dataclasses.fields(a):
         va, vb = getattr(a, f.name), getattr(b, f.name)
@@ -141,9 +153,11 @@ def test_a_solver_is_a_function_of_its_view_observation_and_inbox(method):
         solo = SOLVERS[method](robot_view(scn, i, **{}), **{})
         for k, (obs, rounds) in enumerate(logs):
             solo.begin(obs[i])
-            for r in rounds[:-2]:
+            nc = int(getattr(solo, "closings", 1))
+            for r in rounds[: -1 - nc]:
                 solo.round(r[i])
-            solo.closing(rounds[-2][i])
+            for r in rounds[-1 - nc : -1]:
+                solo.closing(r[i])
             res = solo.finish(rounds[-1][i])
             np.testing.assert_array_equal(res.u, outs[k].u[i])
 
@@ -154,7 +168,14 @@ def test_a_solver_is_a_function_of_its_view_observation_and_inbox(method):
 vec = st.tuples(st.floats(-5, 5), st.floats(-5, 5)).map(np.array)
 
 
-@given(b=st.floats(-20, 20), gi=vec, gj=vec, wi=vec, wj=vec, vmax=st.one_of(st.none(), st.floats(0.1, 3)))
+@given(
+    b=st.floats(-20, 20),
+    gi=vec,
+    gj=vec,
+    wi=vec,
+    wj=vec,
+    vmax=st.one_of(st.none(), st.floats(0.1, 3)),
+)
 @settings(max_examples=300)
 def test_budget_split_adds_up_and_a_missing_budget_is_never_larger(b, gi, gj, wi, wj, vmax):
     ci, cj = budgets.split(b, gi, gj, wi, wj, vmax)

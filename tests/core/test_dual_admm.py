@@ -127,13 +127,13 @@ def test_run_to_a_tight_tolerance_both_methods_match_the_centralized_qp(method):
 
 # ----------------------------------------------------------------- certification
 
-# Surveyed on random_team seeds 0..39, K in (1, 3, 10), drop in (0, 0.2), two ticks each:
-# on 24 states every certified QP was feasible and every row held, for both methods (a
-# sample of them is SAFE_SEEDS); on 2 (5, 36) some robot reported UNCERTIFIED but no row was
-# violated; on 14 (0, 3, 11, 12, 16, 18, 21, 22, 26, 29, 32, 37, 38, 39: congested, many
-# active OA rows, robots pinned against the speed box or outside the safe set) an
-# unconverged proposal made some robot's certified QP infeasible and rows were violated, each
-# time next to a robot that reported UNCERTIFIED; never silently.
+# Surveyed on random_team seeds 0..39, K in (1, 3, 10), drop in (0, 0.2), two ticks each.
+# Before the settle step (one closing exchange only), 14 states had violated rows, always
+# next to a robot that reported UNCERTIFIED (congested teams with many active OA rows, robots
+# pinned against the speed box or outside the safe set, where an unconverged proposal asks a
+# robot for contradictory moves). With the settle step (the deficit is handed to the partner)
+# 5 states still violate lossless (0, 3, 32, 38, 39: both endpoints of an edge short) and 8
+# with 20 % loss, never silently. SAFE_SEEDS certify without any fallback.
 SAFE_SEEDS = (1, 6, 7, 14, 17, 20, 23, 24, 27, 35)
 OTHER_SEEDS = (5, 11, 12, 21, 36, 37)
 
@@ -162,6 +162,33 @@ def test_certified_commands_satisfy_every_row_at_any_k_and_under_loss(method):
                         )
                     if drop == 0.0:
                         assert int(Status.DEGRADED) not in out.status
+
+
+HANDOVER_SEEDS = (16, 21, 37)  # one unconverged step leaves a hub's certified QP infeasible
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_the_settle_step_hands_a_budget_deficit_to_the_partner(method, monkeypatch):
+    """A robot whose certified QP is infeasible hands its shortfall over and the partner
+    absorbs it: every row holds. Without the settle exchange the same states violate rows."""
+    from cbfmix.core.distributed.dual import EdgeSolver
+
+    def run(seed):
+        scn, p, extra, uh, u_ref = _state(seed)
+        rows = RowBuilder(scn).build(p, extra)
+        ctl = DistributedController(scn, method, iterations=1, bus_seed=seed)
+        out = ctl.tick(0, 0.0, p, extra, uh, u_ref)
+        handed = [s.id for s in ctl.solvers if s._stage1 is not None and s._stage1[1] != 0]
+        return rows.lhs(out.u), out.status, handed
+
+    for seed in HANDOVER_SEEDS:
+        lhs, status, handed = run(seed)
+        assert handed, f"seed {seed}: no robot handed a deficit over"
+        assert (lhs >= -1e-6).all(), f"seed {seed}: min row {lhs.min():.2e}"
+        assert all(int(status[i]) == Status.UNCERTIFIED for i in handed)
+    monkeypatch.setattr(EdgeSolver, "closings", property(lambda self: 1))
+    worse = [seed for seed in HANDOVER_SEEDS if (run(seed)[0] < -1e-6).any()]
+    assert worse == list(HANDOVER_SEEDS), "without the settle step these states violate"
 
 
 def _pair_scenario():

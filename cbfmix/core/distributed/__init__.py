@@ -7,7 +7,8 @@ in the agent process:
 1. ``begin(obs) -> messages``: start a control tick from the robot's own observation;
 2. ``phases`` times per iteration, up to K iterations: ``round(inbox) -> messages``;
    ``residual()`` is this robot's stopping measure after each iteration;
-3. ``closing(inbox) -> messages``: the last exchange (certification budgets, consensus c);
+3. ``closings`` times (default 1) ``closing(inbox) -> messages``: the last exchanges
+   (certification budgets and the settle step's deficits, consensus c);
 4. ``finish(inbox) -> LocalResult``: the command and its status.
 
 ``expected_senders()`` names the neighbours whose messages the next inbox should hold, so a

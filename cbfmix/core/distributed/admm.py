@@ -289,7 +289,7 @@ class AdmmSolver(EdgeSolver):
         self.iters += 1
         return self._up()
 
-    def closing(self, inbox: list[Message]) -> list[Message]:
+    def _close(self, inbox: list[Message]) -> list[Message]:
         self._accept(inbox)
         self.r += 1
         out = []
@@ -308,12 +308,16 @@ class AdmmSolver(EdgeSolver):
                 out.append(self._msg(self.CERT, j, data))
         return out
 
+    def _closing_data(self) -> None:
+        for j in self._others:
+            self._take_down(j, self.CERT)
+
     def finish(self, inbox: list[Message]) -> LocalResult:
         assert self.obs is not None, "begin() first"
         self._accept(inbox)
         self.r += 1
-        for j in self._others:
-            self._take_down(j, self.CERT)
+        if not self.certify:
+            self._closing_data()
         out = self._result(self.residual())
         for j in self.edges:  # an edge silent for the whole tick: reset its ADMM state
             if j not in self._heard:

@@ -62,6 +62,9 @@ from cbfmix.core.distributed.view import (
 )
 from cbfmix.core.status import Status
 
+HANDOVER_PRICE = (
+    1e3  # settle step: price per unit of budget shortfall per |g| (individual rows 1e8)
+)
 LAMBDA_MAX = 1e9  # multipliers are capped: an infeasible QP makes them diverge
 EXACT_TOL = 1e-9  # exact_2d: absolute feasibility tolerance of a candidate (plus 1e-12 relative)
 INF = float("inf")
@@ -213,7 +216,7 @@ class EdgeSolver:
     """
 
     phases = 2
-    UP, DOWN, CERT = "up", "dn", "ct"
+    UP, DOWN, CERT, SETTLE = "up", "dn", "ct", "sd"
 
     def __init__(self, view: RobotView, *, certify: bool = True, **_: object):
         self.view = view
@@ -251,7 +254,9 @@ class EdgeSolver:
         self.tick = obs.tick
         self.r = 0
         self.iters = 0
-        self._got = {self.UP: {}, self.DOWN: {}, self.CERT: {}}
+        self._got = {self.UP: {}, self.DOWN: {}, self.CERT: {}, self.SETTLE: {}}
+        self._closed = False
+        self._stage1 = None
         self._heard = set()
         self._budget = {}
         self.u_nom, self.u_ref = reference(self.view, obs)
@@ -308,10 +313,30 @@ class EdgeSolver:
         """This robot's stopping measure (``_res`` is kept by each method)."""
         return max(self._res.values(), default=0.0)
 
+    @property
+    def closings(self) -> int:
+        """How many closing steps a tick has: budgets, then (with certification) the settle
+        exchange of deficits."""
+        return 2 if self.certify else 1
+
+    def closing(self, inbox: list[Message]) -> list[Message]:
+        """The first call ends the iterations (:meth:`_close`, each method's own); with
+        certification the second is the settle exchange (:meth:`_settle`)."""
+        if self._closed and self.certify:
+            return self._settle(inbox)
+        self._closed = True
+        return self._close(inbox)
+
+    def _close(self, inbox: list[Message]) -> list[Message]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
     def expected_senders(self) -> set[int]:
         """Who the next inbox should hold messages from: after an even step (begin, up rounds)
         the partners of the edges this robot owns send up; after an odd one (down rounds,
-        closing) the owners of the other edges send down."""
+        closing) the owners of the other edges send down; after the settle step every
+        partner sends its deficits."""
+        if self._stage1 is not None:
+            return set(self.edges)
         return set(self._owned) if self.r % 2 == 0 else set(self._others)
 
     def _latest(self, kind: str, j: int) -> tuple[dict | None, bool]:
@@ -450,38 +475,139 @@ class EdgeSolver:
 
     # ------------------------------------------------------------------ result
 
-    def _certified(self) -> tuple[np.ndarray, int, dict]:
-        """The final local QP with this robot's budgets (see the class docstring)."""
-        G = [self.G_ind]
-        b = [self.b_ind]
-        fam = [self.f_ind]
+    def _budgets(self) -> tuple[dict[int, list[float]], list[int]]:
+        """This robot's budget per incident edge row, and the partners whose budget is missing."""
+        out: dict[int, list[float]] = {}
         missing: list[int] = []
-        for j, rows in self.edges.items():
+        for j in self.edges:
             if self.view.owns(j):
                 if j not in self._budget:  # closing() was skipped
                     self._certify_edge(j)
-                cs = self._budget[j]
+                out[j] = list(self._budget[j])
             else:
-                cs, received = self._partner_budget(j)
+                out[j], received = self._partner_budget(j)
                 if not received:
                     missing.append(j)
+        return out, missing
+
+    def _stack(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows of the certified local QP: individual rows, then ``g_self.u + c >= 0`` per
+        edge row (the speed box is the QP's bound)."""
+        G, b, fam = [self.G_ind], [self.b_ind], [self.f_ind]
+        for j, rows in self.edges.items():
             G.append(np.array([r.g_self for r in rows]))
-            b.append(np.array(cs, dtype=float))
+            b.append(np.array(cs[j], dtype=float))
             fam.append(np.array([r.family for r in rows], dtype=int))
-        u, st = self._solve(
-            self.u_ref, np.vstack(G), np.concatenate(b), np.concatenate(fam).astype(int), self.w
+        return np.vstack(G), np.concatenate(b), np.concatenate(fam).astype(int)
+
+    def _solve_budgets(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, int]:
+        """The certified local QP; if it is infeasible, a command that misses the budgets so
+        the shortfall can be handed to the partners: an L1-priced relaxation (per unit |g|) of
+        the budget rows, with the individual rows priced 10^5 times higher (kept whenever they
+        can be) and the speed box kept. L1 concentrates the shortfall on few
+        edges, which leaves the other partners alone; on the congested random teams of the
+        tests it left half as many violated rows as the minimax relaxation
+        (:func:`least_violation`)."""
+        G, b, fam = self._stack(cs)
+        u, st = self._solve(self.u_ref, G, b, fam, self.w)
+        if st != Status.OK and np.isfinite(self.u_ref).all():
+            gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
+            soft = np.zeros(len(b), dtype=bool)
+            soft[len(self.b_ind) :] = True  # the budget rows
+            sol = self.qp.relaxed(
+                self.u_ref, G, b, np.where(soft, HANDOVER_PRICE, 1e8) / gn, self.w
+            )
+            x = sol.u if sol.status != Status.STOPPED else None
+            if x is not None and self._individual_ok(x):
+                return np.asarray(x, dtype=float), int(Status.RELAXED)
+        return np.asarray(u, dtype=float), int(st)
+
+    def _deficits(self, u: np.ndarray, cs: dict[int, list[float]]) -> dict[int, list[float]]:
+        """Per edge row, how far ``u`` falls short of its budget (0 where it is met)."""
+        return {
+            j: [max(0.0, -float(r.g_self @ u + c)) for r, c in zip(rows, cs[j], strict=True)]
+            for j, rows in self.edges.items()
+        }
+
+    def _individual_ok(self, u: np.ndarray) -> bool:
+        return bool((self.G_ind @ u + self.b_ind >= -FEASIBILITY_TOL).all())
+
+    def _settle(self, inbox: list[Message], *, step: bool = True) -> list[Message]:
+        """Second closing step: solve the certified QP and hand any budget deficit over.
+
+        A robot whose certified QP is infeasible applies its relaxed solution and tells each
+        partner by how much it misses each shared row's budget (``d``, one float per row; zeros
+        when it meets them, so a partner never waits for a message that is not coming). The
+        partner tightens its own budget by that amount in :meth:`_settled`: the two local rows
+        still add up to the centralized row, now around the deficient robot's actual command.
+        """
+        if step:
+            self._accept(inbox)
+            self.r += 1
+        self._closing_data()
+        cs, missing = self._budgets()
+        u, st = self._solve_budgets(cs)
+        d = (
+            self._deficits(u, cs)
+            if st != Status.OK
+            else {j: [0.0] * len(r) for j, r in self.edges.items()}
         )
-        if st == Status.OK:
-            status = int(Status.DEGRADED) if missing else int(Status.OK)
-        elif st == Status.RELAXED:
-            status = int(Status.UNCERTIFIED)
+        self._stage1 = (u, st, cs, missing, d)
+        return [self._msg(self.SETTLE, j, {"d": d[j]}) for j in self.edges]
+
+    def _settled(self) -> tuple[np.ndarray, int, dict]:
+        """After the settle exchange: absorb the partners' deficits (see :meth:`_settle`).
+
+        Status: OK when this robot's certified QP (with the deficits it absorbed) is feasible
+        and it handed nothing over; UNCERTIFIED when it had to hand a deficit over or could not
+        absorb one (a row of this robot may then give way: never silent); DEGRADED when a
+        budget or a partner's deficit message is missing (the conservative rules applied).
+        A driver that skipped the settle step gets the same answer with every partner silent.
+        """
+        if self._stage1 is None:
+            self.r -= 1  # the closing data is of the step before this one
+            self._settle([], step=False)
+            self.r += 1
+        u, st, cs, missing, d_out = self._stage1
+        handed = any(x > FEASIBILITY_TOL for ds in d_out.values() for x in ds)
+        absorbed: dict[int, list[float]] = {}
+        silent: list[int] = []
+        for j, rows in self.edges.items():
+            data, _ = self._latest(self.SETTLE, j)
+            dj = None if data is None else _floats(data, "d", len(rows))
+            if dj is None:
+                silent.append(j)
+            elif any(x > 0.0 for x in dj):
+                absorbed[j] = dj
+        if absorbed:
+            tight = {
+                j: [
+                    c - max(0.0, x)
+                    for c, x in zip(cs[j], absorbed.get(j, [0.0] * len(cs[j])), strict=True)
+                ]
+                for j in cs
+            }
+            u, st = self._solve_budgets(tight)
+        if handed or st != Status.OK:
+            status = int(Status.UNCERTIFIED) if st in (Status.OK, Status.RELAXED) else st
+        elif missing or silent:
+            status = int(Status.DEGRADED)
         else:
-            status = st
-        return np.asarray(u, dtype=float), status, {"missing": missing, "max_slack": self.max_slack}
+            status = int(Status.OK)
+        info = {
+            "missing": missing + [j for j in silent if j not in missing],
+            "handed": handed,
+            "absorbed": sorted(absorbed),
+            "max_slack": self.max_slack,
+        }
+        return u, status, info
+
+    def _closing_data(self) -> None:
+        """Partner: take what the owners' closing messages carry (each method's own part)."""
 
     def _result(self, residual: float) -> LocalResult:
         if self.certify:
-            u, status, info = self._certified()
+            u, status, info = self._settled()
         else:
             u, status, info = np.array(self.u, dtype=float), self.inner_status, {}
         return LocalResult(
@@ -647,7 +773,7 @@ class DualSolver(EdgeSolver):
         self.iters += 1
         return self._up()
 
-    def closing(self, inbox: list[Message]) -> list[Message]:
+    def _close(self, inbox: list[Message]) -> list[Message]:
         self._accept(inbox)
         self.r += 1
         out = []
@@ -667,10 +793,14 @@ class DualSolver(EdgeSolver):
                 out.append(self._msg(self.CERT, j, data))
         return out
 
+    def _closing_data(self) -> None:
+        for j in self._others:
+            self._take(j, self.CERT)
+
     def finish(self, inbox: list[Message]) -> LocalResult:
         assert self.obs is not None, "begin() first"
         self._accept(inbox)
         self.r += 1
-        for j in self._others:
-            self._take(j, self.CERT)
+        if not self.certify:
+            self._closing_data()
         return self._result(self.residual())

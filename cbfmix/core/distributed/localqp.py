@@ -76,13 +76,29 @@ class LocalQP:
             self._solver.update(P=P, c=c, G=self._G, h_u=self._h)
         st = self._solver.solve()
         x = self._solver.result.x.copy()
-        if st == piqp.PIQP_SOLVED and np.isfinite(x).all() and (G @ x + b >= -FEASIBILITY_TOL).all():
+        if (
+            st == piqp.PIQP_SOLVED
+            and np.isfinite(x).all()
+            and (G @ x + b >= -FEASIBILITY_TOL).all()
+        ):
             return LocalSolution(x, int(Status.OK))
         return self._relaxed(u_ref, G, b, family, weight)
 
-    def _relaxed(self, u_ref, G, b, family, weight) -> LocalSolution:
+    def relaxed(
+        self,
+        u_ref: np.ndarray,
+        G: np.ndarray,
+        b: np.ndarray,
+        price: np.ndarray,
+        weight: float = 1.0,
+    ) -> LocalSolution:
+        """min w |u - u_ref|^2 + sum_r price_r s_r s.t. G u + b + s >= 0, s >= 0, the box."""
+        return self._relaxed(u_ref, G, b, None, weight, price=np.asarray(price, dtype=float))
+
+    def _relaxed(self, u_ref, G, b, family, weight, price=None) -> LocalSolution:
         m = len(b)
-        price = np.array([SLACK_PRICE[int(f)] for f in family])
+        if price is None:
+            price = np.array([SLACK_PRICE[int(f)] for f in family])
         P = np.diag(np.concatenate([[2.0 * weight, 2.0 * weight], np.zeros(m)]))
         c = np.concatenate([-2.0 * weight * u_ref, price])
         GG = np.hstack([-G, -np.eye(m)])
