@@ -14,7 +14,8 @@ class Status(IntEnum):
     STOPPED = 2  # no usable solution (relaxed QP failed too, or non-finite input): command zero
     STALE = 3  # the robot's own input (pose) is stale: command zero (used by agent processes)
     DEGRADED = 4  # distributed: a neighbour's message was missing; the conservative rule applied
-    UNCERTIFIED = 5  # distributed: the certification QP was infeasible; uncertified command kept
+    UNCERTIFIED = 5  # distributed: the certification QP was infeasible (its shortfall handed to
+    #                  the partners) or a partner's shortfall could not be absorbed
 
 
 DESCRIPTIONS = {
