@@ -6,12 +6,12 @@
 #   uniform random starts in [-7.5, 7.5]^2, 50 Hz, 30 s. docs/algorithms row S13b.
 # What you should see: from the random starts every CM row is far outside its safe set (h down
 #   to -193). The CBFs pull the tree together at rate alpha, and each CM row is counted from
-#   the tick it first reaches h >= 0 (all by t = 8.4 s). The diagonal arm edges (desired 2.83
-#   m) are held at the 2 m radius, which squeezes the K21, and the path edges (desired exactly
-#   2 m) settle a little shorter (1.80-1.97 m). While the human drives robot 21 round its
-#   rectangle, the lower arm is dragged along, with CM active on its edges (h < 0.02 on 36-40
-#   % of those ticks for edges 19-20 and 20-21). Min h (counted): cm -0.0045, oa 0.01. Filter
-#   active on 59 % of robot-ticks; no fallbacks.
+#   the tick it first reaches h >= 0 (all by t = 6.1 s). The diagonal arm edges (desired 2.83
+#   m) are held just inside the 2 m radius, which squeezes the K21, and the path edges
+#   (desired exactly 2 m) settle a little shorter. While the human drives robot 21 round its
+#   rectangle, the lower arm is dragged along, with CM active on its edges (h < 0.12 on 41-42
+#   % of the ticks after t = 5 s for edges 19-20 and 20-21). Min h (counted): cm 0.0002,
+#   oa 0.1003. Filter active on 60 % of robot-ticks; no fallbacks.
 # Deviations from the thesis:
 #   - Random starts are drawn once and written out, not drawn anew on every run. They come
 #     from this loop, which took the 60th draw:
@@ -21,15 +21,19 @@
 #           if scipy.spatial.distance.pdist(P).min() >= 1.1: break
 #     So no two robots start within the 1.1 m collision radius (closest pair 1.22 m).
 #     s13_k21_allpairs.yaml uses the same starts.
-#   - safety.margin 0.01, for two sampled-data reasons (docs/scenarios.md):
+#   - safety.margin 0.1, for two sampled-data reasons (docs/scenarios.md):
 #     (1) the four upper-arm edges (12-13 ... 15-16) want 2.83 m but are capped at 2 m, and
 #         they approach the boundary from outside; with the exact filter they never reach
 #         h >= 0 and are never counted;
 #     (2) while the human drags robot 21, edge 20-21 slides along its CM boundary with a
 #         tangential relative speed of about 0.8 m/s. The zero-order hold then dips h to
 #         about -dt v_t^2 / alpha = -0.014 (measured -0.0145, 40 violating ticks).
-#     Smallest power of ten that works: 0.001 still violates (min h cm -0.0135), 0.01 gives
-#     min h cm -0.0045. (0.005 would pass by only 0.0005, at -0.0095.)
+#     For the centralized filter 0.01 is enough (min h cm -0.0045; 0.001 still violates at
+#     -0.0135). The distributed methods (cbfmix simulate --method admm|dual) slide the arm
+#     faster: with 0.01, admm at K = 10 dips edges 14-15 and 15-16 to -0.046 (83 violating
+#     ticks, all with certified commands: a pure sampled-data dip). 0.1 is the smallest power
+#     of ten with zero violations for the centralized filter, admm at K = 1, 3, 10 and dual at
+#     K = 10 (dual at K = 1 and 3 still fails certification here: docs/distributed.md).
 #   - max_speed 10 m/s: the thesis simulators clipped each component to 10 after the filter
 #     (which breaks the CBF guarantee); here the same bound is inside the QP. It never binds
 #     in this run (peak 3.5 m/s).
@@ -48,7 +52,7 @@ safety:
   collision: {radius: 1.1, pairs: edges}
   max_speed: 10.0
   tolerance: 0.01
-  margin: 0.01
+  margin: 0.1
 human:
   robot: 21
   gain: 1.0
