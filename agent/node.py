@@ -15,14 +15,15 @@ fell behind jumps to the newest clock):
    stale: zero command, status STALE, no solver;
 2. publish its state (the position sample it uses), wait for the states of tick k of every
    neighbour (coupling and formation) until ``state_timeout``;
-3. a coupling neighbour (a CM or OA partner) whose state did not arrive: zero command, status
-   DEGRADED, no solver messages this tick (see docs/protocol.md for why); a formation-only
-   neighbour missing only loses its formation term (status DEGRADED if otherwise OK);
+3. a coupling neighbour (a CM or OA partner) whose state did not arrive: no solver rounds
+   (skip notices only, see docs/protocol.md for why) and the robust half split around its
+   newest state (a zero command without one), status DEGRADED; a formation-only neighbour
+   missing only loses its formation term (status DEGRADED if otherwise OK);
 4. the solver's tick protocol exactly as :class:`cbfmix.team.DistributedController` runs it:
    ``begin``, ``phases`` x K ``round``, ``closings`` x ``closing``, ``finish``; the inbox of
-   step s holds the
-   messages of this tick with round <= s - 1 not delivered yet; a step starts as soon as every
-   expected sender is known to be past round s - 1 (or at tick > k), else at its deadline;
+   step s holds the messages of this tick with round <= s - 1 not delivered yet; a step
+   starts as soon as every expected sender is known to be past round s - 1 (or at tick > k),
+   else at its deadline;
 5. publish the command (world frame, ``wz = -yaw``) and then the telemetry.
 """
 
@@ -38,6 +39,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cbfmix.core import barriers as bar
+from cbfmix.core.distributed.half import robust_half_command
+from cbfmix.core.distributed.localqp import LocalQP
 from cbfmix.core.distributed.view import Message, Observation, local_rows, reference, robot_view
 from cbfmix.core.status import Status
 from cbfmix.errors import CbfmixError
@@ -187,6 +190,12 @@ class AgentNode:
         self.extra: dict[int, tuple[float, float, float]] = {}  # 0-based k -> (x, y, stamp)
         # per-tick stores (tick -> ...)
         self.states: dict[int, dict[int, tuple[float, float]]] = {}
+        # newest state per neighbour, whatever its tick: (tick, x, y, pose stamp), for the
+        # robust half split when a coupling neighbour's state of this tick is missing
+        self.last_state: dict[int, tuple[int, float, float, float]] = {}
+        # two mocap samples may each be off by 4 standard deviations
+        self.pos_allowance = 8.0 * float(scenario.mocap.get("noise_std", 0.0) or 0.0)
+        self._half_qp = LocalQP(self.view.max_speed)
         self.msgs: dict[int, list[Message]] = {}
         self.progress: dict[int, tuple[int, int]] = {}  # sender -> newest (tick, round) seen
         self.msg_cap = 16 * (len(self.peers) + 1) * (len(self.plan) + 1)
@@ -309,6 +318,9 @@ class AgentNode:
         if j not in self._peer_set:
             return  # a wildcard subscription sees every robot (and itself): not an error, not ours
         tick = int(msg["tick"])
+        old = self.last_state.get(j)
+        if old is None or tick > old[0]:
+            self.last_state[j] = (tick, float(msg["x"]), float(msg["y"]), float(msg["stamp"]))
         self._tick_window(tick, closed=self.phase != STATES)
         slot = self.states.setdefault(tick, {})
         if j in slot:
@@ -462,7 +474,7 @@ class AgentNode:
             extra_p=None if self.extra_p is None else self.extra_p.copy(),
         )
         if any(j in self.coupling for j in self.missing) and not self.partial_ok:
-            return self._finish(now, Status.DEGRADED, None, why="coupling neighbour state missing")
+            return self._sit_out(now)
         self.step_no = 0
         self._rounds_t0 = now
         out = self._solver_call(now, lambda: self.solver.begin(self.obs))
@@ -556,7 +568,38 @@ class AgentNode:
             )
         return out
 
-    def _finish(self, now: float, status: int, res, why: str | None = None) -> OUTPUT:
+    def _sit_out(self, now: float) -> OUTPUT:
+        """A coupling neighbour's state of this tick is missing: no solver rounds this tick
+        (the partners see the skip notices and keep at most half of every shared row), and the
+        robust half split (:func:`~cbfmix.core.distributed.half.robust_half_command`) around
+        the newest state of each missing neighbour, within its speed bound times the age plus
+        the pose-noise allowance. Without a usable state (none, older than the pose timeout, or
+        no speed box) the command is zero. Status DEGRADED."""
+        stale: dict[int, tuple[np.ndarray, float]] = {}
+        vmax = self.view.max_speed
+        for j in self.missing:
+            if j not in self.coupling:
+                continue
+            last = self.last_state.get(j)
+            age = None if last is None else self.stamp - last[3]
+            if vmax is None or age is None or not (0.0 <= age <= self.pose_timeout):
+                return self._finish(
+                    now, Status.DEGRADED, None, why="coupling neighbour state missing"
+                )
+            stale[j] = (np.array([last[1], last[2]]), float(vmax) * age + self.pos_allowance)
+        res = self._solver_call(
+            now, lambda: robust_half_command(self.view, self.obs, stale, self._half_qp)
+        )
+        if res is None:
+            return self._finish(now, Status.STOPPED, None, why=self._error, skip_rounds=True)
+        return self._finish(
+            now, int(res.status), res, why="coupling neighbour state missing: robust half split",
+            skip_rounds=True,
+        )  # fmt: skip
+
+    def _finish(
+        self, now: float, status: int, res, why: str | None = None, skip_rounds: bool = False
+    ) -> OUTPUT:
         """End tick k: the command now, telemetry on the next poll."""
         status = int(status)
         u = np.zeros(2)
@@ -581,7 +624,7 @@ class AgentNode:
         wz = -self.pose_used["yaw"] if acting else 0.0  # NEXUS heading hold; zero commands are 0
         moving = acting and (bool(u.any()) or wz != 0.0)
         wall = self.pose_used.get("wall") if self.obs is not None else None
-        skip = self._skip_notices() if (res is None and self._state_sent) else []
+        skip = self._skip_notices() if ((res is None or skip_rounds) and self._state_sent) else []
         self._state_sent = False
         self.phase = IDLE
         self._deadline = None

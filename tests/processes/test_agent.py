@@ -4,7 +4,8 @@ and as a real process.
 What must hold: per clock tick one command that equals what the same per-robot solver computes
 in-process (cbfmix.team.DistributedController on the same positions); malformed payloads are
 dropped, counted in telemetry and change nothing; a stale own pose commands zero (STALE); a
-coupling neighbour whose state is missing makes the robot command zero (DEGRADED); SIGTERM
+coupling neighbour whose state is missing makes the robot sit the rounds out and command the
+robust half split around that neighbour's newest state, or zero without one (DEGRADED); SIGTERM
 stops the process within 2 s with exit code 0, after a zero command.
 """
 
@@ -23,6 +24,7 @@ import numpy as np
 import pytest
 from cbfmix.agent.node import SKIP_ROUND, AgentNode
 
+from cbfmix.core.distributed.view import Observation
 from cbfmix.core.status import Status
 from cbfmix.errors import CbfmixError
 from cbfmix.protocol import Keys, decode, encode
@@ -271,6 +273,53 @@ def test_node_missing_coupling_neighbour_state_commands_zero_degraded_and_sends_
     assert (cmd["vx"], cmd["vy"], cmd["wz"], cmd["status"]) == (0.0, 0.0, 0.0, Status.DEGRADED)
     assert tel["missing"] == [3] and tel["status"] == Status.DEGRADED
     assert tel["u_ref"] != [0.0, 0.0], "the reference is still reported"
+
+
+@pytest.mark.parametrize("method", ["half", "admm"])
+def test_node_missing_state_after_a_known_one_moves_with_the_robust_half_split(k5, method):
+    """Robot 3's state of tick 1 is missing but its state of tick 0 is known: robot 2 sits the
+    rounds out (skip notices) and commands the robust half split, which keeps its half of both
+    rows of edge 2-3 wherever robot 3 can be after a tick at its speed bound."""
+    from cbfmix.core.distributed.view import local_rows
+
+    node = AgentNode(k5, 2, method=method, iterations=1, state_timeout=0.004)
+    # robots close enough to each other that CM 2-3 is tight-ish and the reference pulls
+    p0 = np.array(k5.start, dtype=float)
+    p0[2] = p0[1] + 0.92 * node.view.cm_radius * np.array([1.0, 0.0])
+    p1 = p0.copy()
+    node.ingest(*pose_msg(2, 0, *p0[1]), 0.0)
+    node.ingest(*clock_msg(0), 0.0)
+    for j in (1, 3, 4, 5):
+        node.ingest(*state_msg(j, 0, *p0[j - 1]), 0.0)
+    t = 0.0
+    while not of(drain(node, t), "/cmd"):  # tick 0: its rounds end at their deadlines
+        t += 1e-3
+        assert t < 0.05, "tick 0 did not end"
+    node.ingest(*pose_msg(2, 1, *p1[1]), 0.05)
+    node.ingest(*clock_msg(1), 0.05)
+    for j in (1, 4, 5):  # robot 3 is silent this tick
+        node.ingest(*state_msg(j, 1, *p1[j - 1]), 0.05)
+    drain(node, 0.05)
+    out = drain(node, 0.0541)
+    notices = [m for k, m in out if "/solver" in k]
+    assert notices and all(m["kind"] == "skip" and m["tick"] == 1 for m in notices)
+    (cmd,) = of(out, "/cmd")
+    (tel,) = of(out, "/telemetry")
+    assert cmd["status"] == Status.DEGRADED and tel["missing"] == [3]
+    u = np.array([cmd["vx"], cmd["vy"]])
+    assert np.abs(u).max() > 1e-3, "the robot keeps moving"
+    assert np.abs(u).max() <= node.view.max_speed + 1e-9
+    # robot 3 may be anywhere within max_speed * (1/RATE) of its last state
+    view, rng = node.view, np.random.default_rng(0)
+    delta = node.view.max_speed / RATE
+    for _ in range(200):
+        ang, rad = rng.uniform(0, 2 * np.pi), delta * np.sqrt(rng.uniform())
+        q = p1.copy()
+        q[2] = p0[2] + rad * np.array([np.cos(ang), np.sin(ang)])
+        obs = Observation(tick=1, t=1 / RATE, p=q[1], neighbours={j: q[j] for j in (0, 2, 3, 4)},
+                          u_human=None, extra_p=None)  # fmt: skip
+        for r in local_rows(view, obs).edges_with(2):
+            assert r.g_self @ u + 0.5 * r.b >= -1e-9, (r.family, r.g_self @ u + 0.5 * r.b)
 
 
 def test_node_formation_only_neighbour_missing_loses_its_term_but_keeps_moving():
