@@ -13,6 +13,11 @@ so a process that sees the token knows the agent is subscribed. Shutdown (SIGINT
 the ``--parent-pid`` process gone, an exception, or :meth:`ZenohAgent.stop` from a test): the
 zero command first (the process that owns the actuators owns the fail-safe), then the token
 is undeclared and the session closed. A clean signal stop exits 0.
+
+``--rerun save:FILE|connect:URL`` logs this agent's own series (barrier values, status,
+iterations, step and compute times, state waits) with :class:`cbfmix.viz.AgentLogger`, on a
+thread of its own and rate-limited (``--rerun-hz``), so the control loop never waits for it;
+``cbfmix swarm`` gives every agent the run's recording id and a sibling file or the server.
 """
 
 from __future__ import annotations
@@ -86,6 +91,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-certify", action="store_true", help="dual/admm: apply the raw iterate (for study)"
     )
+    p.add_argument(
+        "--rerun-hz", type=float, default=10.0, metavar="HZ",
+        help="with --rerun: at most this many tick reports per second (default 10)",
+    )  # fmt: skip
     transport.add_common_arguments(p)
 
 
@@ -250,11 +259,24 @@ def _inline(fn):
 
 def run(args: argparse.Namespace) -> int:
     node = build_node(args)
-    if args.rerun not in (None, "off"):
-        print(
-            f"cbfmix agent {args.robot}: --rerun is ignored by agents (see the telemetry key)",
-            file=sys.stderr,
-        )
+    from cbfmix import viz
+
+    try:
+        sink = viz.parse_sink(args.rerun)
+    except viz.VizError as exc:
+        print(f"cbfmix agent {args.robot}: {exc}", file=sys.stderr)
+        return 2
+    logger = None
+    if sink.enabled:
+        if sink.kind == "serve":
+            print(
+                f"cbfmix agent {args.robot}: --rerun serve: an agent logs with connect:URL",
+                file=sys.stderr,
+            )
+            return 2
+        rid = args.recording_id or f"cbfmix-agent-{args.robot}"
+        logger = viz.AgentLogger(sink, rid, args.robot, hz=args.rerun_hz)
+        node.on_telemetry = logger.submit
     sys.setswitchinterval(0.0005)  # stack-notes gotcha 8: callbacks wait less for the GIL
     agent = ZenohAgent(node, transport.session_config(args))
     old: dict[int, object] = {}
@@ -274,6 +296,8 @@ def run(args: argparse.Namespace) -> int:
         traceback.print_exc()
         return 1
     finally:
+        if logger is not None:
+            logger.close()
         if watch is not None:
             watch.cancel()
         for sig, h in old.items():

@@ -196,6 +196,7 @@ class AgentNode:
         # two mocap samples may each be off by 4 standard deviations
         self.pos_allowance = 8.0 * float(scenario.mocap.get("noise_std", 0.0) or 0.0)
         self._half_qp = LocalQP(self.view.max_speed)
+        self.on_telemetry: Callable[[dict], None] | None = None
         self.msgs: dict[int, list[Message]] = {}
         self.progress: dict[int, tuple[int, int]] = {}  # sender -> newest (tick, round) seen
         self.msg_cap = 16 * (len(self.peers) + 1) * (len(self.plan) + 1)
@@ -697,31 +698,30 @@ class AgentNode:
 
     def _telemetry_out(self, rep: TickReport) -> tuple:
         h = self.h_values() if rep.p is not None else {}
-        return (
-            self._k_tel,
-            encode(
-                "telemetry",
-                id=self.rid,
-                seq=self._next(self._k_tel),
-                stamp=float(self.stamp),
-                tick=rep.tick,
-                status=rep.status,
-                iterations=rep.iterations,
-                step_us=float(rep.step_us),
-                u=[float(x) for x in rep.u],
-                u_ref=[float(x) for x in rep.u_ref],
-                h=h,
-                dropped=self.drops.as_dict(),
-                missing=rep.missing,
-                timeouts=rep.timeouts,
-                late=rep.late,
-                waits_us=rep.waits_us,
-                compute_us=float(rep.compute_us),
-                skipped=self.skipped,
-                errors=self.errors,
-                method=self.method,
-            ),
+        fields = dict(
+            id=self.rid,
+            seq=self._next(self._k_tel),
+            stamp=float(self.stamp),
+            tick=rep.tick,
+            status=rep.status,
+            iterations=rep.iterations,
+            step_us=float(rep.step_us),
+            u=[float(x) for x in rep.u],
+            u_ref=[float(x) for x in rep.u_ref],
+            h=h,
+            dropped=self.drops.as_dict(),
+            missing=rep.missing,
+            timeouts=rep.timeouts,
+            late=rep.late,
+            waits_us=rep.waits_us,
+            compute_us=float(rep.compute_us),
+            skipped=self.skipped,
+            errors=self.errors,
+            method=self.method,
         )
+        if self.on_telemetry is not None:
+            self.on_telemetry(fields)  # e.g. the agent's Rerun logger (it only takes the dict)
+        return (self._k_tel, encode("telemetry", **fields))
 
     def h_values(self) -> dict[str, float]:
         """This robot's barrier values at the tick's observation, named as in records (h_names)."""

@@ -34,7 +34,10 @@ writes the record; ``summary.json`` adds ``processes`` (pids), ``latency_ms``,
 ``failure``.
 
 With ``--rerun`` the launcher logs the world view (:mod:`cbfmix.viz`) from the traffic it
-receives, at most ``--rerun-hz`` frames per second; every child gets the run's recording id.
+receives, at most ``--rerun-hz`` frames per second; every child gets the run's recording id
+and its own sink (``save:run.rrd`` -> ``run.agent-3.rrd`` per agent, ``serve`` -> the server's
+gRPC URL), and each agent logs its own series under ``agents/<id>/``. The simulator, mocap
+bridge and operator do not log: the launcher's world view already shows what they publish.
 
 Exit codes: 0 safe run, 1 a violation, 2 usage, 3 a process failed (exited early, never came
 up), 130 interrupted.

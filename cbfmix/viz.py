@@ -504,3 +504,104 @@ class WorldLogger:
             print(f"cbfmix: rerun disconnect failed: {exc}", file=sys.stderr)
         self.rec = None
         self.enabled = False
+
+
+class AgentLogger:
+    """One agent's own series, logged from its process (``cbfmix agent --rerun SINK``).
+
+    Entities, under ``agents/<id>/`` (timelines ``sim_time`` and ``tick``): ``h/<family>/...``
+    for each barrier row of this robot (the record's row name with ``/`` for ``:``:
+    ``h/cm/2-3``, ``h/arena/2/x_max``, ...),
+    ``u_dev`` (|u - u_ref|), ``status``, ``iterations``, ``step_ms`` (clock to command),
+    ``compute_ms`` (solver calls), ``state_wait_ms`` (waiting for the neighbours' states) and
+    ``late_rounds`` (solver steps that started at their deadline). The launcher's world view
+    shares the recording id, so a viewer shows both side by side.
+
+    Logging never runs on the control path: :meth:`submit` only hands the tick report to a
+    daemon thread through a one-slot mailbox (a newer report replaces an unlogged one), and the
+    thread logs at most ``hz`` reports per second of wall time.
+    """
+
+    def __init__(self, sink: Sink, recording_id: str, rid: int, *, hz: float = DEFAULT_HZ):
+        import threading
+
+        self.sink = sink
+        self.enabled = sink.enabled
+        self.rid = int(rid)
+        self.logged = 0
+        self.errors = 0
+        self.rec = None
+        if not self.enabled:
+            return
+        self.rr = __import__("rerun")
+        self.rec = open_stream(sink, recording_id)
+        self.limiter = RateLimiter(hz)
+        self._cond = threading.Condition()
+        self._slot: dict | None = None
+        self._stop = False
+        self._thread = threading.Thread(target=self._run, name=f"rerun-agent-{rid}", daemon=True)
+        self._thread.start()
+
+    def submit(self, report: dict) -> None:
+        """Hand over one tick's telemetry fields (a plain dict); never blocks on Rerun."""
+        if not self.enabled:
+            return
+        with self._cond:
+            self._slot = report
+            self._cond.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._slot is None and not self._stop:
+                    self._cond.wait()
+                if self._slot is None and self._stop:
+                    return
+                rep, self._slot = self._slot, None
+            if not self.limiter.due():
+                continue
+            try:
+                self._log(rep)
+                self.logged += 1
+            except Exception as exc:  # noqa: BLE001 - a viewer problem must not stop the robot
+                self.errors += 1
+                if self.errors <= 3:
+                    print(f"cbfmix agent {self.rid}: rerun logging failed: {exc}", file=sys.stderr)
+
+    def _log(self, rep: dict) -> None:
+        rr, rec, base = self.rr, self.rec, f"agents/{self.rid}"
+        rec.set_time("sim_time", duration=float(rep.get("stamp", 0.0)))
+        rec.set_time("tick", sequence=int(rep.get("tick", 0)))
+        for name, value in (rep.get("h") or {}).items():
+            # "cm:2-3" -> h/cm/2-3, "arena:2:x_max" -> h/arena/2/x_max (":" would be escaped)
+            rec.log(f"{base}/h/{name.replace(':', '/')}", rr.Scalars(float(value)))
+        u, ur = rep.get("u"), rep.get("u_ref")
+        if u is not None and ur is not None:
+            rec.log(f"{base}/u_dev", rr.Scalars(float(np.hypot(u[0] - ur[0], u[1] - ur[1]))))
+        waits = rep.get("waits_us") or []
+        for path, value in (
+            ("status", rep.get("status")),
+            ("iterations", rep.get("iterations")),
+            ("step_ms", None if rep.get("step_us") is None else 1e-3 * rep["step_us"]),
+            ("compute_ms", None if rep.get("compute_us") is None else 1e-3 * rep["compute_us"]),
+            ("state_wait_ms", 1e-3 * waits[0] if waits else None),
+            ("late_rounds", rep.get("timeouts")),
+        ):
+            if value is not None and math.isfinite(float(value)):
+                rec.log(f"{base}/{path}", rr.Scalars(float(value)))
+
+    def close(self) -> None:
+        """Log what is pending, stop the thread, flush and disconnect."""
+        if not self.enabled:
+            return
+        with self._cond:
+            self._stop = True
+            self._cond.notify()
+        self._thread.join(timeout=2.0)
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        except Exception as exc:  # noqa: BLE001
+            print(f"cbfmix agent {self.rid}: rerun disconnect failed: {exc}", file=sys.stderr)
+        self.rec = None
+        self.enabled = False

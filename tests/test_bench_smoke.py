@@ -1,4 +1,5 @@
-"""Smoke test of benchmarks/bench_filter.py: its smallest case runs and agrees with the oracles.
+"""Smoke tests of the benchmarks: bench_filter.py's smallest case runs and agrees with the oracles;
+bench_transport_floor.py's smallest case runs.
 
 A correctness check only; timings are never asserted (the test machine is shared and noisy).
 """
@@ -48,3 +49,19 @@ def test_benchmark_scenarios_are_valid_and_sized_as_documented():
     assert grid.n == 100 and degree.max() <= 4
     allp = bf.allpairs_scenario(50)
     assert allp.safety.oa_pairs == "all" and allp.safety.max_speed is not None
+
+
+def test_transport_floor_benchmark_runs_its_smallest_case():
+    """bench_transport_floor.py: five processes really exchange their messages (no timings
+    asserted: the machine is shared)."""
+    spec = importlib.util.spec_from_file_location(
+        "cbfmix_bench_floor", BENCH.with_name("bench_transport_floor.py")
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    edges = mod.graphs()["k5"]
+    assert sorted(edges) == [(1, 2), (2, 3), (2, 4), (2, 5)]
+    r = mod.run_case("k5", edges, exchanges=2, seconds=1.0)
+    assert r["n"] == 5 and r["exchanges"] == 2
+    assert np.isfinite([r["tick_p50"], r["tick_p99"], r["ex_p50"], r["cpu"]]).all()
+    assert 0.0 <= r["missed"] <= 1.0 and r["tick_p50"] > 0.0

@@ -324,6 +324,19 @@ def test_swarm_rrd_is_readable_and_holds_robots_edges_and_barrier_series(
         assert ent in rows, f"{ent} missing: {sorted(rows)}"
     # rate-limited (10 Hz of wall time over about 4-8 s), but more than a handful of frames
     assert 10 <= rows["/world/robots"] <= 200, rows["/world/robots"]
+    # every agent logged its own series to a sibling file of the same recording
+    for i in range(1, 6):
+        f = rrd.with_name(f"run.agent-{i}.rrd")
+        assert f.exists() and f.stat().st_size > 0, f"{f.name} missing"
+        rd = RrdReader(str(f))
+        assert [r.recording_id for r in rd.recordings()] == [s["recording_id"]]
+        ents: dict[str, int] = {}
+        for ch in rd.stream().to_chunks():
+            ents[str(ch.entity_path)] = ents.get(str(ch.entity_path), 0) + ch.num_rows
+        for leaf in ("step_ms", "status", "iterations", "u_dev", "compute_ms"):
+            assert f"/agents/{i}/{leaf}" in ents, f"agent {i}: {leaf} missing: {sorted(ents)}"
+        assert any(e.startswith(f"/agents/{i}/h/cm/") for e in ents), sorted(ents)
+        assert 5 <= ents[f"/agents/{i}/step_ms"] <= 200, ents[f"/agents/{i}/step_ms"]
 
 
 # ------------------------------------------------------------------ failures
