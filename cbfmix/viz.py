@@ -509,20 +509,26 @@ class WorldLogger:
 class AgentLogger:
     """One agent's own series, logged from its process (``cbfmix agent --rerun SINK``).
 
-    Entities, under ``agents/<id>/`` (timelines ``sim_time`` and ``tick``): ``h/<family>/...``
-    for each barrier row of this robot (the record's row name with ``/`` for ``:``:
-    ``h/cm/2-3``, ``h/arena/2/x_max``, ...),
-    ``u_dev`` (|u - u_ref|), ``status``, ``iterations``, ``step_ms`` (clock to command),
-    ``compute_ms`` (solver calls), ``state_wait_ms`` (waiting for the neighbours' states) and
-    ``late_rounds`` (solver steps that started at their deadline). The launcher's world view
-    shares the recording id, so a viewer shows both side by side.
+    Entities, under ``agents/<id>/`` (timelines ``sim_time`` and ``tick``): ``h/<family>``, one
+    plot per barrier family with a line per row of this robot (named as in records without the
+    family: ``2-3``, ``2:x_max``, ...), ``u_dev`` (|u - u_ref|), ``status``, ``iterations``,
+    ``step_ms`` (clock to command), ``compute_ms`` (solver calls), ``state_wait_ms`` (waiting
+    for the neighbours' states) and ``late_rounds`` (solver steps that started at their
+    deadline). The launcher's world view shares the recording id, so a viewer shows both.
 
-    Logging never runs on the control path: :meth:`submit` only hands the tick report to a
-    daemon thread through a one-slot mailbox (a newer report replaces an unlogged one), and the
-    thread logs at most ``hz`` reports per second of wall time.
+    Logging never runs on the control path: :meth:`submit` appends the tick's telemetry dict to
+    a list (at most ``hz`` per second of wall time), and a daemon thread sends what has
+    gathered once per ``batch_s`` as columns (``send_columns``: one call per entity per batch
+    instead of one per value). Measured on the 2-core K5 swarm, 8 s runs: logging every value
+    with its own call cost about 70 more missed commands in 2000 (232 and 201 without agent
+    logging, 284 and 292 with it); with batches the difference is inside the run-to-run spread
+    (129-220 without, 227-230 with) and the agent files are 4x smaller.
     """
 
-    def __init__(self, sink: Sink, recording_id: str, rid: int, *, hz: float = DEFAULT_HZ):
+    def __init__(
+        self, sink: Sink, recording_id: str, rid: int, *, hz: float = DEFAULT_HZ,
+        batch_s: float = 1.0,
+    ):  # fmt: skip
         import threading
 
         self.sink = sink
@@ -536,67 +542,104 @@ class AgentLogger:
         self.rr = __import__("rerun")
         self.rec = open_stream(sink, recording_id)
         self.limiter = RateLimiter(hz)
-        self._cond = threading.Condition()
-        self._slot: dict | None = None
-        self._stop = False
+        self.batch_s = float(batch_s)
+        self._lock = threading.Lock()
+        self._pending: list[dict] = []
+        self._stop = threading.Event()
+        self._series: dict[str, tuple[str, ...]] = {}
         self._thread = threading.Thread(target=self._run, name=f"rerun-agent-{rid}", daemon=True)
         self._thread.start()
 
     def submit(self, report: dict) -> None:
-        """Hand over one tick's telemetry fields (a plain dict); never blocks on Rerun."""
-        if not self.enabled:
-            return
-        with self._cond:
-            self._slot = report
-            self._cond.notify()
+        """Keep one tick's telemetry fields (a plain dict); never blocks on Rerun."""
+        if self.enabled and self.limiter.due():
+            with self._lock:
+                self._pending.append(report)
 
     def _run(self) -> None:
-        while True:
-            with self._cond:
-                while self._slot is None and not self._stop:
-                    self._cond.wait()
-                if self._slot is None and self._stop:
-                    return
-                rep, self._slot = self._slot, None
-            if not self.limiter.due():
-                continue
-            try:
-                self._log(rep)
-                self.logged += 1
-            except Exception as exc:  # noqa: BLE001 - a viewer problem must not stop the robot
-                self.errors += 1
-                if self.errors <= 3:
-                    print(f"cbfmix agent {self.rid}: rerun logging failed: {exc}", file=sys.stderr)
+        while not self._stop.wait(self.batch_s):
+            self._send()
+        self._send()
 
-    def _log(self, rep: dict) -> None:
+    def _send(self) -> None:
+        with self._lock:
+            batch, self._pending = self._pending, []
+        if not batch:
+            return
+        try:
+            self._columns(batch)
+            self.logged += len(batch)
+        except Exception as exc:  # noqa: BLE001 - a viewer problem must not stop the robot
+            self.errors += 1
+            if self.errors <= 3:
+                print(f"cbfmix agent {self.rid}: rerun logging failed: {exc}", file=sys.stderr)
+
+    def _columns(self, batch: list[dict]) -> None:
         rr, rec, base = self.rr, self.rec, f"agents/{self.rid}"
-        rec.set_time("sim_time", duration=float(rep.get("stamp", 0.0)))
-        rec.set_time("tick", sequence=int(rep.get("tick", 0)))
-        for name, value in (rep.get("h") or {}).items():
-            # "cm:2-3" -> h/cm/2-3, "arena:2:x_max" -> h/arena/2/x_max (":" would be escaped)
-            rec.log(f"{base}/h/{name.replace(':', '/')}", rr.Scalars(float(value)))
-        u, ur = rep.get("u"), rep.get("u_ref")
-        if u is not None and ur is not None:
-            rec.log(f"{base}/u_dev", rr.Scalars(float(np.hypot(u[0] - ur[0], u[1] - ur[1]))))
-        waits = rep.get("waits_us") or []
-        for path, value in (
-            ("status", rep.get("status")),
-            ("iterations", rep.get("iterations")),
-            ("step_ms", None if rep.get("step_us") is None else 1e-3 * rep["step_us"]),
-            ("compute_ms", None if rep.get("compute_us") is None else 1e-3 * rep["compute_us"]),
-            ("state_wait_ms", 1e-3 * waits[0] if waits else None),
-            ("late_rounds", rep.get("timeouts")),
+        ticks = np.array([int(r.get("tick", 0)) for r in batch], dtype=np.int64)
+        stamps = np.array([float(r.get("stamp", 0.0)) for r in batch])
+
+        def send(path: str, values: np.ndarray, keep: np.ndarray) -> None:
+            if not keep.any():
+                return
+            idx = [
+                rr.TimeColumn("tick", sequence=ticks[keep]),
+                rr.TimeColumn("sim_time", duration=stamps[keep]),
+            ]
+            v = values[keep]
+            col = rr.Scalars.columns(scalars=v.ravel())
+            if v.ndim == 2:
+                col = col.partition([v.shape[1]] * v.shape[0])
+            rec.send_columns(path, indexes=idx, columns=col)
+
+        # barrier rows: one entity per family; the row set of a robot is fixed by its view
+        names = [tuple((r.get("h") or {}).keys()) for r in batch]
+        for key in dict.fromkeys(names):
+            if not key:
+                continue
+            keep = np.array([n == key for n in names])
+            fams: dict[str, list[int]] = {}
+            for c, name in enumerate(key):
+                fams.setdefault(name.partition(":")[0], []).append(c)
+            vals = np.array(
+                [
+                    [float(v) for v in r["h"].values()] if n == key else [0.0] * len(key)
+                    for r, n in zip(batch, names, strict=True)
+                ]
+            )
+            for fam, cols in fams.items():
+                labels = tuple(key[c].partition(":")[2] for c in cols)
+                if self._series.get(fam) != labels:
+                    rec.log(f"{base}/h/{fam}", rr.SeriesLines(names=list(labels)), static=True)
+                    self._series[fam] = labels
+                send(f"{base}/h/{fam}", vals[:, cols], keep)
+
+        def scalar(fn) -> tuple[np.ndarray, np.ndarray]:
+            out = []
+            for r in batch:
+                try:
+                    out.append(float(fn(r)))
+                except (KeyError, TypeError, ValueError, IndexError):
+                    out.append(math.nan)
+            a = np.array(out)
+            return a, np.isfinite(a)
+
+        for path, fn in (
+            ("u_dev", lambda r: math.hypot(r["u"][0] - r["u_ref"][0], r["u"][1] - r["u_ref"][1])),
+            ("status", lambda r: r["status"]),
+            ("iterations", lambda r: r["iterations"]),
+            ("step_ms", lambda r: 1e-3 * r["step_us"]),
+            ("compute_ms", lambda r: 1e-3 * r["compute_us"]),
+            ("state_wait_ms", lambda r: 1e-3 * r["waits_us"][0]),
+            ("late_rounds", lambda r: r["timeouts"]),
         ):
-            if value is not None and math.isfinite(float(value)):
-                rec.log(f"{base}/{path}", rr.Scalars(float(value)))
+            send(f"{base}/{path}", *scalar(fn))
 
     def close(self) -> None:
-        """Log what is pending, stop the thread, flush and disconnect."""
+        """Send what is pending, stop the thread, flush and disconnect."""
         if not self.enabled:
             return
-        with self._cond:
-            self._stop = True
-            self._cond.notify()
+        self._stop.set()
         self._thread.join(timeout=2.0)
         try:
             self.rec.flush()

@@ -335,7 +335,7 @@ def test_swarm_rrd_is_readable_and_holds_robots_edges_and_barrier_series(
             ents[str(ch.entity_path)] = ents.get(str(ch.entity_path), 0) + ch.num_rows
         for leaf in ("step_ms", "status", "iterations", "u_dev", "compute_ms"):
             assert f"/agents/{i}/{leaf}" in ents, f"agent {i}: {leaf} missing: {sorted(ents)}"
-        assert any(e.startswith(f"/agents/{i}/h/cm/") for e in ents), sorted(ents)
+        assert f"/agents/{i}/h/cm" in ents and f"/agents/{i}/h/oa" in ents, sorted(ents)
         assert 5 <= ents[f"/agents/{i}/step_ms"] <= 200, ents[f"/agents/{i}/step_ms"]
 
 
