@@ -304,7 +304,11 @@ def _u_of(nu: float, a: np.ndarray, ur: np.ndarray, wt: float, vmax: float) -> n
         u[a > 0] = -vmax
         u[a < 0] = vmax
         return u
-    return np.clip(ur - (nu / wt) * a, -vmax, vmax)
+    # a knot far out (tiny |a_k|, up to 1e308) overflows nu a_k to +-inf in the other
+    # component: that component saturates, which the clip gives exactly (no nan: a_k = 0
+    # times a finite nu is 0)
+    with np.errstate(over="ignore"):
+        return np.clip(ur - (nu / wt) * a, -vmax, vmax)
 
 
 def _knots(a: np.ndarray, ur: np.ndarray, wt: float, vmax: float) -> np.ndarray:
