@@ -87,12 +87,14 @@ def main(argv: list[str] | None = None) -> int:
         f"numpy {numpy.__version__}, piqp {version('piqp')})"
     )
     print(
-        f"# closed loop, {duration:g} s per run, drop {args.drop:g}; gap = max_i |u_i - u_central_i| per tick"
+        f"# closed loop, {duration:g} s per run, drop {args.drop:g}; "
+        "gap = max_i |u_i - u_central_i| per tick"
     )
     print()
     print(
         "| scenario | method | K | gap max | gap p50 | iters p50 | msgs/robot/tick p50 (max) "
-        "| bytes/robot/tick p50 (max) | violations | fallbacks | compute/robot/tick p50 (p99) [us] |"
+        "| bytes/robot/tick p50 (max) | violations | fallbacks "
+        "| compute/robot/tick p50 (p99) [us] |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
@@ -101,9 +103,11 @@ def main(argv: list[str] | None = None) -> int:
         for method, k in RUNS:
             r = run_one(path, method, k, duration, args.drop)
             print(
-                f"| {label} | {method} | {k if k is not None else '-'} | {r['gap_max']:.2e} | {r['gap_p50']:.1e} "
+                f"| {label} | {method} | {k if k is not None else '-'} "
+                f"| {r['gap_max']:.2e} | {r['gap_p50']:.1e} "
                 f"| {r['iters']:.0f} | {r['msgs']['p50']:.0f} ({r['msgs']['max']:.0f}) "
-                f"| {r['bytes']['p50']:.0f} ({r['bytes']['max']:.0f}) | {r['violations']} | {r['fallbacks']} "
+                f"| {r['bytes']['p50']:.0f} ({r['bytes']['max']:.0f}) "
+                f"| {r['violations']} | {r['fallbacks']} "
                 f"| {r['compute']['p50']:.0f} ({r['compute']['p99']:.0f}) |",
                 flush=True,
             )

@@ -1,7 +1,7 @@
 """The transport floor: what the swarm's message rounds cost on this machine with no solver at all.
 
-    python benchmarks/bench_transport_floor.py            # k5 star and the 21-robot tree, E = 1 and 14
-    python benchmarks/bench_transport_floor.py --quick    # k5 only, shorter
+    python benchmarks/bench_transport_floor.py          # k5 star and 21-robot tree, E = 1 and 14
+    python benchmarks/bench_transport_floor.py --quick  # k5 only, shorter
 
 N processes, one per robot, talk over Zenoh exactly as the agents do (``cbfmix.transport``
 peer sessions on 127.0.0.1 with a router hub, gossip on, multicast off; publishers as in
@@ -127,9 +127,20 @@ def run_case(name: str, edges, exchanges: int, seconds: float) -> dict:
         t_start = time.time() + 2.0 + 0.05 * n
         procs = [
             subprocess.Popen(
-                [sys.executable, __file__, "--child", str(i), ",".join(map(str, nbrs[i])),
-                 str(port), str(exchanges), str(ticks), repr(t_start)],
-                stdout=subprocess.PIPE, text=True, cwd=ROOT,
+                [
+                    sys.executable,
+                    __file__,
+                    "--child",
+                    str(i),
+                    ",".join(map(str, nbrs[i])),
+                    str(port),
+                    str(exchanges),
+                    str(ticks),
+                    repr(t_start),
+                ],
+                stdout=subprocess.PIPE,
+                text=True,
+                cwd=ROOT,
                 env={**os.environ, "PYTHONPATH": str(ROOT)},
             )  # fmt: skip
             for i in range(1, n + 1)
@@ -166,14 +177,18 @@ def main(argv=None) -> int:
         f"# transport floor ({platform.machine()}, {os.cpu_count()} cores, python "
         f"{platform.python_version()}, load {load[0]:.2f}); {seconds:.0f} s per run, 50 Hz"
     )
-    print("| graph | N | exchanges | tick p50 / p99 [ms] | exchange p50 [ms] | ticks over 20 ms | CPU per process mean (max) |")  # noqa: E501
+    print(
+        "| graph | N | exchanges | tick p50 / p99 [ms] | exchange p50 [ms] | ticks over 20 ms "
+        "| CPU per process mean (max) |"
+    )
     print("|---|---|---|---|---|---|---|")
     for name in cases:
         for e in (1, 14):
             r = run_case(name, g[name], e, seconds)
             print(
                 f"| {name} | {r['n']} | {e} | {r['tick_p50']:.2f} / {r['tick_p99']:.1f} | "
-                f"{r['ex_p50']:.2f} | {100 * r['missed']:.0f} % | {r['cpu']:.0f} % ({r['cpu_max']:.0f} %) |",
+                f"{r['ex_p50']:.2f} | {100 * r['missed']:.0f} % | "
+                f"{r['cpu']:.0f} % ({r['cpu_max']:.0f} %) |",
                 flush=True,
             )
     return 0

@@ -15,7 +15,9 @@ from cbfmix.core.distributed.view import Message
 
 
 class InMemoryBus:
-    def __init__(self, n: int, *, drop: float = 0.0, delay: float = 0.0, delay_rounds: int = 1, seed: int = 0):
+    def __init__(
+        self, n: int, *, drop: float = 0.0, delay: float = 0.0, delay_rounds: int = 1, seed: int = 0
+    ):
         if not (0.0 <= drop < 1.0 and 0.0 <= delay < 1.0):
             raise ValueError("drop and delay are probabilities in [0, 1)")
         self.n = n

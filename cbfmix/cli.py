@@ -45,8 +45,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         if args.no_certify:
             options["certify"] = False
     elif args.compare_centralized or args.iterations or args.tol or args.drop or args.no_certify:
-        print("cbfmix: --iterations/--tol/--drop/--no-certify/--compare-centralized need a distributed --method",
-              file=sys.stderr)
+        print(
+            "cbfmix: --iterations/--tol/--drop/--no-certify/--compare-centralized "
+            "need a distributed --method",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     rec = simulate(
         scn,
@@ -62,7 +65,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(format_summary(summary))
         if args.record:
-            print(f"record written to {args.record}/ (summary.json, trace.npz, meta.json); plot with: cbfmix plot {args.record}")
+            print(
+                f"record written to {args.record}/ (summary.json, trace.npz, meta.json); "
+                f"plot with: cbfmix plot {args.record}"
+            )
     elif args.json:
         print(json.dumps(summary))
     return EXIT_OK if summary["violations"] == 0 else EXIT_FAIL
@@ -93,15 +99,32 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--method", choices=METHODS, default=None, help="default: the scenario's")
     p.add_argument("--duration", type=float, default=None, help="[s], default: sim.duration_s")
     p.add_argument("--seed", type=int, default=None, help="default: sim.seed")
-    p.add_argument("--record", type=Path, default=None, help="write summary.json and trace.npz here")
-    p.add_argument("--iterations", type=int, default=None, help="dual/admm: rounds per tick at most (K)")
-    p.add_argument("--tol", type=float, default=None,
-                   help="dual/admm: end a tick's rounds once the largest residual is below EPS")
-    p.add_argument("--no-certify", action="store_true", help="dual/admm: apply the raw iterate (for study)")
-    p.add_argument("--compare-centralized", action="store_true",
-                   help="also solve the centralized QP at every state (not applied) and record the gap")
-    p.add_argument("--drop", type=float, default=0.0, help="bus: probability a solver message is lost")
-    p.add_argument("--delay", type=float, default=0.0, help="bus: probability a message is one round late")
+    p.add_argument(
+        "--record", type=Path, default=None, help="write summary.json and trace.npz here"
+    )
+    p.add_argument(
+        "--iterations", type=int, default=None, help="dual/admm: rounds per tick at most (K)"
+    )
+    p.add_argument(
+        "--tol",
+        type=float,
+        default=None,
+        help="dual/admm: end a tick's rounds once the largest residual is below EPS",
+    )
+    p.add_argument(
+        "--no-certify", action="store_true", help="dual/admm: apply the raw iterate (for study)"
+    )
+    p.add_argument(
+        "--compare-centralized",
+        action="store_true",
+        help="also solve the centralized QP at every state (not applied) and record the gap",
+    )
+    p.add_argument(
+        "--drop", type=float, default=0.0, help="bus: probability a solver message is lost"
+    )
+    p.add_argument(
+        "--delay", type=float, default=0.0, help="bus: probability a message is one round late"
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.add_argument("--json", action="store_true", help="with --quiet: print the summary as JSON")
     p.set_defaults(func=_cmd_simulate)

@@ -89,7 +89,7 @@ class Keys:
         prefix = self.ns + "/"
         if not key.startswith(prefix):
             raise ProtocolError("foreign key", key)
-        parts = key[len(prefix):].split("/")
+        parts = key[len(prefix) :].split("/")
         try:
             match parts:
                 case ["robot", rid, "pose"]:
@@ -126,11 +126,29 @@ SCHEMAS: dict[str, dict[str, str]] = {
     "human": {"id": "i", "seq": "i", "stamp": "f", "vx": "f", "vy": "f"},
     "extra": {"id": "i", "seq": "i", "stamp": "f", "x": "f", "y": "f"},
     "state": {"id": "i", "seq": "i", "stamp": "f", "tick": "i", "x": "f", "y": "f"},
-    "solver": {"src": "i", "dst": "i", "seq": "i", "stamp": "f", "tick": "i", "round": "i",
-               "kind": "s", "data": "d"},  # fmt: skip
-    "telemetry": {"id": "i", "seq": "i", "stamp": "f", "tick": "i", "status": "i",
-                  "iterations": "i", "step_us": "f", "u": "F", "u_ref": "F", "h": "d",
-                  "dropped": "d"},  # fmt: skip
+    "solver": {
+        "src": "i",
+        "dst": "i",
+        "seq": "i",
+        "stamp": "f",
+        "tick": "i",
+        "round": "i",
+        "kind": "s",
+        "data": "d",
+    },  # fmt: skip
+    "telemetry": {
+        "id": "i",
+        "seq": "i",
+        "stamp": "f",
+        "tick": "i",
+        "status": "i",
+        "iterations": "i",
+        "step_us": "f",
+        "u": "F",
+        "u_ref": "F",
+        "h": "d",
+        "dropped": "d",
+    },  # fmt: skip
     "truth": {"id": "i", "seq": "i", "stamp": "f", "p": "F", "yaw": "F", "extra": "F"},
     "clock": {"id": "i", "seq": "i", "stamp": "f", "tick": "i"},
     "control": {"id": "i", "seq": "i", "stamp": "f", "command": "s"},
@@ -142,7 +160,9 @@ ID_FIELD = {"pose": "id", "cmd": "id", "human": "id", "extra": "id", "state": "i
 
 def _check(tag: str, value: Any) -> bool:
     if tag == "f":
-        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        return (
+            isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        )
     if tag == "i":
         return isinstance(value, int) and not isinstance(value, bool)
     if tag == "s":

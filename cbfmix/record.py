@@ -91,7 +91,9 @@ class Record:
     solve_time_s: np.ndarray  # (T,) filter step time (build + solve) per tick
     extra_arrays: dict[str, np.ndarray] = field(default_factory=dict)
     extra_summary: dict = field(default_factory=dict)
-    geometry: dict = field(default_factory=dict)  # arena, wedge, obstacles, edges, radii (for plots)
+    geometry: dict = field(
+        default_factory=dict
+    )  # arena, wedge, obstacles, edges, radii (for plots)
 
     @property
     def steps(self) -> int:
@@ -149,7 +151,10 @@ def load_trace(directory: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def format_summary(s: dict) -> str:
     """The verdict a person reads at the end of a run."""
-    lines = [f"scenario {s['scenario']}  method {s['method']}  {s['steps']} ticks ({s['duration_s']:.1f} s)"]
+    lines = [
+        f"scenario {s['scenario']}  method {s['method']}  "
+        f"{s['steps']} ticks ({s['duration_s']:.1f} s)"
+    ]
     lines.append("  min h per family (counted ticks):")
     for f, v in s["min_h"].items():
         lines.append(f"    {f:<9} {'never safe' if v is None else f'{v:+.4f}'}")
@@ -158,7 +163,9 @@ def format_summary(s: dict) -> str:
     if s.get("violated_rows"):
         lines.append(f"    rows: {', '.join(s['violated_rows'][:10])}")
     if s.get("rows_never_safe"):
-        lines.append(f"  rows that never entered the safe set: {', '.join(s['rows_never_safe'][:10])}")
+        lines.append(
+            f"  rows that never entered the safe set: {', '.join(s['rows_never_safe'][:10])}"
+        )
     lines.append(f"  fallbacks: {s['fallbacks']} robot-ticks with a nonzero status")
     lines.append(f"  filter active: {100 * s['filter_active_fraction']:.1f} % of robot-ticks")
     st = s["solve_time_us"]

@@ -33,7 +33,9 @@ class ScenarioError(CbfmixError):
     def __init__(self, source: str, problems: list[tuple[str, str]]):
         self.source = source
         self.problems = list(problems)
-        lines = [f"{source}: {path}: {msg}" if path else f"{source}: {msg}" for path, msg in problems]
+        lines = [
+            f"{source}: {path}: {msg}" if path else f"{source}: {msg}" for path, msg in problems
+        ]
         super().__init__("\n".join(lines))
 
 
@@ -307,7 +309,9 @@ class _Checker:
                 ok = False
                 continue
             if times and t <= times[-1]:
-                self.err(f"{p}.t", f"script times must be strictly increasing ({t} after {times[-1]})")
+                self.err(
+                    f"{p}.t", f"script times must be strictly increasing ({t} after {times[-1]})"
+                )
                 ok = False
             times.append(t)
             vels.append(vel)
@@ -486,7 +490,9 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
     shape = edges = None
     fgain = 1.0
     form = top.get("formation")
-    if "formation" in top and c.mapping(form, "formation", {"shape", "edges", "gain"}, {"shape", "edges"}):
+    if "formation" in top and c.mapping(
+        form, "formation", {"shape", "edges", "gain"}, {"shape", "edges"}
+    ):
         if "shape" in form:
             shape = c.points(form["shape"], "formation.shape", n)
         if "gain" in form:
@@ -525,7 +531,11 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
         ctl, "control", {"rate_hz", "method", "iterations", "tol", "rho", "certify", "options"},
         {"rate_hz"},
     ):  # fmt: skip
-        rate = c.number(ctl.get("rate_hz"), "control.rate_hz", positive=True) if "rate_hz" in ctl else None
+        rate = (
+            c.number(ctl.get("rate_hz"), "control.rate_hz", positive=True)
+            if "rate_hz" in ctl
+            else None
+        )
         control_rate = rate
         method = ctl.get("method", "centralized")
         if not isinstance(method, str) or method not in METHODS:
@@ -561,7 +571,11 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
     if "sim" in top and c.mapping(
         simd, "sim", {"rate_hz", "duration_s", "seed", "actuator"}, {"rate_hz", "duration_s"}
     ):
-        srate = c.number(simd.get("rate_hz"), "sim.rate_hz", positive=True) if "rate_hz" in simd else None
+        srate = (
+            c.number(simd.get("rate_hz"), "sim.rate_hz", positive=True)
+            if "rate_hz" in simd
+            else None
+        )
         dur = (
             c.number(simd.get("duration_s"), "sim.duration_s", positive=True)
             if "duration_s" in simd
@@ -735,7 +749,10 @@ def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
     obstacles: list[Obstacle] = []
     if d.get("obstacles") is not None:
         if not isinstance(d["obstacles"], list):
-            c.err("safety.obstacles", f"must be a list of {{center, radius}}, got {_kind(d['obstacles'])}")
+            c.err(
+                "safety.obstacles",
+                f"must be a list of {{center, radius}}, got {_kind(d['obstacles'])}",
+            )
         else:
             for k, o in enumerate(d["obstacles"]):
                 p = f"safety.obstacles[{k}]"
@@ -812,7 +829,9 @@ def _parse_human(c: _Checker, v: Any, n: int | None) -> Human | None:
 
 
 def _parse_extra(c: _Checker, v: Any, path: str) -> ExtraAgent | None:
-    d = c.mapping(v, path, {"start", "radius", "max_speed", "script"}, {"start", "radius", "max_speed"})
+    d = c.mapping(
+        v, path, {"start", "radius", "max_speed", "script"}, {"start", "radius", "max_speed"}
+    )
     if d is None:
         return None
     n_before = len(c.problems)
@@ -839,7 +858,11 @@ def _parse_actuator(c: _Checker, v: Any) -> Actuator | None:
     d = c.mapping(v, "sim.actuator", {"accel_limit", "noise_std"})
     if d is None:
         return None
-    acc = c.number(d["accel_limit"], "sim.actuator.accel_limit", positive=True) if "accel_limit" in d else None
+    acc = (
+        c.number(d["accel_limit"], "sim.actuator.accel_limit", positive=True)
+        if "accel_limit" in d
+        else None
+    )
     noise = c.number(d.get("noise_std", 0.0), "sim.actuator.noise_std", nonneg=True)
     return Actuator(acc, noise or 0.0)
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,7 +55,9 @@ def geometry(scenario: Scenario) -> dict:
     """What the plots draw: arena, wedge, obstacles, edges, radii (plain JSON types)."""
     s = scenario.safety
     return {
-        "arena": None if s.arena is None else [s.arena.x_min, s.arena.x_max, s.arena.y_min, s.arena.y_max],
+        "arena": None
+        if s.arena is None
+        else [s.arena.x_min, s.arena.x_max, s.arena.y_min, s.arena.y_max],
         "wedge": None if s.wedge is None else [s.wedge.slope, s.wedge.offset],
         "obstacles": [[float(o.center[0]), float(o.center[1]), o.radius] for o in s.obstacles],
         "edges": scenario.edges.tolist(),
@@ -150,13 +151,21 @@ def _distributed_metrics(series: dict[str, list], u: np.ndarray) -> tuple[dict, 
         gap = np.linalg.norm(u - arrays["u_central"], axis=2)
         summary["max_gap_to_centralized"] = float(gap.max()) if gap.size else 0.0
         summary["p50_gap_to_centralized"] = float(np.median(gap.max(axis=1))) if gap.size else 0.0
-    for key, name in (("messages_per_robot", "messages_per_tick"), ("bytes_per_robot", "bytes_per_tick")):
+    for key, name in (
+        ("messages_per_robot", "messages_per_tick"),
+        ("bytes_per_robot", "bytes_per_tick"),
+    ):
         if key in series:
             per = np.asarray(series[key]).ravel()
-            summary[name] = {"p50": float(np.median(per)), "max": float(per.max())} if per.size else {}
+            summary[name] = (
+                {"p50": float(np.median(per)), "max": float(per.max())} if per.size else {}
+            )
     if "compute_s" in series:
         c = np.asarray(series["compute_s"]).ravel() * 1e6
-        summary["compute_us_per_robot"] = {"p50": float(np.median(c)), "p99": float(np.percentile(c, 99))}
+        summary["compute_us_per_robot"] = {
+            "p50": float(np.median(c)),
+            "p99": float(np.percentile(c, 99)),
+        }
     if "iterations" in series:
         it = np.asarray(series["iterations"]).ravel()
         summary["iterations"] = {"p50": float(np.median(it)), "max": int(it.max())}

@@ -21,7 +21,9 @@ class Plant:
         self.dt = 1.0 / scenario.sim.rate_hz
         self.p = np.array(scenario.start, dtype=float)
         self.yaw = np.array(scenario.start_yaw, dtype=float)
-        self.v = np.zeros_like(self.p)  # achieved velocity (differs from u only with an actuator model)
+        self.v = np.zeros_like(
+            self.p
+        )  # achieved velocity (differs from u only with an actuator model)
         self.extra_p = np.array([e.start for e in scenario.extras], dtype=float).reshape(-1, 2)
         self.t = 0.0
         self.k = 0  # sim steps taken

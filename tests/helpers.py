@@ -22,8 +22,12 @@ def base_dict(n: int = 2, **safety) -> dict:
     }
 
 
-def random_team(seed: int, n_min: int = 2, n_max: int = 8) -> tuple[Scenario, np.ndarray, np.ndarray, np.ndarray | None]:
-    """A random connected team with a random subset of families; returns (scenario, p, u_ref, extra_p).
+def random_team(
+    seed: int, n_min: int = 2, n_max: int = 8
+) -> tuple[Scenario, np.ndarray, np.ndarray, np.ndarray | None]:
+    """A random connected team with a random subset of families.
+
+    Returns (scenario, p, u_ref, extra_p).
 
     Positions are drawn so the state is usually inside the safe set (the filter is also tested
     outside it, where infeasibility is possible).
@@ -45,7 +49,10 @@ def random_team(seed: int, n_min: int = 2, n_max: int = 8) -> tuple[Scenario, np
     if fam[0]:
         safety["communication"] = {"radius": float(rng.uniform(2.5, 4.0) * spread)}
     if fam[1]:
-        safety["collision"] = {"radius": float(rng.uniform(0.1, 0.4)), "pairs": "all" if rng.random() < 0.5 else "edges"}
+        safety["collision"] = {
+            "radius": float(rng.uniform(0.1, 0.4)),
+            "pairs": "all" if rng.random() < 0.5 else "edges",
+        }
     if fam[2]:
         safety["arena"] = {"x": [-spread - 1, spread + 1], "y": [-spread - 1, spread + 1]}
     if fam[3]:
@@ -57,17 +64,25 @@ def random_team(seed: int, n_min: int = 2, n_max: int = 8) -> tuple[Scenario, np
     d = {
         "name": f"rand{seed}",
         "robots": {"start": p.tolist()},
-        "formation": {"shape": rng.uniform(-1, 1, size=(n, 2)).tolist(), "edges": [[a + 1, b + 1] for a, b in edges]},
+        "formation": {
+            "shape": rng.uniform(-1, 1, size=(n, 2)).tolist(),
+            "edges": [[a + 1, b + 1] for a, b in edges],
+        },
         "safety": safety,
         "control": {"rate_hz": 50},
         "sim": {"rate_hz": 100, "duration_s": 1},
     }
     if rng.random() < 0.5:
-        d["human"] = {"robot": int(rng.integers(1, n + 1)), "priority": float(rng.uniform(1.0, 10.0))}
+        d["human"] = {
+            "robot": int(rng.integers(1, n + 1)),
+            "priority": float(rng.uniform(1.0, 10.0)),
+        }
     extra_p = None
     if fam[5]:
         ep = p.mean(axis=0) + rng.uniform(-spread, spread, 2) * 1.5
-        d["extra_agents"] = [{"start": ep.tolist(), "radius": 0.3, "max_speed": rng.uniform(0, 1, 2).tolist()}]
+        d["extra_agents"] = [
+            {"start": ep.tolist(), "radius": 0.3, "max_speed": rng.uniform(0, 1, 2).tolist()}
+        ]
         extra_p = ep[None, :]
     scn = parse_scenario(d)
     u_ref = rng.normal(0, 2.0, size=(n, 2))
@@ -91,5 +106,7 @@ def exact_qp(A: np.ndarray, b: np.ndarray, u_ref: np.ndarray, w: np.ndarray, vma
     else:
         bu = np.full(len(b), BIG)
         bl = -b
-    x, _, flag, _ = daqp.solve(H, f, np.ascontiguousarray(A, dtype=float), bu.astype(float), bl.astype(float))
+    x, _, flag, _ = daqp.solve(
+        H, f, np.ascontiguousarray(A, dtype=float), bu.astype(float), bl.astype(float)
+    )
     return np.asarray(x).reshape(-1, 2), flag >= 1

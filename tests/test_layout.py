@@ -20,7 +20,11 @@ def test_process_folders_are_subpackages():
     import cbfmix.mocap_bridge
     import cbfmix.sim
 
-    for mod, folder in ((cbfmix.agent, "agent"), (cbfmix.mocap_bridge, "mocap_bridge"), (cbfmix.sim, "sim")):
+    for mod, folder in (
+        (cbfmix.agent, "agent"),
+        (cbfmix.mocap_bridge, "mocap_bridge"),
+        (cbfmix.sim, "sim"),
+    ):
         assert mod.__file__.replace("\\", "/").endswith(f"{folder}/__init__.py")
 
 
@@ -46,5 +50,7 @@ def test_a_plain_import_operator_from_the_checkout_is_the_standard_library():
         "assert operator.add(2, 3) == 5 and operator.itemgetter(1)([5, 6]) == 6;"
         "assert not hasattr(operator, 'ScriptSource')"
     )
-    r = subprocess.run([sys.executable, "-S", "-c", code], cwd=root, capture_output=True, text=True, timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-S", "-c", code], cwd=root, capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 0, r.stderr

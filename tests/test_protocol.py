@@ -66,12 +66,29 @@ def test_unknown_robot_is_refused():
 
 
 def test_solver_message_checks_both_ends_and_plain_data():
-    ok = {"src": 1, "dst": 2, "seq": 0, "stamp": 0.0, "tick": 3, "round": 1, "kind": "admm_up", "data": {"v": [0.1, 0.2]}}
-    assert decode("solver", encode("solver", **ok), key_ids=(1, 2), valid_ids=IDS)["data"]["v"] == [0.1, 0.2]
+    ok = {
+        "src": 1,
+        "dst": 2,
+        "seq": 0,
+        "stamp": 0.0,
+        "tick": 3,
+        "round": 1,
+        "kind": "admm_up",
+        "data": {"v": [0.1, 0.2]},
+    }
+    assert decode("solver", encode("solver", **ok), key_ids=(1, 2), valid_ids=IDS)["data"]["v"] == [
+        0.1,
+        0.2,
+    ]
     with pytest.raises(ProtocolError):
         decode("solver", encode("solver", **ok), key_ids=(1, 3), valid_ids=IDS)
     with pytest.raises(ProtocolError):
-        decode("solver", encode("solver", **{**ok, "data": {"v": [math.nan]}}), key_ids=(1, 2), valid_ids=IDS)
+        decode(
+            "solver",
+            encode("solver", **{**ok, "data": {"v": [math.nan]}}),
+            key_ids=(1, 2),
+            valid_ids=IDS,
+        )
 
 
 @given(st.binary(max_size=200))

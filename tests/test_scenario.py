@@ -1070,16 +1070,16 @@ _yaml_value = st.recursive(
     _yaml_scalar,
     lambda inner: st.one_of(
         st.lists(inner, max_size=4),
-        st.dictionaries(st.sampled_from(["t", "v", "radius", "center", "x", "y"]), inner, max_size=3),
+        st.dictionaries(
+            st.sampled_from(["t", "v", "radius", "center", "x", "y"]), inner, max_size=3
+        ),
     ),
     max_leaves=8,
 )
 
 
 @settings(max_examples=300, deadline=None)
-@given(
-    edits=st.lists(st.tuples(st.sampled_from(BASE_PATHS), _yaml_value), min_size=1, max_size=3)
-)
+@given(edits=st.lists(st.tuples(st.sampled_from(BASE_PATHS), _yaml_value), min_size=1, max_size=3))
 def test_any_edit_gives_a_scenario_or_a_scenario_error(edits):
     """Whatever a file holds, validation ends in a complete Scenario or a ScenarioError listing
     at least one problem with a path that exists in the schema notation: never another

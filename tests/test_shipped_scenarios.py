@@ -1,6 +1,6 @@
 """Every shipped scenario runs to the end safely, and the thesis outcomes it claims hold."""
 
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -14,21 +14,21 @@ SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
 FILES = sorted(SCENARIOS.glob("*.yaml"))
 
 
-@lru_cache(maxsize=None)
+@cache
 def run(name: str):
     return simulate(load_scenario(SCENARIOS / f"{name}.yaml"), progress=False)
 
 
 def rows(rec, family):
     sel = np.array([n.startswith(family + ":") for n in rec.h_names])
-    return rec.h[:, sel], [n for n, s in zip(rec.h_names, sel) if s]
+    return rec.h[:, sel], [n for n, s in zip(rec.h_names, sel, strict=True) if s]
 
 
 def test_the_thesis_catalogue_is_shipped():
     names = {f.stem for f in FILES}
     for stem in ("k5_huil", "s1_k_wide", "s2_k_constrained", "s3_k_huil", "s4_k_constrained_huil",
-                 "s6_sml_k5_huil", "s7_sml_k5_wedge", "s8_sml_k5_extra", "s9_k3_huil", "s10_k3_wedge",
-                 "s11_k3_extra", "s13_k21_allpairs", "s13b_k21_tree"):  # fmt: skip
+                 "s6_sml_k5_huil", "s7_sml_k5_wedge", "s8_sml_k5_extra", "s9_k3_huil",
+                 "s10_k3_wedge", "s11_k3_extra", "s13_k21_allpairs", "s13b_k21_tree"):  # fmt: skip
         assert stem in names
 
 
@@ -65,7 +65,9 @@ def test_huil_barriers_dip_but_never_cross(name):
     rec = run(name)
     human_on = np.linalg.norm(rec.human, axis=1) > 0
     h, _ = rows(rec, "cm")
-    hh = np.where(counted(rec.h)[:, [n.startswith("cm:") for n in rec.h_names]], h, np.inf)[human_on]
+    hh = np.where(counted(rec.h)[:, [n.startswith("cm:") for n in rec.h_names]], h, np.inf)[
+        human_on
+    ]
     low = hh.min()
     assert -rec.tolerance <= low < 0.1, f"the human pushes a CM barrier to zero ({low})"
 

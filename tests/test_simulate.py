@@ -5,13 +5,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cbfmix.sim.plant import Plant
 
 from cbfmix.cli import main
 from cbfmix.core.mixer import Mixer
 from cbfmix.record import load_trace, verdict
 from cbfmix.scenario import load_scenario, parse_scenario
 from cbfmix.simulate import simulate
-from cbfmix.sim.plant import Plant
 from tests.helpers import base_dict
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -56,7 +56,14 @@ def test_applied_command_moves_the_plant_exactly(k5_record):
 def test_extra_agents_follow_their_scripts_at_the_sim_rate():
     d = base_dict(1)
     d["formation"] = {"shape": [[0, 0]], "edges": []}
-    d["extra_agents"] = [{"start": [5, 5], "radius": 0.5, "max_speed": [1, 1], "script": [{"t": 0.0125, "v": [1, 0]}]}]
+    d["extra_agents"] = [
+        {
+            "start": [5, 5],
+            "radius": 0.5,
+            "max_speed": [1, 1],
+            "script": [{"t": 0.0125, "v": [1, 0]}],
+        }
+    ]
     d["sim"]["rate_hz"] = 400  # 8 sim steps per control tick
     scn = parse_scenario(d)
     plant = Plant(scn)
@@ -72,7 +79,19 @@ def test_record_files_round_trip_and_are_replaced(tmp_path, k5_record):
     (d / "trace.npz").write_bytes(b"junk")
     k5_record.write(d)
     tr = load_trace(d)
-    for key in ("t", "p", "yaw", "u", "u_ref", "u_nom", "human", "extra_p", "h", "h_names", "status"):
+    for key in (
+        "t",
+        "p",
+        "yaw",
+        "u",
+        "u_ref",
+        "u_nom",
+        "human",
+        "extra_p",
+        "h",
+        "h_names",
+        "status",
+    ):
         assert key in tr
     assert list(tr["h_names"]) == k5_record.h_names
     s = json.loads((d / "summary.json").read_text())
@@ -102,7 +121,11 @@ def test_violation_counts_only_after_a_row_was_once_safe():
     assert v.min_h["cm"] == pytest.approx(-0.02) and v.min_h["oa"] == pytest.approx(-0.02)
     assert sorted(v.violated_rows) == ["cm:1-2", "oa:1-2"]
     never = verdict(np.array([[-1.0], [-0.5]]), ["arena:1:x_max"], t[:2], 0.01)
-    assert never.violations == 0 and never.never_safe == ["arena:1:x_max"] and never.min_h["arena"] is None
+    assert (
+        never.violations == 0
+        and never.never_safe == ["arena:1:x_max"]
+        and never.min_h["arena"] is None
+    )
 
 
 def test_simulate_cli_writes_record_and_exit_code(tmp_path, capsys):

@@ -20,10 +20,13 @@ def test_two_sessions_exchange_a_sample_over_loopback():
     port = free_port()
     got = threading.Event()
     payload = []
-    with open_session(make_config(listen=[f"tcp/127.0.0.1:{port}"])) as a, open_session(
-        make_config(connect=[f"tcp/127.0.0.1:{port}"])
-    ) as b:
-        sub = a.declare_subscriber("cbfmix/test/x", lambda s: (payload.append(s.payload.to_bytes()), got.set()))
+    with (
+        open_session(make_config(listen=[f"tcp/127.0.0.1:{port}"])) as a,
+        open_session(make_config(connect=[f"tcp/127.0.0.1:{port}"])) as b,
+    ):
+        sub = a.declare_subscriber(
+            "cbfmix/test/x", lambda s: (payload.append(s.payload.to_bytes()), got.set())
+        )
         pub = b.declare_publisher("cbfmix/test/x")
         # wait until the publisher sees the subscriber instead of sleeping
         matched = threading.Event()

@@ -24,8 +24,12 @@ def test_pair_barrier_gradients_match_finite_differences(fn):
         pi, pj = RNG.normal(size=2), RNG.normal(size=2)
         r = RNG.uniform(0.1, 3)
         h, gi, gj = fn(pi, pj, r)
-        np.testing.assert_allclose(gi, fd_grad(lambda x: fn(x, pj, r)[0], pi), atol=1e-6)
-        np.testing.assert_allclose(gj, fd_grad(lambda x: fn(pi, x, r)[0], pj), atol=1e-6)
+        np.testing.assert_allclose(
+            gi, fd_grad(lambda x, pj=pj, r=r: fn(x, pj, r)[0], pi), atol=1e-6
+        )
+        np.testing.assert_allclose(
+            gj, fd_grad(lambda x, pi=pi, r=r: fn(pi, x, r)[0], pj), atol=1e-6
+        )
 
 
 def test_pair_barrier_values_closed_form():
@@ -44,7 +48,9 @@ def test_arena_values_and_gradients():
     np.testing.assert_allclose(h[:, 3], p[:, 1] + 4.0)
     for w in range(4):
         np.testing.assert_allclose(
-            g[w], fd_grad(lambda x: bar.arena(x[None], -2.0, 3.0, -4.0, 5.0)[0][0, w], p[0]), atol=1e-6
+            g[w],
+            fd_grad(lambda x, w=w: bar.arena(x[None], -2.0, 3.0, -4.0, 5.0)[0][0, w], p[0]),
+            atol=1e-6,
         )
 
 
@@ -55,7 +61,9 @@ def test_wedge_values_and_gradients():
     np.testing.assert_allclose(h[:, 0], c - k * p[:, 0] - p[:, 1])
     np.testing.assert_allclose(h[:, 1], p[:, 1] - k * p[:, 0] + c)
     for s in range(2):
-        np.testing.assert_allclose(g[s], fd_grad(lambda x: bar.wedge(x[None], k, c)[0][0, s], p[0]), atol=1e-6)
+        np.testing.assert_allclose(
+            g[s], fd_grad(lambda x, s=s: bar.wedge(x[None], k, c)[0][0, s], p[0]), atol=1e-6
+        )
     # the apex (c/k, 0) is on both lines
     h_apex, _ = bar.wedge(np.array([[c / k, 0.0]]), k, c)
     np.testing.assert_allclose(h_apex, 0.0, atol=1e-12)
@@ -66,7 +74,9 @@ def test_disk_gradient():
     p = RNG.normal(size=(6, 2))
     h, g = bar.disk(p, c, 0.5)
     for i in range(6):
-        np.testing.assert_allclose(g[i], fd_grad(lambda x: bar.disk(x[None], c, 0.5)[0][0], p[i]), atol=1e-6)
+        np.testing.assert_allclose(
+            g[i], fd_grad(lambda x: bar.disk(x[None], c, 0.5)[0][0], p[i]), atol=1e-6
+        )
 
 
 def test_extra_robust_term_is_the_worst_case_over_the_speed_box():

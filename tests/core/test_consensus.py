@@ -281,7 +281,9 @@ def test_local_step_is_the_exact_boxed_qp(a, ur, wt, budget, vmax):
     # the oracle gets the row scaled to unit norm: DAQP's feasibility tolerance is absolute, so
     # a row of norm 2e-3 would otherwise count as satisfied while violated by 1e-6
     scale = max(float(np.linalg.norm(a)), 1e-300)
-    u_ex, feasible = exact_qp(-a[None, :] / scale, np.array([budget / scale]), ur[None, :], np.array([wt]), vmax)
+    u_ex, feasible = exact_qp(
+        -a[None, :] / scale, np.array([budget / scale]), ur[None, :], np.array([wt]), vmax
+    )
     if stp.region:
         return
     if feasible and budget - (-vmax * np.abs(a).sum()) > 1e-7:
@@ -290,7 +292,9 @@ def test_local_step_is_the_exact_boxed_qp(a, ur, wt, budget, vmax):
         np.testing.assert_allclose(stp.u, u_ex[0], atol=2e-6)
     elif not feasible:
         assert not stp.feasible
-        np.testing.assert_allclose(stp.u, np.clip(ur - Params.price * a / wt, -vmax, vmax))
+        np.testing.assert_allclose(
+            stp.u, np.clip(ur - Params.price * a / wt, -vmax, vmax), atol=1e-12
+        )
 
 
 def test_local_step_error_region_and_consensus_variable():

@@ -34,13 +34,24 @@ def random_scenario(seed: int) -> dict:
         "formation": {"shape": (shape * 0.9).tolist(), "edges": edges},
         "safety": {
             "alpha": 1.0,
-            "communication": {"radius": float(max(r_cm, 1.2 * np.max([np.linalg.norm(start[a - 1] - start[b - 1]) for a, b in edges])))},
+            "communication": {
+                "radius": float(
+                    max(
+                        r_cm,
+                        1.2
+                        * np.max([np.linalg.norm(start[a - 1] - start[b - 1]) for a, b in edges]),
+                    )
+                )
+            },
             "collision": {"radius": r_oa, "pairs": "all" if seed % 2 else "edges"},
             "arena": {"x": [-4, 4], "y": [-4, 4]},
             "max_speed": 1.5,
             "margin": 0.02,
         },
-        "human": {"robot": n, "input": {"script": [{"t": 0.2, "v": [0.8, -0.4]}, {"t": 1.0, "v": [-0.8, 0.6]}]}},
+        "human": {
+            "robot": n,
+            "input": {"script": [{"t": 0.2, "v": [0.8, -0.4]}, {"t": 1.0, "v": [-0.8, 0.6]}]},
+        },
         "control": {"rate_hz": 50},
         "sim": {"rate_hz": 100, "duration_s": 2.0, "seed": seed},
     }
@@ -67,7 +78,9 @@ def test_closed_loop_has_no_violation(method, drop):
     for seed in SEEDS:
         scn = parse_scenario(random_scenario(seed))
         for k in ks:
-            rec = simulate(scn, method=method, iterations=k, drop=drop, bus_seed=seed, progress=False)
+            rec = simulate(
+                scn, method=method, iterations=k, drop=drop, bus_seed=seed, progress=False
+            )
             s = rec.summary()
             assert np.isfinite(rec.u).all()
             assert s["violations"] == 0, (seed, k, s["violated_rows"], s["min_h"])
@@ -77,15 +90,26 @@ THESIS_FAILURES = {
     # S12-R: every robot starts at one point (a_i = 0 for the composite), CM only
     "one_point": {
         "robots": {"start": [[0.7, 0.7]] * 5},
-        "formation": {"shape": [[0, 2], [0, 0], [0, -2], [2, 2], [2, -2]], "edges": [[1, 2], [2, 3], [2, 4], [2, 5]]},
+        "formation": {
+            "shape": [[0, 2], [0, 0], [0, -2], [2, 2], [2, -2]],
+            "edges": [[1, 2], [2, 3], [2, 4], [2, 5]],
+        },
         "safety": {"alpha": 1.0, "communication": {"radius": 2.0}, "max_speed": 10.0},
     },
     # far apart: the thesis's exponentials overflowed and the filter silently switched off
     "far_apart": {
         "robots": {"start": [[-60, 50], [0, 0], [0, -70], [80, 60], [60, -40]]},
-        "formation": {"shape": [[0, 2], [0, 0], [0, -2], [2, 2], [2, -2]], "edges": [[1, 2], [2, 3], [2, 4], [2, 5]]},
-        "safety": {"alpha": 1.0, "communication": {"radius": 3.0}, "collision": {"radius": 0.9},
-                   "arena": {"x": [-100, 100], "y": [-100, 100]}, "max_speed": 10.0},  # fmt: skip
+        "formation": {
+            "shape": [[0, 2], [0, 0], [0, -2], [2, 2], [2, -2]],
+            "edges": [[1, 2], [2, 3], [2, 4], [2, 5]],
+        },
+        "safety": {
+            "alpha": 1.0,
+            "communication": {"radius": 3.0},
+            "collision": {"radius": 0.9},
+            "arena": {"x": [-100, 100], "y": [-100, 100]},
+            "max_speed": 10.0,
+        },  # fmt: skip
     },
 }
 
@@ -93,7 +117,12 @@ THESIS_FAILURES = {
 @pytest.mark.parametrize("case", list(THESIS_FAILURES))
 @pytest.mark.parametrize("method", ["centralized", "half", "consensus", "dual", "admm"])
 def test_thesis_failure_cases_run_without_nan_or_violation(case, method):
-    d = {"name": case, **THESIS_FAILURES[case], "control": {"rate_hz": 50}, "sim": {"rate_hz": 100, "duration_s": 3.0}}
+    d = {
+        "name": case,
+        **THESIS_FAILURES[case],
+        "control": {"rate_hz": 50},
+        "sim": {"rate_hz": 100, "duration_s": 3.0},
+    }
     scn = parse_scenario(d)
     kw = {} if method == "centralized" else {"iterations": 5}
     if method == "consensus":

@@ -2,6 +2,7 @@
 
 import dataclasses
 import importlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +16,6 @@ from cbfmix.core.rows import RowBuilder
 from cbfmix.scenario import Scenario, load_scenario, parse_scenario
 from cbfmix.team import SOLVERS, DistributedController
 from tests.helpers import random_team
-
-from pathlib import Path
 
 K5 = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "k5_huil.yaml"
 METHODS = ("half", "consensus", "dual", "admm")
@@ -32,7 +31,10 @@ def need(method):
 
 
 def _reachable(obj, seen=None, depth=0):
-    """Objects reachable from obj through attributes and containers (not through modules/classes)."""
+    """Objects reachable from obj through attributes and containers.
+
+    Not through modules or classes.
+    """
     if seen is None:
         seen = {}
     if id(obj) in seen or depth > 12:

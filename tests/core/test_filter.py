@@ -19,8 +19,18 @@ from tests.helpers import base_dict, exact_qp, random_team
 FAMILY_CASES = {
     "cm": ({"communication": {"radius": 3.0}}, [[0, 0], [2, 0]], None, [[-2, 0], [2, 0]]),
     "oa": ({"collision": {"radius": 1.0}}, [[0, 0], [1.5, 0]], None, [[2, 0], [-2, 0]]),
-    "arena": ({"arena": {"x": [-1, 1], "y": [-1, 1]}}, [[0.9, 0], [0, 0.9]], None, [[3, 0], [0, 3]]),
-    "wedge": ({"wedge": {"slope": 0.5, "offset": 1.0}}, [[0, 0.9], [0, -0.9]], None, [[0, 3], [0, -3]]),
+    "arena": (
+        {"arena": {"x": [-1, 1], "y": [-1, 1]}},
+        [[0.9, 0], [0, 0.9]],
+        None,
+        [[3, 0], [0, 3]],
+    ),
+    "wedge": (
+        {"wedge": {"slope": 0.5, "offset": 1.0}},
+        [[0, 0.9], [0, -0.9]],
+        None,
+        [[0, 3], [0, -3]],
+    ),
     "obstacle": (
         {"obstacles": [{"center": [1.0, 1.0], "radius": 0.5}]},
         [[0.2, 1.0], [1.0, 0.2]],
@@ -88,7 +98,11 @@ def test_row_names_follow_the_record_contract():
     assert names[2:5] == ["oa:1-2", "oa:1-3", "oa:2-3"]
     assert names[5:9] == ["arena:1:x_max", "arena:1:x_min", "arena:1:y_max", "arena:1:y_min"]
     assert "wedge:3:lower" in names and "obstacle:1:2" in names and names[-1] == "extra:1:3"
-    assert len(names) == b.m == len(b.build(np.array(d["robots"]["start"], float), np.array([[5.0, 5.0]])))
+    assert (
+        len(names)
+        == b.m
+        == len(b.build(np.array(d["robots"]["start"], float), np.array([[5.0, 5.0]])))
+    )
 
 
 def test_extra_row_uses_the_robust_term_and_margin_shifts_every_row():
@@ -201,7 +215,9 @@ def test_solver_kept_alive_gives_the_same_answers_as_fresh_ones():
     for _ in range(20):
         u_ref = rng.normal(0, 2, size=(scn.n, 2))
         q = p + rng.normal(0, 0.05, size=p.shape)
-        np.testing.assert_allclose(f.step(q, extra, u_ref).u, CentralizedFilter(scn).step(q, extra, u_ref).u, atol=1e-7)
+        np.testing.assert_allclose(
+            f.step(q, extra, u_ref).u, CentralizedFilter(scn).step(q, extra, u_ref).u, atol=1e-7
+        )
 
 
 def test_human_priority_makes_the_others_yield():
@@ -211,7 +227,9 @@ def test_human_priority_makes_the_others_yield():
     d["formation"]["shape"] = [[0, 0], [1.2, 0]]
     d["human"] = {"robot": 2, "priority": 100.0}
     scn = parse_scenario(d)
-    res = CentralizedFilter(scn).step(np.array(scn.start), None, np.array([[0.0, 0.0], [-1.0, 0.0]]))
+    res = CentralizedFilter(scn).step(
+        np.array(scn.start), None, np.array([[0.0, 0.0], [-1.0, 0.0]])
+    )
     assert abs(res.u[1, 0] + 1.0) < 0.05, "the human's command nearly passes"
     assert res.u[0, 0] < -0.5, "the other robot gets out of the way"
 
@@ -273,7 +291,9 @@ class _BrokenSolver:
         import types
 
         self.settings = types.SimpleNamespace()
-        self.result = types.SimpleNamespace(x=np.full(4, np.nan), info=types.SimpleNamespace(iter=250))
+        self.result = types.SimpleNamespace(
+            x=np.full(4, np.nan), info=types.SimpleNamespace(iter=250)
+        )
 
     def setup(self, *a, **k):
         n = a[1].shape[0] if len(a) > 1 else k["c"].shape[0]

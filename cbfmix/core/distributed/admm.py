@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from cbfmix.core.distributed.dual import INF, EdgeSolver, _floats, _pair
+from cbfmix.core.distributed.dual import INF, EdgeSolver, _pair
 from cbfmix.core.distributed.view import LocalResult, Message, Observation, RobotView
 
 RELAX = 1.8  # over-relaxation (Boyd et al. 3.4.3); 1.0 is plain ADMM

@@ -98,7 +98,9 @@ def robot_view(scenario: Scenario, i: int, **options: object) -> RobotView:
         arena=s.arena,
         wedge=s.wedge,
         obstacles=s.obstacles,
-        extras=tuple(ExtraInfo(e.radius, np.array(e.max_speed, dtype=float)) for e in scenario.extras),
+        extras=tuple(
+            ExtraInfo(e.radius, np.array(e.max_speed, dtype=float)) for e in scenario.extras
+        ),
         weight=float(scenario.weights()[i]),
         human_gain=None if h is None or h.robot != i else h.gain,
         human_nominal_gain=1.0 if h is None or h.robot != i else h.nominal_gain,
@@ -131,7 +133,14 @@ class Message:
     data: dict
 
     def to_wire(self) -> dict:
-        return {"k": self.kind, "t": self.tick, "r": self.round, "s": self.src, "d": self.dst, **self.data}
+        return {
+            "k": self.kind,
+            "t": self.tick,
+            "r": self.round,
+            "s": self.src,
+            "d": self.dst,
+            **self.data,
+        }
 
 
 @dataclass
@@ -150,7 +159,8 @@ class LocalResult:
 
 @dataclass
 class EdgeRow:
-    """A CM or OA row of the edge with ``partner`` in >= form: g_self.u_self + g_other.u_other + b >= 0."""
+    """A CM or OA row of the edge with ``partner`` in >= form:
+    g_self.u_self + g_other.u_other + b >= 0."""
 
     family: int
     partner: int
