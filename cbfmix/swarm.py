@@ -625,6 +625,9 @@ def timing_summary(
     }
 
 
+DEGRADED_HINT = 0.5  # above this share of DEGRADED robot-ticks the summary says why
+
+
 def _fmt(v, unit: str, digits: int = 1) -> str:
     return "n/a" if v is None else f"{v:.{digits}f} {unit}"
 
@@ -652,6 +655,15 @@ def format_swarm(s: dict) -> str:
     if s.get("missing_commands"):
         lines.append(
             f"  missing commands: {s['missing_commands']} robot-ticks (counted as STOPPED)"
+        )
+    st, steps, n = s.get("statuses") or {}, s.get("steps") or 0, len(agents)
+    degraded = st.get("DEGRADED", 0) / (steps * n) if steps and n else 0.0
+    if degraded > DEGRADED_HINT:
+        lines.append(
+            f"  note: {100 * degraded:.0f} % of robot-ticks DEGRADED: neighbour messages missed"
+            " their deadlines\n        and the conservative rules ran (safe, not optimal); this"
+            " machine is too slow for\n        this many message rounds per tick: fewer"
+            " --iterations or more cores help\n        (README, 'Swarm scale')"
         )
     if s.get("failure"):
         lines.append(f"  FAILURE: {s['failure']['message']}")

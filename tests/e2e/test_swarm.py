@@ -543,3 +543,13 @@ def test_record_from_traffic_uses_truth_at_tick_steps_and_counts_missing_command
 
     np.testing.assert_allclose(rec.h[1], RowBuilder(scn).values(rec.p[1]))
     assert rec.summary()["violations"] == 0
+
+
+def test_the_swarm_summary_explains_a_mostly_degraded_run():
+    from cbfmix.swarm import format_swarm
+
+    base = {"processes": {"router": 1, "agent": [2, 3]}, "steps": 100}
+    calm = format_swarm({**base, "statuses": {"OK": 150, "DEGRADED": 50}})
+    busy = format_swarm({**base, "statuses": {"OK": 40, "DEGRADED": 160}})
+    assert "DEGRADED" not in calm
+    assert "note: 80 % of robot-ticks DEGRADED" in busy and "--iterations" in busy
