@@ -62,9 +62,8 @@ from cbfmix.core.distributed.view import (
 )
 from cbfmix.core.status import Status
 
-HANDOVER_PRICE = (
-    1e3  # settle step: price per unit of budget shortfall per |g| (individual rows 1e8)
-)
+# settle step: price per unit of budget shortfall per |g| (individual rows: 1e8)
+HANDOVER_PRICE = 1e3
 LAMBDA_MAX = 1e9  # multipliers are capped: an infeasible QP makes them diverge
 EXACT_TOL = 1e-9  # exact_2d: absolute feasibility tolerance of a candidate (plus 1e-12 relative)
 INF = float("inf")
@@ -210,9 +209,10 @@ class EdgeSolver:
     speed box.
 
     An infeasible final QP (proposals far from converged can ask a robot pinned by several
-    rows for contradictory moves) gives LocalQP's relaxed solution: UNCERTIFIED. Rows dropped
-    as vacuous need no budget: they hold for every command in the box, which the final QP
-    enforces.
+    rows for contradictory moves) is not the end: in the settle step (:meth:`_settle`) the
+    robot hands its shortfall to its partners, which absorb it; it reports UNCERTIFIED. Rows
+    dropped as vacuous need no budget: they hold for every command in the box, which the final
+    QP enforces.
     """
 
     phases = 2
@@ -504,10 +504,9 @@ class EdgeSolver:
         """The certified local QP; if it is infeasible, a command that misses the budgets so
         the shortfall can be handed to the partners: an L1-priced relaxation (per unit |g|) of
         the budget rows, with the individual rows priced 10^5 times higher (kept whenever they
-        can be) and the speed box kept. L1 concentrates the shortfall on few
-        edges, which leaves the other partners alone; on the congested random teams of the
-        tests it left half as many violated rows as the minimax relaxation
-        (:func:`least_violation`)."""
+        can be) and the speed box kept. L1 concentrates the shortfall on few edges, which
+        leaves the other partners alone; on the congested random teams of the tests it left
+        half as many violated rows as the minimax relaxation (:func:`least_violation`)."""
         G, b, fam = self._stack(cs)
         u, st = self._solve(self.u_ref, G, b, fam, self.w)
         if st != Status.OK and np.isfinite(self.u_ref).all():
@@ -580,6 +579,9 @@ class EdgeSolver:
             elif any(x > 0.0 for x in dj):
                 absorbed[j] = dj
         if absorbed:
+            # (a robot that also handed a shortfall over is UNCERTIFIED whatever this gives;
+            # adding its promises to these rows was tried and left more rows violated on the
+            # congested random teams: 211 against 191 lossless for dual)
             tight = {
                 j: [
                     c - max(0.0, x)
