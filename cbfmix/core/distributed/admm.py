@@ -45,7 +45,7 @@ import math
 import numpy as np
 
 from cbfmix.core.distributed.dual import INF, EdgeSolver, _pair
-from cbfmix.core.distributed.view import LocalResult, Message, Observation, RobotView
+from cbfmix.core.distributed.view import Message, Observation, RobotView
 
 RELAX = 1.8  # over-relaxation (Boyd et al. 3.4.3); 1.0 is plain ADMM
 
@@ -312,17 +312,10 @@ class AdmmSolver(EdgeSolver):
         for j in self._others:
             self._take_down(j, self.CERT)
 
-    def finish(self, inbox: list[Message]) -> LocalResult:
-        assert self.obs is not None, "begin() first"
-        self._accept(inbox)
-        self.r += 1
-        if not self.certify:
-            self._closing_data()
-        out = self._result(self.residual())
+    def _after_tick(self) -> None:
         for j in self.edges:  # an edge silent for the whole tick: reset its ADMM state
             if j not in self._heard:
                 self._lossy = True
                 self.wv[j] = self.u
                 self.sv[j] = (0.0, 0.0)
                 self._prev_v.pop(j, None)
-        return out

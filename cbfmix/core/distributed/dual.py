@@ -607,6 +607,19 @@ class EdgeSolver:
     def _closing_data(self) -> None:
         """Partner: take what the owners' closing messages carry (each method's own part)."""
 
+    def finish(self, inbox: list[Message]) -> LocalResult:
+        assert self.obs is not None, "begin() first"
+        self._accept(inbox)
+        self.r += 1
+        if not self.certify:
+            self._closing_data()
+        out = self._result(self.residual())
+        self._after_tick()
+        return out
+
+    def _after_tick(self) -> None:
+        """Each method's bookkeeping once the tick's command is known (ADMM: edge resets)."""
+
     def _result(self, residual: float) -> LocalResult:
         if self.certify:
             u, status, info = self._settled()
@@ -798,11 +811,3 @@ class DualSolver(EdgeSolver):
     def _closing_data(self) -> None:
         for j in self._others:
             self._take(j, self.CERT)
-
-    def finish(self, inbox: list[Message]) -> LocalResult:
-        assert self.obs is not None, "begin() first"
-        self._accept(inbox)
-        self.r += 1
-        if not self.certify:
-            self._closing_data()
-        return self._result(self.residual())
