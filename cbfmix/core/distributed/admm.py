@@ -46,6 +46,7 @@ import numpy as np
 
 from cbfmix.core.distributed.dual import INF, EdgeSolver, _pair
 from cbfmix.core.distributed.view import Message, Observation, RobotView
+from cbfmix.core.status import Status
 
 RELAX = 1.8  # over-relaxation (Boyd et al. 3.4.3); 1.0 is plain ADMM
 
@@ -255,10 +256,47 @@ class AdmmSolver(EdgeSolver):
             self.sv[j] = (0.0, 0.0)
         self._prepare_slabs()
         self._res = {j: 0.0 for j in self.edges}
+        if cold and len(cold) == len(self.edges) and self._half_start():
+            self.u = self._ustep()
+            return self._up()
         self.u = self._ustep()
         for j in cold:  # new edge: cold start at the robot's own optimum
             self.wv[j] = self.u
         return self._up()
+
+    def _half_start(self) -> bool:
+        """Cold start of a robot with no ADMM state: (w, s) from its half-split QP.
+
+        The half split (each edge row's margin halved, :class:`HalfSolver`) is a local QP
+        whose solution u_h and multipliers z satisfy ``2 w (u_h - u_ref) = sum_r z_r g_r``.
+        ADMM's fixed point has ``w_e = u`` and ``rho sum_e s_e = -2 w (u - u_ref)`` (individual
+        rows aside), so ``w_e = u_h``, ``s_e = -sum_{r in e} z_r g_r / rho`` starts every edge
+        where the half split is a fixed point of this robot's u-step: the first u-step returns
+        u_h, and the edges where a half row binds start with the right dual sign and size.
+        False (nothing changed) when PIQP did not solve that QP itself.
+        """
+        if not self.edges:
+            return False
+        js = list(self.edges)
+        G = [self.G_ind] + [np.array([r.g_self for r in self.edges[j]]) for j in js]
+        b = [self.b_ind] + [np.array([0.5 * r.b for r in self.edges[j]]) for j in js]
+        fam = [self.f_ind] + [np.array([r.family for r in self.edges[j]]) for j in js]
+        sol = self.qp.solve(
+            self.u_ref, np.vstack(G), np.concatenate(b), np.concatenate(fam).astype(int), self.w
+        )
+        if sol.status != Status.OK or sol.duals is None or not np.isfinite(sol.duals).all():
+            return False
+        uh = (float(sol.u[0]), float(sol.u[1]))
+        k = len(self.b_ind)
+        for j in js:
+            rows = self.edges[j]
+            z = np.maximum(sol.duals[k : k + len(rows)], 0.0)
+            k += len(rows)
+            sx = -sum(float(zr * r.g_self[0]) for zr, r in zip(z, rows, strict=True)) / self.rho
+            sy = -sum(float(zr * r.g_self[1]) for zr, r in zip(z, rows, strict=True)) / self.rho
+            self.wv[j] = uh
+            self.sv[j] = (sx, sy)
+        return True
 
     def round(self, inbox: list[Message]) -> list[Message]:
         self._accept(inbox)

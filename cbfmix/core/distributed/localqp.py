@@ -23,6 +23,9 @@ class LocalSolution:
     u: np.ndarray  # (2,)
     status: int  # Status.OK, RELAXED or STOPPED
     max_slack: float = 0.0
+    # multipliers of the rows G u + b >= 0 (2 w (u - u_ref) = G^T duals on the rows, box
+    # aside) when PIQP solved the QP itself; None for shortcuts and relaxed solutions
+    duals: np.ndarray | None = None
 
 
 class LocalQP:
@@ -81,7 +84,7 @@ class LocalQP:
             and np.isfinite(x).all()
             and (G @ x + b >= -FEASIBILITY_TOL).all()
         ):
-            return LocalSolution(x, int(Status.OK))
+            return LocalSolution(x, int(Status.OK), duals=self._solver.result.z_u[:m].copy())
         return self._relaxed(u_ref, G, b, family, weight)
 
     def relaxed(
