@@ -193,6 +193,49 @@ def test_budget_split_adds_up_and_a_missing_budget_is_never_larger(b, gi, gj, wi
         assert gi @ wi + ci >= -1e-9 and gj @ wj + cj >= -1e-9
 
 
+unit = st.floats(0.0, 2 * np.pi).map(lambda a: (float(np.cos(a)), float(np.sin(a))))
+
+
+@given(d=unit, scale=st.floats(0.1, 10), active=st.lists(unit, max_size=4))
+@settings(max_examples=300)
+def test_stiffness_is_the_shortest_move_that_raises_the_row(d, scale, active):
+    """Oracle: the exact 2-D QP min |du|^2 s.t. d.du >= 1, a.du >= 0 (dual.exact_2d)."""
+    from cbfmix.core.distributed.dual import exact_2d
+
+    dd = (scale * d[0], scale * d[1])
+    got = budgets.stiffness(dd, active)
+    G = np.array([dd] + active, dtype=float)
+    b = np.array([-1.0] + [0.0] * len(active))
+    x = exact_2d(np.zeros(2), G, b, None)
+    if x is None:  # no move raises the row: pinned
+        assert got == float("inf")
+    else:
+        assert got == pytest.approx(float(np.hypot(*x)), rel=1e-6, abs=1e-9)
+    if not active:
+        assert got == pytest.approx(1.0 / scale)
+
+
+@given(
+    b=st.floats(-5, 5),
+    g=vec.filter(lambda g: np.hypot(*g) > 0.1),
+    wi=vec,
+    wj=vec,
+    si=st.floats(0.01, 1e3),
+    sj=st.floats(0.01, 1e3),
+)
+@settings(max_examples=300)
+def test_the_stiffness_weighted_repair_moves_the_stiffer_endpoint_less(b, g, wi, wj, si, sj):
+    rows = [(b, g, -g)]  # a CM/OA-like row: the endpoints' gradients are opposite
+    ri, rj = budgets.repair(rows, wi, wj, ([si], [sj]))
+    assert g @ ri - g @ rj + b == pytest.approx(0.0, abs=1e-7) or g @ wi - g @ wj + b >= 0
+    if g @ wi - g @ wj + b < -1e-6:  # (smaller deficits are lost in the rounding of w)
+        # shares of the deficit go as 1 / stiffness^2
+        di, dj = g @ (ri - wi), -g @ (rj - wj)
+        assert di / (di + dj) == pytest.approx(sj**2 / (si**2 + sj**2), abs=1e-6)
+    elif g @ wi - g @ wj + b >= 0:
+        np.testing.assert_array_equal(ri, wi)
+
+
 def test_half_split_has_no_messages_and_holds_every_row_on_random_teams():
     for seed in range(20):
         scn, p, u_ref, extra = random_team(seed, 3, 12)

@@ -164,7 +164,9 @@ def test_certified_commands_satisfy_every_row_at_any_k_and_under_loss(method):
                         assert int(Status.DEGRADED) not in out.status
 
 
-HANDOVER_SEEDS = (16, 21, 37)  # one unconverged step leaves a hub's certified QP infeasible
+# one unconverged step per tick leaves a hub's certified QP infeasible on the second tick
+# (surveyed on seeds 0..39; ADMM's first tick starts from the half split)
+HANDOVER_SEEDS = {"admm": (16, 37), "dual": (16, 18, 22)}
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -177,18 +179,19 @@ def test_the_settle_step_hands_a_budget_deficit_to_the_partner(method, monkeypat
         scn, p, extra, uh, u_ref = _state(seed)
         rows = RowBuilder(scn).build(p, extra)
         ctl = DistributedController(scn, method, iterations=1, bus_seed=seed)
-        out = ctl.tick(0, 0.0, p, extra, uh, u_ref)
+        for k in range(2):
+            out = ctl.tick(k, 0.0, p, extra, uh, u_ref)
         handed = [s.id for s in ctl.solvers if s._stage1 is not None and s._stage1[1] != 0]
         return rows.lhs(out.u), out.status, handed
 
-    for seed in HANDOVER_SEEDS:
+    for seed in HANDOVER_SEEDS[method]:
         lhs, status, handed = run(seed)
         assert handed, f"seed {seed}: no robot handed a deficit over"
         assert (lhs >= -1e-6).all(), f"seed {seed}: min row {lhs.min():.2e}"
         assert all(int(status[i]) == Status.UNCERTIFIED for i in handed)
     monkeypatch.setattr(EdgeSolver, "closings", property(lambda self: 1))
-    worse = [seed for seed in HANDOVER_SEEDS if (run(seed)[0] < -1e-6).any()]
-    assert worse == list(HANDOVER_SEEDS), "without the settle step these states violate"
+    worse = [seed for seed in HANDOVER_SEEDS[method] if (run(seed)[0] < -1e-6).any()]
+    assert worse == list(HANDOVER_SEEDS[method]), "without the settle step these states violate"
 
 
 def _pair_scenario():
@@ -242,6 +245,42 @@ def test_admm_k10_warm_started_stays_within_1e_3_of_centralized_on_k5_huil():
         f"max gap {gap.max():.2e} at t = {rec.t[gap.max(axis=1).argmax()]:.2f} s"
     )
     assert rec.summary()["violations"] == 0
+
+
+def test_admm_k10_certified_stays_within_1e_3_of_centralized_on_sml_k5_huil():
+    """The benchmark target on S6 (the filter active on 96 % of robot-ticks, robots pinned
+    at vertices of nearly parallel rows): the half-split cold start fixes tick 0, the closing
+    split around the final iterates with the stiffness-weighted repair fixes the ticks where
+    certification used to move a pinned robot up to 1.9e-3 off."""
+    scn = load_scenario(K5.parent / "s6_sml_k5_huil.yaml")
+    rec = simulate(scn, method="admm", iterations=10, compare_centralized=True, progress=False)
+    gap = np.abs(rec.u - rec.extra_arrays["u_central"]).max(axis=(1, 2))
+    assert gap.max() < 1e-3, f"max gap {gap.max():.2e} at t = {rec.t[gap.argmax()]:.2f} s"
+    s = rec.summary()
+    assert s["violations"] == 0 and s["fallbacks"] == 0
+
+
+def test_a_cold_admm_robot_starts_at_its_half_split_command():
+    """Oracle: HalfSolver. After the cold start (w, s from the half-split QP's multipliers)
+    the first u-step returns the half-split command."""
+    from cbfmix.core.distributed.half import HalfSolver
+
+    checked = 0
+    for seed in range(12):
+        scn, p, extra, uh, u_ref = _state(seed)
+        ctl = DistributedController(scn, "admm", iterations=1)
+        for obs, solver, view in zip(
+            ctl.observations(0, 0.0, p, extra, uh), ctl.solvers, ctl.views, strict=True
+        ):
+            solver.begin(obs)
+            half = HalfSolver(view)
+            half.begin(obs)
+            ref = half.finish([])
+            if ref.status != Status.OK or not solver.edges:
+                continue
+            np.testing.assert_allclose(solver.u, ref.u, atol=1e-6, err_msg=f"seed {seed}")
+            checked += 1
+    assert checked > 50
 
 
 # ----------------------------------------------------------------- protocol hygiene

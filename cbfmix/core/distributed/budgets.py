@@ -18,7 +18,12 @@ assumes its neighbour is at rest; it assumes the neighbour may use its whole spe
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+
+INF = float("inf")
+PINNED = 1e9  # a stiffness this large (or inf) means the robot cannot move that way
 
 
 def contribution_bound(g: np.ndarray, max_speed: float | None) -> float:
@@ -60,7 +65,10 @@ def missing_budget(b: float, g_owner: np.ndarray, max_speed: float | None) -> fl
 
 
 def repair(
-    rows: list[tuple[float, np.ndarray, np.ndarray]], w_own: np.ndarray, w_other: np.ndarray
+    rows: list[tuple[float, np.ndarray, np.ndarray]],
+    w_own: np.ndarray,
+    w_other: np.ndarray,
+    stiff: tuple[list[float], list[float]] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Move a proposal that violates a row of its edge onto that row.
 
@@ -71,6 +79,13 @@ def repair(
     neighbour hemmed in by its other rows to make room for a robot that is running away).
     After the repair the violated row holds with equality and the parallel row keeps slack
     ``b_cm + b_oa >= 0``. Both endpoints compute the same repair from the same data.
+
+    ``stiff`` = (own, other), per row: how far each endpoint must move per unit of that row
+    (:func:`stiffness`). With it the deficit is shared in proportion to ``1 / stiffness^2``,
+    which minimises the summed squared moves: a robot pinned at a vertex of nearly parallel
+    rows, where a small budget change moves the vertex far, takes little of it, and a free
+    robot takes most. (A pinned robot is also one hemmed in, so this keeps the reason for the
+    rule above.) If both are pinned, the rule above decides.
     """
     sig = [float(go @ w_own + gt @ w_other + b) for b, go, gt in rows]
     k = int(np.argmin(sig)) if sig else 0
@@ -83,6 +98,10 @@ def repair(
     tot = e_own + e_other
     deficit = -sig[k]
     share_own = deficit * (e_own / tot) if tot > 0.0 else 0.5 * deficit
+    if stiff is not None:
+        wo, wt = (1.0 / (x * x) if 0.0 < x < PINNED else 0.0 for x in (stiff[0][k], stiff[1][k]))
+        if wo + wt > 0.0:
+            share_own = deficit * wo / (wo + wt)
     n_own, n_other = float(go @ go), float(gt @ gt)
     if n_own <= 0.0 or n_other <= 0.0:  # a degenerate row: whoever can move takes it all
         share_own = deficit if n_own > 0.0 else 0.0
@@ -90,3 +109,31 @@ def repair(
     rest = deficit - share_own
     w_other = w_other + (rest / n_other) * gt if n_other > 0.0 and rest else w_other
     return w_own, w_other
+
+
+def stiffness(d: tuple[float, float], active: list[tuple[float, float]]) -> float:
+    """How far a robot must move per unit increase of ``d . u`` while its active rows hold.
+
+    ``min |du| s.t. d . du >= 1, a . du >= 0 for every a in active`` (the rows that bind at the
+    robot's iterate, as normals). In 2-D the minimiser is ``d / |d|^2`` or lies on a ray of the
+    cone's boundary (perpendicular to one active normal), so the candidates are enumerated.
+    Inf when no move increases ``d . u`` (the robot is pinned in that direction).
+    """
+    dx, dy = d
+    dd = dx * dx + dy * dy
+    if not dd > 0.0:
+        return INF
+    cands = [(dx / dd, dy / dd)]
+    for ax, ay in active:
+        for rx, ry in ((-ay, ax), (ay, -ax)):
+            t = dx * rx + dy * ry
+            if t > 0.0:
+                cands.append((rx / t, ry / t))
+    best = INF
+    for cx, cy in cands:
+        size = math.hypot(cx, cy)
+        if size < best and all(
+            ax * cx + ay * cy >= -1e-12 * (abs(ax) + abs(ay)) * size for ax, ay in active
+        ):
+            best = size
+    return best

@@ -178,6 +178,10 @@ def least_violation(
     return exact_2d(q, G, b + hi * scale, vmax), float(hi * scale.max(initial=0.0))
 
 
+STIFF_TOL = 1e-3  # a row within this of its bound binds, for the stiffness report
+STIFF_CAP = budgets.PINNED  # a pinned robot's stiffness on the wire (finite numbers only)
+
+
 class EdgeSolver:
     """Common tick machinery of the edge-coupled iterative methods (dual ascent, ADMM).
 
@@ -240,7 +244,9 @@ class EdgeSolver:
         self.max_slack = 0.0
         self._got: dict[str, dict[int, tuple[int, dict]]] = {}
         self._heard: set[int] = set()  # neighbours heard from this tick
-        self._budget: dict[int, list[float]] = {}  # owner: own budgets of this tick
+        self._budget: dict[int, list[float]] = {}  # owner: own budgets of this tick (hedged)
+        self._sent: dict[int, list[float]] = {}  # owner: the partner's budgets it sent
+        self._act_round, self._act = -1, []  # binding rows at the iterate (per round)
         # certification state, kept across ticks (reset with the edge)
         self._seq: dict[int, int] = {}  # owner: next proposal number per edge
         self._hist: dict[int, dict[int, tuple]] = {}  # owner: proposals the partner may hold
@@ -259,6 +265,8 @@ class EdgeSolver:
         self._stage1 = None
         self._heard = set()
         self._budget = {}
+        self._sent = {}
+        self._act_round = -1
         self.u_nom, self.u_ref = reference(self.view, obs)
         self.ur = (float(self.u_ref[0]), float(self.u_ref[1]))
         rows = local_rows(self.view, obs)
@@ -369,23 +377,89 @@ class EdgeSolver:
             self._prop[j] = (k, tuple(p), self.tick)
 
     def _ack(self, j: int, data: dict) -> dict:
-        """Partner: acknowledge the newest proposal held (in the up message ``data``)."""
-        if self.certify and j in self._prop:
-            data["a"] = self._prop[j][0]
+        """Partner: acknowledge the newest proposal held and report this robot's stiffness on
+        the edge (``k``, one float per row; for the owner's closing split), in the up message
+        ``data``."""
+        if self.certify:
+            if j in self._prop:
+                data["a"] = self._prop[j][0]
+            data["k"] = self._stiffness(j)
         return data
 
-    def _splits(self, j: int, p: tuple) -> list[tuple[float, float]]:
-        """(c_owner, c_partner) per row of edge j around proposal p, as the owner computes it."""
+    def _splits(self, j: int, p: tuple, stiff=None) -> list[tuple[float, float]]:
+        """(c_owner, c_partner) per row of edge j around proposal p, as the owner computes it
+        (``stiff``: the endpoints' per-row stiffness for the repair, owner's first)."""
         own = self.view.owns(j)
         po, pt = np.array(p[:2]), np.array(p[2:])
         rows = [
             (r.b, *((r.g_self, r.g_other) if own else (r.g_other, r.g_self))) for r in self.edges[j]
         ]
-        po, pt = budgets.repair(rows, po, pt)
+        po, pt = budgets.repair(rows, po, pt, stiff)
         return [budgets.split(b, go, gt, po, pt, self.vmax) for b, go, gt in rows]
 
+    # ------------------------------------------------------------------ stiffness
+
+    def _partner_estimate(self, j: int) -> tuple[float, float] | None:
+        """The newest iterate this robot knows of neighbour j this tick (up message's ``u`` at
+        the owner, the held proposal's owner half at the partner)."""
+        if self.view.owns(j):
+            data, _ = self._latest(self.UP, j)
+            return None if data is None else _pair(data, "u")
+        held = self._prop.get(j)
+        if held is not None and held[2] == self.tick:
+            return held[1][0], held[1][1]
+        return None
+
+    def _active_normals(self) -> list[tuple[int, float, float]]:
+        """(edge or -1, g) of the rows that bind at this robot's iterate, within STIFF_TOL:
+        individual rows, speed-box sides, and edge rows at the newest known partner iterate."""
+        if self._act_round == self.r:
+            return self._act
+        ux, uy = self.u
+        act = [(-1, gx, gy) for gx, gy, b in self._ind if gx * ux + gy * uy + b <= STIFF_TOL]
+        if self.vmax is not None:
+            v = float(self.vmax)
+            act += [(-1, -1.0, 0.0)] if ux >= v - STIFF_TOL else []
+            act += [(-1, 1.0, 0.0)] if ux <= -v + STIFF_TOL else []
+            act += [(-1, 0.0, -1.0)] if uy >= v - STIFF_TOL else []
+            act += [(-1, 0.0, 1.0)] if uy <= -v + STIFF_TOL else []
+        for j, rows in self.edges.items():
+            uj = self._partner_estimate(j)
+            if uj is None:
+                continue
+            for r in rows:
+                gs, go = r.g_self, r.g_other
+                if gs[0] * ux + gs[1] * uy + go[0] * uj[0] + go[1] * uj[1] + r.b <= STIFF_TOL:
+                    act.append((j, float(gs[0]), float(gs[1])))
+        self._act_round, self._act = self.r, act
+        return act
+
+    def _stiffness(self, j: int) -> list[float]:
+        """Per row of edge j: how far this robot must move per unit of the row, its other
+        binding rows held (:func:`budgets.stiffness`; capped at STIFF_CAP to stay finite)."""
+        act = [(ax, ay) for e, ax, ay in self._active_normals() if e != j]
+        return [
+            min(budgets.stiffness((float(r.g_self[0]), float(r.g_self[1])), act), STIFF_CAP)
+            for r in self.edges[j]
+        ]
+
+    def _fresh_split(self, j: int) -> list[float] | None:
+        """Owner, in closing: the partner's shares around both endpoints' *final* iterates
+        (the partner's from its last up message, which also carries its stiffness), with the
+        stiffness-weighted repair; None if that message is not of the last round."""
+        data, fresh = self._latest(self.UP, j)
+        if not fresh or data is None:
+            return None
+        uj = _pair(data, "u")
+        k_other = _floats(data, "k", len(self.edges[j]))
+        if uj is None or k_other is None or min(k_other) < 0.0:
+            return None
+        p = (float(self.u[0]), float(self.u[1]), uj[0], uj[1])
+        return [c[1] for c in self._splits(j, p, (self._stiffness(j), k_other))]
+
     def _certify_edge(self, j: int) -> list[float]:
-        """Owner, in closing: own budgets safe against every proposal the partner may use."""
+        """Owner, in closing: the partner's budgets to send, and own budgets safe against every
+        budget the partner may use (the sent one, or its fallback if the message is lost)."""
         hist = self._hist.get(j, {})
         acked = self._acked.get(j, -1)
         # the partner uses a proposal of this tick if it holds one, else the half split
@@ -396,9 +470,13 @@ class EdgeSolver:
         ]
         if not (acked in hist and hist[acked][1] == self.tick):
             shares.append([0.5 * r.b for r in self.edges[j]])
+        fresh = self._fresh_split(j)
+        if fresh is not None:
+            shares.append(fresh)
         worst = [max(cs) for cs in zip(*shares, strict=True)]
         self._budget[j] = [r.b - c for r, c in zip(self.edges[j], worst, strict=True)]
-        return worst
+        self._sent[j] = worst if fresh is None else fresh
+        return self._sent[j]
 
     def _partner_budget(self, j: int) -> tuple[list[float], bool]:
         """Partner, in finish: (budgets, received) for edge j."""
@@ -546,13 +624,36 @@ class EdgeSolver:
         self._closing_data()
         cs, missing = self._budgets()
         u, st = self._solve_budgets(cs)
+        cond: set[int] = set()
+        if st != Status.OK:
+            # an owner's budgets are hedged against the partner's fallbacks; if the QP is only
+            # feasible with the budgets it sent (the partner's, if the closing arrived), use
+            # that command: its deficit against the hedge concerns only a partner that had to
+            # fall back ("f": conditional), and a partner that confirms voids it
+            sent = {
+                j: [r.b - c for r, c in zip(self.edges[j], self._sent[j], strict=True)]
+                for j in self._owned
+                if j in self._sent
+            }
+            if any(any(m > c for m, c in zip(v, cs[j], strict=True)) for j, v in sent.items()):
+                u2, st2 = self._solve_budgets({**cs, **sent})
+                if st2 == Status.OK:
+                    u, st, cond = u2, int(Status.OK), set(sent)
         d = (
             self._deficits(u, cs)
-            if st != Status.OK
+            if st != Status.OK or cond
             else {j: [0.0] * len(r) for j, r in self.edges.items()}
         )
-        self._stage1 = (u, st, cs, missing, d)
-        return [self._msg(self.SETTLE, j, {"d": d[j]}) for j in self.edges]
+        self._stage1 = (u, st, cs, missing, d, cond)
+        out = []
+        for j in self.edges:
+            data = {"d": d[j]}
+            if j in cond and any(x > 0.0 for x in d[j]):
+                data["f"] = 1
+            if not self.view.owns(j) and j not in missing:
+                data["g"] = 1  # got the owner's budgets: it may drop its hedge
+            out.append(self._msg(self.SETTLE, j, data))
+        return out
 
     def _settled(self) -> tuple[np.ndarray, int, dict]:
         """After the settle exchange: absorb the partners' deficits (see :meth:`_settle`).
@@ -567,18 +668,36 @@ class EdgeSolver:
             self.r -= 1  # the closing data is of the step before this one
             self._settle([], step=False)
             self.r += 1
-        u, st, cs, missing, d_out = self._stage1
-        handed = any(x > FEASIBILITY_TOL for ds in d_out.values() for x in ds)
+        u, st, cs, missing, d_out, cond = self._stage1
         absorbed: dict[int, list[float]] = {}
         silent: list[int] = []
+        confirmed: set[int] = set()
+        loosened = False
+        cs = dict(cs)
         for j, rows in self.edges.items():
             data, _ = self._latest(self.SETTLE, j)
             dj = None if data is None else _floats(data, "d", len(rows))
             if dj is None:
                 silent.append(j)
-            elif any(x > 0.0 for x in dj):
+                continue
+            if data.get("f") == 1 and j not in missing:
+                dj = [0.0] * len(rows)  # conditional deficit: this robot has the sent budgets
+            if any(x > 0.0 for x in dj):
                 absorbed[j] = dj
-        if absorbed:
+            if self.view.owns(j) and data.get("g") == 1 and j in self._sent:
+                confirmed.add(j)
+                # the partner uses exactly the budgets sent: the hedge against its fallbacks
+                # is no longer needed
+                mine = [r.b - c for r, c in zip(rows, self._sent[j], strict=True)]
+                loosened |= any(m > c for m, c in zip(mine, cs[j], strict=True))
+                cs[j] = mine
+        handed = any(
+            x > FEASIBILITY_TOL
+            for j, ds in d_out.items()
+            if not (j in cond and j in confirmed)
+            for x in ds
+        )
+        if absorbed or (loosened and not handed):
             # (a robot that also handed a shortfall over is UNCERTIFIED whatever this gives;
             # adding its promises to these rows was tried and left more rows violated on the
             # congested random teams: 211 against 191 lossless for dual)
