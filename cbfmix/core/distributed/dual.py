@@ -623,33 +623,33 @@ class EdgeSolver:
             self.r += 1
         self._closing_data()
         cs, missing = self._budgets()
+        # an owner's budgets are hedged against its partner's fallbacks (its closing message
+        # may be lost); ``sent``: its budgets if the partner holds the ones it sent
+        sent = {
+            j: [r.b - c for r, c in zip(self.edges[j], self._sent[j], strict=True)]
+            for j in self._owned
+            if j in self._sent
+        }
+        zeros = {j: [0.0] * len(r) for j, r in self.edges.items()}
         u, st = self._solve_budgets(cs)
-        cond: set[int] = set()
-        if st != Status.OK:
-            # an owner's budgets are hedged against the partner's fallbacks; if the QP is only
-            # feasible with the budgets it sent (the partner's, if the closing arrived), use
-            # that command: its deficit against the hedge concerns only a partner that had to
-            # fall back ("f": conditional), and a partner that confirms voids it
-            sent = {
-                j: [r.b - c for r, c in zip(self.edges[j], self._sent[j], strict=True)]
-                for j in self._owned
-                if j in self._sent
-            }
-            if any(any(m > c for m, c in zip(v, cs[j], strict=True)) for j, v in sent.items()):
-                u2, st2 = self._solve_budgets({**cs, **sent})
-                if st2 == Status.OK:
-                    u, st, cond = u2, int(Status.OK), set(sent)
-        d = (
-            self._deficits(u, cs)
-            if st != Status.OK or cond
-            else {j: [0.0] * len(r) for j, r in self.edges.items()}
-        )
-        self._stage1 = (u, st, cs, missing, d, cond)
+        if st == Status.OK:
+            d, ds = zeros, {j: zeros[j] for j in sent}
+        else:
+            looser = any(
+                any(m > c for m, c in zip(v, cs[j], strict=True)) for j, v in sent.items()
+            )
+            u2, st2 = self._solve_budgets({**cs, **sent}) if looser else (u, st)
+            if st2 == Status.OK:  # feasible once the partners confirm: no shortfall for them
+                u, st = u2, int(Status.OK)
+                d, ds = self._deficits(u, cs), {j: zeros[j] for j in sent}
+            else:
+                d, ds = self._deficits(u, cs), self._deficits(u, {**cs, **sent})
+        self._stage1 = (u, st, cs, missing, d, ds)
         out = []
         for j in self.edges:
             data = {"d": d[j]}
-            if j in cond and any(x > 0.0 for x in d[j]):
-                data["f"] = 1
+            if j in sent:
+                data["s"] = ds[j]  # the shortfall for a partner that holds the sent budgets
             if not self.view.owns(j) and j not in missing:
                 data["g"] = 1  # got the owner's budgets: it may drop its hedge
             out.append(self._msg(self.SETTLE, j, data))
@@ -668,7 +668,7 @@ class EdgeSolver:
             self.r -= 1  # the closing data is of the step before this one
             self._settle([], step=False)
             self.r += 1
-        u, st, cs, missing, d_out, cond = self._stage1
+        u, st, cs, missing, d_out, s_out = self._stage1
         absorbed: dict[int, list[float]] = {}
         silent: list[int] = []
         confirmed: set[int] = set()
@@ -680,8 +680,9 @@ class EdgeSolver:
             if dj is None:
                 silent.append(j)
                 continue
-            if data.get("f") == 1 and j not in missing:
-                dj = [0.0] * len(rows)  # conditional deficit: this robot has the sent budgets
+            sj = _floats(data, "s", len(rows))
+            if sj is not None and not self.view.owns(j) and j not in missing:
+                dj = sj  # this robot holds the budgets its owner sent
             if any(x > 0.0 for x in dj):
                 absorbed[j] = dj
             if self.view.owns(j) and data.get("g") == 1 and j in self._sent:
@@ -694,13 +695,16 @@ class EdgeSolver:
         handed = any(
             x > FEASIBILITY_TOL
             for j, ds in d_out.items()
-            if not (j in cond and j in confirmed)
-            for x in ds
+            for x in (s_out[j] if j in confirmed else ds)
         )
+        if handed:
+            # a robot that handed a shortfall over keeps its promise if it solves again to
+            # absorb its partners' (its own share of those rows is its budget plus what it
+            # handed over)
+            for j in cs:
+                given = s_out[j] if j in confirmed else d_out[j]
+                cs[j] = [c + max(0.0, x) for c, x in zip(cs[j], given, strict=True)]
         if absorbed or (loosened and not handed):
-            # (a robot that also handed a shortfall over is UNCERTIFIED whatever this gives;
-            # adding its promises to these rows was tried and left more rows violated on the
-            # congested random teams: 211 against 191 lossless for dual)
             tight = {
                 j: [
                     c - max(0.0, x)
