@@ -123,7 +123,9 @@ def stiffness(d: tuple[float, float], active: list[tuple[float, float]]) -> floa
     dd = dx * dx + dy * dy
     if not dd > 0.0:
         return INF
-    cands = [(dx / dd, dy / dd)]
+    if all(ax * dx + ay * dy >= 0.0 for ax, ay in active):
+        return 1.0 / math.sqrt(dd)  # moving along d itself keeps every active row
+    cands = []
     for ax, ay in active:
         for rx, ry in ((-ay, ax), (ay, -ax)):
             t = dx * rx + dy * ry

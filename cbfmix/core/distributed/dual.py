@@ -247,6 +247,8 @@ class EdgeSolver:
         self._budget: dict[int, list[float]] = {}  # owner: own budgets of this tick (hedged)
         self._sent: dict[int, list[float]] = {}  # owner: the partner's budgets it sent
         self._act_round, self._act = -1, []  # binding rows at the iterate (per round)
+        self._k_in: dict[int, list[float]] = {}  # owner: the partner's stiffness this tick
+        self._est: dict[int, tuple[float, float]] = {}  # newest partner iterates, last tick
         # certification state, kept across ticks (reset with the edge)
         self._seq: dict[int, int] = {}  # owner: next proposal number per edge
         self._hist: dict[int, dict[int, tuple]] = {}  # owner: proposals the partner may hold
@@ -266,6 +268,7 @@ class EdgeSolver:
         self._heard = set()
         self._budget = {}
         self._sent = {}
+        self._k_in = {}
         self._act_round = -1
         self.u_nom, self.u_ref = reference(self.view, obs)
         self.ur = (float(self.u_ref[0]), float(self.u_ref[1]))
@@ -311,6 +314,10 @@ class EdgeSolver:
                 box[j] = (m.round, m.data)
             if m.kind == self.DOWN and not self.view.owns(j):
                 self._hold(j, m.data)
+            elif m.kind == self.UP and "k" in m.data and self.view.owns(j):
+                k = _floats(m.data, "k", len(self.edges[j]))
+                if k is not None and min(k) >= 0.0:
+                    self._k_in[j] = k
             elif m.kind == self.UP and self.view.owns(j):
                 a = m.data.get("a")
                 if isinstance(a, int) and a in self._hist.get(j, {}) and a > self._acked.get(j, -1):
@@ -377,13 +384,15 @@ class EdgeSolver:
             self._prop[j] = (k, tuple(p), self.tick)
 
     def _ack(self, j: int, data: dict) -> dict:
-        """Partner: acknowledge the newest proposal held and report this robot's stiffness on
-        the edge (``k``, one float per row; for the owner's closing split), in the up message
-        ``data``."""
+        """Partner: acknowledge the newest proposal held, in the up message ``data``; the first
+        up message of a tick also reports this robot's stiffness on the edge (``k``, one float
+        per row, for the owner's closing split: active sets change slowly, and computing it
+        every round cost a third of the solver's time)."""
         if self.certify:
             if j in self._prop:
                 data["a"] = self._prop[j][0]
-            data["k"] = self._stiffness(j)
+            if self.r == 0:
+                data["k"] = self._stiffness(j)
         return data
 
     def _splits(self, j: int, p: tuple, stiff=None) -> list[tuple[float, float]]:
@@ -400,15 +409,16 @@ class EdgeSolver:
     # ------------------------------------------------------------------ stiffness
 
     def _partner_estimate(self, j: int) -> tuple[float, float] | None:
-        """The newest iterate this robot knows of neighbour j this tick (up message's ``u`` at
-        the owner, the held proposal's owner half at the partner)."""
+        """The newest iterate this robot knows of neighbour j (up message's ``u`` at the
+        owner, the held proposal's owner half at the partner; before any of this tick, the
+        previous tick's)."""
         if self.view.owns(j):
             data, _ = self._latest(self.UP, j)
-            return None if data is None else _pair(data, "u")
-        held = self._prop.get(j)
-        if held is not None and held[2] == self.tick:
-            return held[1][0], held[1][1]
-        return None
+            got = None if data is None else _pair(data, "u")
+        else:
+            held = self._prop.get(j)
+            got = (held[1][0], held[1][1]) if held is not None and held[2] == self.tick else None
+        return got if got is not None else self._est.get(j)
 
     def _active_normals(self) -> list[tuple[int, float, float]]:
         """(edge or -1, g) of the rows that bind at this robot's iterate, within STIFF_TOL:
@@ -451,11 +461,12 @@ class EdgeSolver:
         if not fresh or data is None:
             return None
         uj = _pair(data, "u")
-        k_other = _floats(data, "k", len(self.edges[j]))
-        if uj is None or k_other is None or min(k_other) < 0.0:
+        if uj is None:
             return None
         p = (float(self.u[0]), float(self.u[1]), uj[0], uj[1])
-        return [c[1] for c in self._splits(j, p, (self._stiffness(j), k_other))]
+        k_other = self._k_in.get(j)
+        stiff = None if k_other is None else (self._stiffness(j), k_other)
+        return [c[1] for c in self._splits(j, p, stiff)]
 
     def _certify_edge(self, j: int) -> list[float]:
         """Owner, in closing: the partner's budgets to send, and own budgets safe against every
@@ -635,9 +646,7 @@ class EdgeSolver:
         if st == Status.OK:
             d, ds = zeros, {j: zeros[j] for j in sent}
         else:
-            looser = any(
-                any(m > c for m, c in zip(v, cs[j], strict=True)) for j, v in sent.items()
-            )
+            looser = any(any(m > c for m, c in zip(v, cs[j], strict=True)) for j, v in sent.items())
             u2, st2 = self._solve_budgets({**cs, **sent}) if looser else (u, st)
             if st2 == Status.OK:  # feasible once the partners confirm: no shortfall for them
                 u, st = u2, int(Status.OK)
@@ -690,7 +699,11 @@ class EdgeSolver:
                 # the partner uses exactly the budgets sent: the hedge against its fallbacks
                 # is no longer needed
                 mine = [r.b - c for r, c in zip(rows, self._sent[j], strict=True)]
-                loosened |= any(m > c for m, c in zip(mine, cs[j], strict=True))
+                # (the command changes only if a loosened row binds at it)
+                loosened |= any(
+                    m > c and float(r.g_self @ u) + c <= FEASIBILITY_TOL
+                    for r, m, c in zip(rows, mine, cs[j], strict=True)
+                )
                 cs[j] = mine
         handed = any(
             x > FEASIBILITY_TOL
@@ -737,6 +750,8 @@ class EdgeSolver:
         if not self.certify:
             self._closing_data()
         out = self._result(self.residual())
+        if self.certify:
+            self._est = {j: e for j in self.edges if (e := self._partner_estimate(j)) is not None}
         self._after_tick()
         return out
 
