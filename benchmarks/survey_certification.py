@@ -26,6 +26,7 @@ from cbfmix.core.status import Status  # noqa: E402
 from cbfmix.team import DistributedController  # noqa: E402
 from tests.helpers import random_team  # noqa: E402
 
+EXTRA = {}
 FALLBACK = [int(Status.UNCERTIFIED), int(Status.RELAXED), int(Status.STOPPED)]
 
 
@@ -40,7 +41,9 @@ def survey(method: str, seeds: int) -> dict:
         rows = RowBuilder(scn).build(p, extra)
         for K in (1, 3, 10):
             for drop in (0.0, 0.2):
-                ctl = DistributedController(scn, method, iterations=K, drop=drop, bus_seed=seed)
+                ctl = DistributedController(
+                    scn, method, iterations=K, drop=drop, bus_seed=seed, **EXTRA
+                )
                 for k in range(2):
                     res = ctl.tick(k, 0.0, p, extra, uh, u_ref)
                     lhs = rows.lhs(res.u)

@@ -195,6 +195,30 @@ def test_the_settle_step_hands_a_budget_deficit_to_the_partner(method, monkeypat
     assert worse == list(HANDOVER_SEEDS[method]), "without the settle step these states violate"
 
 
+@pytest.mark.parametrize("method", METHODS)
+def test_a_second_settle_round_passes_a_shortfall_on_and_is_never_silent(method):
+    """settle_rounds = 2: every robot sends one more message per edge (kind "s2"), a partner
+    that could not absorb a shortfall hands its own on, and a violated row still always
+    touches a robot that reports it. On the handover states it leaves no row violated."""
+    for seed in HANDOVER_SEEDS[method] + OTHER_SEEDS:
+        scn, p, extra, uh, u_ref = _state(seed)
+        rows = RowBuilder(scn).build(p, extra)
+        ctl = DistributedController(scn, method, iterations=1, bus_seed=seed, settle_rounds=2)
+        assert all(s.closings == 3 for s in ctl.solvers)
+        for k in range(2):
+            out = ctl.tick(k, 0.0, p, extra, uh, u_ref)
+        for sv in ctl.solvers:  # every partner's second-round message arrived
+            assert set(sv._got["s2"]) == set(sv.edges), f"seed {seed} robot {sv.id}"
+        lhs = rows.lhs(out.u)
+        for r in np.flatnonzero(lhs < -1e-6):
+            ends = {int(rows.i[r]), int(rows.j[r])} - {-1}
+            assert any(int(out.status[e]) in FALLBACK for e in ends), f"seed {seed}: silent"
+        if seed in HANDOVER_SEEDS[method]:
+            assert (lhs >= -1e-6).all(), f"seed {seed}: min row {lhs.min():.2e}"
+    with pytest.raises(ValueError, match="settle_rounds"):
+        DistributedController(scn, method, settle_rounds=0)
+
+
 def _pair_scenario():
     """Two robots on one CM + OA edge, both rows close to active, a speed box."""
     d = base_dict(2, communication={"radius": 3.0}, collision={"radius": 0.9}, max_speed=1.0)

@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from cbfmix.core.distributed.dual import INF, EdgeSolver, _pair
+from cbfmix.core.distributed.dual import INF, SETTLE_ROUNDS, EdgeSolver, _pair
 from cbfmix.core.distributed.view import Message, Observation, RobotView
 from cbfmix.core.status import Status
 
@@ -95,9 +95,9 @@ class AdmmSolver(EdgeSolver):
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = RELAX,
-        lazy: bool = True, **_: object,
+        lazy: bool = True, settle_rounds: int = SETTLE_ROUNDS, **_: object,
     ):  # fmt: skip
-        super().__init__(view, certify=certify)
+        super().__init__(view, certify=certify, settle_rounds=settle_rounds)
         self.rho = float(rho)
         self.relax = float(relax)
         self.lazy = bool(lazy)

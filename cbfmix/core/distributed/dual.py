@@ -178,6 +178,8 @@ def least_violation(
     return exact_2d(q, G, b + hi * scale, vmax), float(hi * scale.max(initial=0.0))
 
 
+SETTLE_KINDS = ("sd", "s2", "s3")  # message kind of each settle round
+SETTLE_ROUNDS = 1  # settle rounds per tick with certification (closings = 1 + this)
 STIFF_TOL = 1e-3  # a row within this of its bound binds, for the stiffness report
 STIFF_CAP = budgets.PINNED  # a pinned robot's stiffness on the wire (finite numbers only)
 
@@ -220,9 +222,18 @@ class EdgeSolver:
     """
 
     phases = 2
-    UP, DOWN, CERT, SETTLE = "up", "dn", "ct", "sd"
+    UP, DOWN, CERT = "up", "dn", "ct"
 
-    def __init__(self, view: RobotView, *, certify: bool = True, **_: object):
+    def __init__(
+        self, view: RobotView, *, certify: bool = True, settle_rounds: int = SETTLE_ROUNDS,
+        **_: object,
+    ):  # fmt: skip
+        if not (isinstance(settle_rounds, int) and 1 <= settle_rounds <= len(SETTLE_KINDS)):
+            raise ValueError(
+                f"settle_rounds must be an integer from 1 to {len(SETTLE_KINDS)}, "
+                f"got {settle_rounds!r}"
+            )
+        self.settle_rounds = settle_rounds
         self.view = view
         self.id = view.id
         self.w = float(view.weight)
@@ -262,9 +273,11 @@ class EdgeSolver:
         self.tick = obs.tick
         self.r = 0
         self.iters = 0
-        self._got = {self.UP: {}, self.DOWN: {}, self.CERT: {}, self.SETTLE: {}}
+        self._got = {self.UP: {}, self.DOWN: {}, self.CERT: {}}
+        self._got.update({k: {} for k in SETTLE_KINDS})
         self._closed = False
         self._stage1 = None
+        self._settled_rounds = 0
         self._heard = set()
         self._budget = {}
         self._sent = {}
@@ -331,14 +344,14 @@ class EdgeSolver:
     @property
     def closings(self) -> int:
         """How many closing steps a tick has: budgets, then (with certification) the settle
-        exchange of deficits."""
-        return 2 if self.certify else 1
+        rounds' exchanges of deficits."""
+        return 1 + self.settle_rounds if self.certify else 1
 
     def closing(self, inbox: list[Message]) -> list[Message]:
         """The first call ends the iterations (:meth:`_close`, each method's own); with
-        certification the second is the settle exchange (:meth:`_settle`)."""
+        certification the others are the settle rounds (:meth:`_settle`)."""
         if self._closed and self.certify:
-            return self._settle(inbox)
+            return self._settle(inbox, self._settled_rounds + 1)
         self._closed = True
         return self._close(inbox)
 
@@ -350,7 +363,7 @@ class EdgeSolver:
         the partners of the edges this robot owns send up; after an odd one (down rounds,
         closing) the owners of the other edges send down; after the settle step every
         partner sends its deficits."""
-        if self._stage1 is not None:
+        if self._settled_rounds:
             return set(self.edges)
         return set(self._owned) if self.r % 2 == 0 else set(self._others)
 
@@ -620,18 +633,38 @@ class EdgeSolver:
     def _individual_ok(self, u: np.ndarray) -> bool:
         return bool((self.G_ind @ u + self.b_ind >= -FEASIBILITY_TOL).all())
 
-    def _settle(self, inbox: list[Message], *, step: bool = True) -> list[Message]:
-        """Second closing step: solve the certified QP and hand any budget deficit over.
+    def _settle(self, inbox: list[Message], n: int, *, step: bool = True) -> list[Message]:
+        """Settle round n (closing step n + 1): solve the certified QP and hand any budget
+        deficit over.
 
         A robot whose certified QP is infeasible applies its relaxed solution and tells each
         partner by how much it misses each shared row's budget (``d``, one float per row; zeros
         when it meets them, so a partner never waits for a message that is not coming). The
-        partner tightens its own budget by that amount in :meth:`_settled`: the two local rows
+        partner tightens its own budget by that amount (:meth:`_absorb`): the two local rows
         still add up to the centralized row, now around the deficient robot's actual command.
+        Round 1 also settles the hedge (``s``, ``g``, see the module docs); each later round
+        first absorbs the previous round's deficits, so a partner that could not absorb one
+        passes its own shortfall on, one hop per round.
         """
         if step:
             self._accept(inbox)
             self.r += 1
+        if n == 1:
+            out = self._settle_first()
+        else:
+            if self._absorb(n - 1):
+                self._stage = self._solve_budgets(self._cs)
+            u, st = self._stage
+            d = self._deficits(u, self._cs) if st != Status.OK else self._zeros()
+            self._said = (d, None)
+            out = [self._msg(SETTLE_KINDS[n - 1], j, {"d": d[j]}) for j in self.edges]
+        self._settled_rounds = n
+        return out
+
+    def _zeros(self) -> dict[int, list[float]]:
+        return {j: [0.0] * len(r) for j, r in self.edges.items()}
+
+    def _settle_first(self) -> list[Message]:
         self._closing_data()
         cs, missing = self._budgets()
         # an owner's budgets are hedged against its partner's fallbacks (its closing message
@@ -641,7 +674,7 @@ class EdgeSolver:
             for j in self._owned
             if j in self._sent
         }
-        zeros = {j: [0.0] * len(r) for j, r in self.edges.items()}
+        zeros = self._zeros()
         u, st = self._solve_budgets(cs)
         if st == Status.OK:
             d, ds = zeros, {j: zeros[j] for j in sent}
@@ -653,7 +686,10 @@ class EdgeSolver:
                 d, ds = self._deficits(u, cs), {j: zeros[j] for j in sent}
             else:
                 d, ds = self._deficits(u, cs), self._deficits(u, {**cs, **sent})
-        self._stage1 = (u, st, cs, missing, d, ds)
+        self._stage1 = (u, st)
+        self._stage = (u, st)
+        self._cs, self._missing, self._said = dict(cs), missing, (d, ds)
+        self._confirmed, self._silent, self._handed, self._absorbed = set(), set(), False, set()
         out = []
         for j in self.edges:
             data = {"d": d[j]}
@@ -661,81 +697,86 @@ class EdgeSolver:
                 data["s"] = ds[j]  # the shortfall for a partner that holds the sent budgets
             if not self.view.owns(j) and j not in missing:
                 data["g"] = 1  # got the owner's budgets: it may drop its hedge
-            out.append(self._msg(self.SETTLE, j, data))
+            out.append(self._msg(SETTLE_KINDS[0], j, data))
         return out
 
-    def _settled(self) -> tuple[np.ndarray, int, dict]:
-        """After the settle exchange: absorb the partners' deficits (see :meth:`_settle`).
-
-        Status: OK when this robot's certified QP (with the deficits it absorbed) is feasible
-        and it handed nothing over; UNCERTIFIED when it had to hand a deficit over or could not
-        absorb one (a row of this robot may then give way: never silent); DEGRADED when a
-        budget or a partner's deficit message is missing (the conservative rules applied).
-        A driver that skipped the settle step gets the same answer with every partner silent.
-        """
-        if self._stage1 is None:
-            self.r -= 1  # the closing data is of the step before this one
-            self._settle([], step=False)
-            self.r += 1
-        u, st, cs, missing, d_out, s_out = self._stage1
+    def _absorb(self, n: int) -> bool:
+        """Take in settle round n's messages: drop the hedge where a partner confirmed (round
+        1), keep this robot's own promises (its share of a row it handed a shortfall over on is
+        its budget plus the shortfall), tighten the budgets by the partners' shortfalls.
+        True if the command must be solved again."""
+        d_out, s_out = self._said
+        u = self._stage[0]
+        cs = self._cs
         absorbed: dict[int, list[float]] = {}
-        silent: list[int] = []
-        confirmed: set[int] = set()
         loosened = False
-        cs = dict(cs)
         for j, rows in self.edges.items():
-            data, _ = self._latest(self.SETTLE, j)
+            data, _ = self._latest(SETTLE_KINDS[n - 1], j)
             dj = None if data is None else _floats(data, "d", len(rows))
             if dj is None:
-                silent.append(j)
+                self._silent.add(j)
                 continue
-            sj = _floats(data, "s", len(rows))
-            if sj is not None and not self.view.owns(j) and j not in missing:
-                dj = sj  # this robot holds the budgets its owner sent
+            if n == 1:
+                sj = _floats(data, "s", len(rows))
+                if sj is not None and not self.view.owns(j) and j not in self._missing:
+                    dj = sj  # this robot holds the budgets its owner sent
+                if self.view.owns(j) and data.get("g") == 1 and j in self._sent:
+                    self._confirmed.add(j)
+                    # the partner uses exactly the budgets sent: the hedge against its
+                    # fallbacks is no longer needed (the command changes only if a loosened
+                    # row binds at it)
+                    mine = [r.b - c for r, c in zip(rows, self._sent[j], strict=True)]
+                    loosened |= any(
+                        m > c and float(r.g_self @ u) + c <= FEASIBILITY_TOL
+                        for r, m, c in zip(rows, mine, cs[j], strict=True)
+                    )
+                    cs[j] = mine
             if any(x > 0.0 for x in dj):
                 absorbed[j] = dj
-            if self.view.owns(j) and data.get("g") == 1 and j in self._sent:
-                confirmed.add(j)
-                # the partner uses exactly the budgets sent: the hedge against its fallbacks
-                # is no longer needed
-                mine = [r.b - c for r, c in zip(rows, self._sent[j], strict=True)]
-                # (the command changes only if a loosened row binds at it)
-                loosened |= any(
-                    m > c and float(r.g_self @ u) + c <= FEASIBILITY_TOL
-                    for r, m, c in zip(rows, mine, cs[j], strict=True)
-                )
-                cs[j] = mine
-        handed = any(
-            x > FEASIBILITY_TOL
+        given = {
+            j: (s_out[j] if s_out is not None and j in self._confirmed else ds)
             for j, ds in d_out.items()
-            for x in (s_out[j] if j in confirmed else ds)
-        )
-        if handed:
-            # a robot that handed a shortfall over keeps its promise if it solves again to
-            # absorb its partners' (its own share of those rows is its budget plus what it
-            # handed over)
-            for j in cs:
-                given = s_out[j] if j in confirmed else d_out[j]
-                cs[j] = [c + max(0.0, x) for c, x in zip(cs[j], given, strict=True)]
-        if absorbed or (loosened and not handed):
-            tight = {
-                j: [
-                    c - max(0.0, x)
-                    for c, x in zip(cs[j], absorbed.get(j, [0.0] * len(cs[j])), strict=True)
-                ]
-                for j in cs
-            }
-            u, st = self._solve_budgets(tight)
-        if handed or st != Status.OK:
+        }
+        handed = any(x > FEASIBILITY_TOL for ds in given.values() for x in ds)
+        self._handed |= handed
+        self._absorbed |= set(absorbed)
+        for j in cs:
+            mine = given.get(j) if handed else None
+            take = absorbed.get(j)
+            cs[j] = [
+                c + (max(0.0, mine[k]) if mine else 0.0) - (max(0.0, take[k]) if take else 0.0)
+                for k, c in enumerate(cs[j])
+            ]
+        return bool(absorbed) or (loosened and not handed)
+
+    def _settled(self) -> tuple[np.ndarray, int, dict]:
+        """After the last settle round: absorb its deficits and solve once more if needed.
+
+        Status: OK when this robot's certified QP (with the deficits it absorbed) is feasible
+        and it never handed a shortfall over; UNCERTIFIED when it handed one over or could not
+        absorb one (a row of this robot may then give way: never silent); DEGRADED when a
+        budget or a partner's settle message is missing (the conservative rules applied).
+        A driver that ran fewer settle rounds gets the same answer with every partner silent.
+        """
+        done = self._settled_rounds
+        if done < self.settle_rounds:
+            self.r -= 1  # (the rounds it skipped are of the steps before this one)
+            for n in range(done + 1, self.settle_rounds + 1):
+                self._settle([], n, step=False)
+            self.r += 1
+        if self._absorb(self.settle_rounds):
+            self._stage = self._solve_budgets(self._cs)
+        u, st = self._stage
+        if self._handed or st != Status.OK:
             status = int(Status.UNCERTIFIED) if st in (Status.OK, Status.RELAXED) else st
-        elif missing or silent:
+        elif self._missing or self._silent:
             status = int(Status.DEGRADED)
         else:
             status = int(Status.OK)
         info = {
-            "missing": missing + [j for j in silent if j not in missing],
-            "handed": handed,
-            "absorbed": sorted(absorbed),
+            "missing": self._missing + sorted(self._silent - set(self._missing)),
+            "handed": self._handed,
+            "absorbed": sorted(self._absorbed),
             "max_slack": self.max_slack,
         }
         return u, status, info
@@ -774,9 +815,9 @@ class DualSolver(EdgeSolver):
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, nesterov: bool = True, restart: bool = True,
-        normalise: bool = True, **_: object,
+        normalise: bool = True, settle_rounds: int = SETTLE_ROUNDS, **_: object,
     ):  # fmt: skip
-        super().__init__(view, certify=certify)
+        super().__init__(view, certify=certify, settle_rounds=settle_rounds)
         self.nesterov = bool(nesterov)
         self.restart = bool(restart)
         self.normalise = bool(normalise)
