@@ -177,11 +177,14 @@ vec = st.tuples(st.floats(-5, 5), st.floats(-5, 5)).map(np.array)
     wi=vec,
     wj=vec,
     vmax=st.one_of(st.none(), st.floats(0.1, 3)),
+    clamp=st.booleans(),
 )
 @settings(max_examples=300)
-def test_budget_split_adds_up_and_a_missing_budget_is_never_larger(b, gi, gj, wi, wj, vmax):
-    ci, cj = budgets.split(b, gi, gj, wi, wj, vmax)
+def test_budget_split_adds_up_and_a_missing_budget_is_never_larger(b, gi, gj, wi, wj, vmax, clamp):
+    ci, cj = budgets.split(b, gi, gj, wi, wj, vmax, clamp=clamp)
     assert ci + cj == pytest.approx(b, abs=1e-9)
+    if clamp and b >= 0:  # standing still meets both budgets
+        assert ci >= 0 and cj >= -1e-9
     if vmax is not None:
         assert ci <= budgets.contribution_bound(gi, vmax) + 1e-9
         miss = budgets.missing_budget(b, gi, vmax)
@@ -189,7 +192,7 @@ def test_budget_split_adds_up_and_a_missing_budget_is_never_larger(b, gi, gj, wi
     else:
         assert budgets.missing_budget(b, gi, vmax) is None
     # a proposal that satisfies the row also satisfies both local halves (the split does not bind)
-    if gi @ wi + gj @ wj + b >= 0 and vmax is None:
+    if gi @ wi + gj @ wj + b >= 0 and vmax is None and not clamp:
         assert gi @ wi + ci >= -1e-9 and gj @ wj + cj >= -1e-9
 
 

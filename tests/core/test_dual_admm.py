@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from cbfmix.core.centralized import CentralizedFilter
+import cbfmix.core.distributed.dual as dual_mod
 from cbfmix.core.distributed.admm import AdmmSolver, project_halfspaces
 from cbfmix.core.distributed.dual import DualSolver, exact_2d
 from cbfmix.core.distributed.view import Message, robot_view
@@ -151,8 +152,8 @@ def test_certified_commands_satisfy_every_row_at_any_k_and_under_loss(method):
                     out = ctl.tick(k, 0.0, p, extra, uh, u_ref)
                     lhs = rows.lhs(out.u)
                     where = f"seed {seed} K={K} drop={drop} tick {k}"
+                    assert (lhs >= -1e-6).all(), f"{where}: min row {lhs.min():.2e}"
                     if seed in SAFE_SEEDS:
-                        assert (lhs >= -1e-6).all(), f"{where}: min row {lhs.min():.2e}"
                         assert not set(out.status.tolist()) & FALLBACK, f"{where}: {out.status}"
                     # never a silent violation: a violated row touches a robot that reports it
                     for r in np.flatnonzero(lhs < -1e-6):
@@ -175,6 +176,10 @@ def test_the_settle_step_hands_a_budget_deficit_to_the_partner(method, monkeypat
     """A robot whose certified QP is infeasible hands its shortfall over and the partner
     absorbs it: every row holds. Without the settle exchange the same states violate rows."""
     from cbfmix.core.distributed.dual import EdgeSolver
+
+    # the clamp of unsettled proposals (dual.CLAMP_MOVE) makes these states certify without
+    # a shortfall; the settle step is for the unclamped splits, so test it without the clamp
+    monkeypatch.setattr(dual_mod, "CLAMP_MOVE", float("inf"))
 
     def run(seed):
         scn, p, extra, uh, u_ref = _state(seed)
@@ -377,5 +382,5 @@ def test_messages_are_plain_msgpack_data_of_a_few_floats(method):
         wire = msgpack.unpackb(msgpack.packb(m.to_wire()))
         assert wire == m.to_wire()  # plain data only: survives the wire unchanged
         floats = sum(len(v) if isinstance(v, list) else 1 for k, v in m.data.items())
-        assert floats <= 7, (m.kind, m.data)
+        assert floats <= 8, (m.kind, m.data)
         assert len(msgpack.packb(m.to_wire())) <= 110

@@ -40,8 +40,12 @@ def split(
     w_own: np.ndarray,
     w_other: np.ndarray,
     max_speed: float | None,
+    clamp: bool = False,
 ) -> tuple[float, float]:
-    """(c_own, c_other) with c_own + c_other == b, computed by the edge's owner."""
+    """(c_own, c_other) with c_own + c_other == b, computed by the edge's owner.
+
+    ``clamp``: with ``b >= 0`` both budgets in [0, b], so standing still meets them (neither
+    robot is asked to make room for the other)."""
     sigma = float(g_own @ w_own + g_other @ w_other + b)
     c_own = float(-(g_own @ w_own) + 0.5 * sigma)
     b_own = contribution_bound(g_own, max_speed)
@@ -51,6 +55,8 @@ def split(
     # c_own = hi keeps both local rows vacuous. Either way c_own <= B_own, which is what makes
     # missing_budget() safe.
     c_own = min(max(c_own, lo), hi) if lo <= hi else hi
+    if clamp and b >= 0.0:
+        c_own = min(max(c_own, 0.0), b)
     return c_own, b - c_own
 
 

@@ -180,6 +180,7 @@ def least_violation(
 
 SETTLE_KINDS = ("sd", "s2", "s3")  # message kind of each settle round
 SETTLE_ROUNDS = 1  # settle rounds per tick with certification (closings = 1 + this)
+CLAMP_MOVE = 0.01  # [m/s] a proposal moving more than this between rounds is split clamped
 STIFF_TOL = 1e-3  # a row within this of its bound binds, for the stiffness report
 STIFF_CAP = budgets.PINNED  # a pinned robot's stiffness on the wire (finite numbers only)
 
@@ -385,16 +386,36 @@ class EdgeSolver:
         k = self._seq.get(j, 0)
         self._seq[j] = k + 1
         p = (float(w_own[0]), float(w_own[1]), float(w_other[0]), float(w_other[1]))
-        self._hist.setdefault(j, {})[k] = (p, self.tick)
+        clamp = self._unsettled(j, p)
+        self._hist.setdefault(j, {})[k] = (p, self.tick, clamp)
         data["q"] = k
         data["p"] = list(p)
+        if clamp:
+            data["z"] = 1
+
+    def _unsettled(self, j: int, p: tuple) -> bool:
+        """Whether proposal p is still moving: either endpoint's iterate moved more than
+        CLAMP_MOVE since the previous proposal of this tick (or there is none). Such a split
+        is clamped to [0, b] (budgets.split): far from convergence a proposal can ask a robot
+        to make room it does not have, while with every budget >= 0 standing still meets them."""
+        last = max(
+            ((k, v) for k, v in self._hist.get(j, {}).items() if v[1] == self.tick),
+            default=None,
+        )
+        if last is None:
+            return True
+        q = last[1][0]
+        return (
+            max(math.hypot(p[0] - q[0], p[1] - q[1]), math.hypot(p[2] - q[2], p[3] - q[3]))
+            > CLAMP_MOVE
+        )
 
     def _hold(self, j: int, data: dict) -> None:
         """Partner: keep the newest proposal received from the owner j."""
         k = data.get("q")
         p = _floats(data, "p", 4)
         if isinstance(k, int) and p is not None and k > self._prop.get(j, (-1, None, -1))[0]:
-            self._prop[j] = (k, tuple(p), self.tick)
+            self._prop[j] = (k, tuple(p), self.tick, data.get("z") == 1)
 
     def _ack(self, j: int, data: dict) -> dict:
         """Partner: acknowledge the newest proposal held, in the up message ``data``; the first
@@ -408,16 +429,17 @@ class EdgeSolver:
                 data["k"] = self._stiffness(j)
         return data
 
-    def _splits(self, j: int, p: tuple, stiff=None) -> list[tuple[float, float]]:
+    def _splits(self, j: int, p: tuple, stiff=None, clamp=False) -> list[tuple[float, float]]:
         """(c_owner, c_partner) per row of edge j around proposal p, as the owner computes it
-        (``stiff``: the endpoints' per-row stiffness for the repair, owner's first)."""
+        (``stiff``: the endpoints' per-row stiffness for the repair, owner's first; ``clamp``:
+        budgets in [0, b], see :meth:`_unsettled`)."""
         own = self.view.owns(j)
         po, pt = np.array(p[:2]), np.array(p[2:])
         rows = [
             (r.b, *((r.g_self, r.g_other) if own else (r.g_other, r.g_self))) for r in self.edges[j]
         ]
         po, pt = budgets.repair(rows, po, pt, stiff)
-        return [budgets.split(b, go, gt, po, pt, self.vmax) for b, go, gt in rows]
+        return [budgets.split(b, go, gt, po, pt, self.vmax, clamp=clamp) for b, go, gt in rows]
 
     # ------------------------------------------------------------------ stiffness
 
@@ -479,7 +501,7 @@ class EdgeSolver:
         p = (float(self.u[0]), float(self.u[1]), uj[0], uj[1])
         k_other = self._k_in.get(j)
         stiff = None if k_other is None else (self._stiffness(j), k_other)
-        return [c[1] for c in self._splits(j, p, stiff)]
+        return [c[1] for c in self._splits(j, p, stiff, self._unsettled(j, p))]
 
     def _certify_edge(self, j: int) -> list[float]:
         """Owner, in closing: the partner's budgets to send, and own budgets safe against every
@@ -488,8 +510,8 @@ class EdgeSolver:
         acked = self._acked.get(j, -1)
         # the partner uses a proposal of this tick if it holds one, else the half split
         shares = [
-            [c[1] for c in self._splits(j, p)]
-            for k, (p, tk) in hist.items()
+            [c[1] for c in self._splits(j, p, clamp=cl)]
+            for k, (p, tk, cl) in hist.items()
             if k >= acked and tk == self.tick
         ]
         if not (acked in hist and hist[acked][1] == self.tick):
@@ -510,7 +532,7 @@ class EdgeSolver:
             return cs, True
         held = self._prop.get(j)
         if held is not None and held[2] == self.tick:
-            return [c[1] for c in self._splits(j, held[1])], False
+            return [c[1] for c in self._splits(j, held[1], clamp=held[3])], False
         return [0.5 * r.b for r in self.edges[j]], False  # no proposal of this tick: half split
 
     # ------------------------------------------------------------------ local projection
