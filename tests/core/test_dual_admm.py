@@ -134,8 +134,9 @@ def test_run_to_a_tight_tolerance_both_methods_match_the_centralized_qp(method):
 # pinned against the speed box or outside the safe set, where an unconverged proposal asks a
 # robot for contradictory moves). With the settle step (the deficit is handed to the partner)
 # 5 states still violate lossless (0, 3, 32, 38, 39: both endpoints of an edge short) and 8
-# with 20 % loss, never silently (per method and state, of 240: dual 29 / 31, admm 19 / 23;
-# benchmarks/survey_certification.py). SAFE_SEEDS certify without any fallback.
+# with 20 % loss, never silently. The clamp of unsettled proposals (dual.CLAMP_MOVE) took
+# them to none on these seeds (benchmarks/survey_certification.py: of 240 states per method,
+# dual 0 lossless / 1 with loss, admm 0 / 0). SAFE_SEEDS certify without any fallback.
 SAFE_SEEDS = (1, 6, 7, 14, 17, 20, 23, 24, 27, 35)
 OTHER_SEEDS = (5, 11, 12, 21, 36, 37)
 
