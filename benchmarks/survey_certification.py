@@ -1,6 +1,6 @@
 """Certification under stress: the congested random teams of the tests, one tick at a time.
 
-    python benchmarks/survey_certification.py [--seeds 40] [--method admm --method dual]
+    python benchmarks/survey_certification.py [--seeds 40] [--method admm --method dual] [--clamp]
 
 Seeded random teams (``tests.helpers.random_team``, N from 3 to 30, many robots outside their
 safe set, pinned against the speed box), each certified from a cold start for two ticks at
@@ -64,9 +64,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--seeds", type=int, default=40)
     ap.add_argument("--method", action="append", choices=("dual", "admm"), default=None)
+    ap.add_argument("--clamp", action="store_true", help="the solvers' option clamp")
+    ap.add_argument("--settle-rounds", type=int, default=None, help="the solvers' option")
     args = ap.parse_args()
+    if args.clamp:
+        EXTRA["clamp"] = True
+    if args.settle_rounds is not None:
+        EXTRA["settle_rounds"] = args.settle_rounds
     print(f"# certification on congested random teams: {args.seeds} seeds x K (1, 3, 10) x "
-          "drop (0, 0.2) x 2 ticks")  # fmt: skip
+          f"drop (0, 0.2) x 2 ticks; options {EXTRA or 'default'}")  # fmt: skip
     print("| method | states | violating, lossless | violating, 20 % loss | silent | "
           "fallback robot-ticks |")  # fmt: skip
     print("|---|---|---|---|---|---|")

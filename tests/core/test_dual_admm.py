@@ -14,7 +14,6 @@ import numpy as np
 import pytest
 
 from cbfmix.core.centralized import CentralizedFilter
-import cbfmix.core.distributed.dual as dual_mod
 from cbfmix.core.distributed.admm import AdmmSolver, project_halfspaces
 from cbfmix.core.distributed.dual import DualSolver, exact_2d
 from cbfmix.core.distributed.view import Message, robot_view
@@ -134,26 +133,31 @@ def test_run_to_a_tight_tolerance_both_methods_match_the_centralized_qp(method):
 # pinned against the speed box or outside the safe set, where an unconverged proposal asks a
 # robot for contradictory moves). With the settle step (the deficit is handed to the partner)
 # 5 states still violate lossless (0, 3, 32, 38, 39: both endpoints of an edge short) and 8
-# with 20 % loss, never silently. The clamp of unsettled proposals (dual.CLAMP_MOVE) took
-# them to none on these seeds (benchmarks/survey_certification.py: of 240 states per method,
-# dual 0 lossless / 1 with loss, admm 0 / 0). SAFE_SEEDS certify without any fallback.
+# with 20 % loss, never silently (benchmarks/survey_certification.py, states of 240 per
+# method: dual 28 / 33, admm 18 / 22). With the option clamp (unsettled proposals split in
+# [0, b]) there are none on these seeds (survey: dual 0 / 1, admm 0 / 0). SAFE_SEEDS certify
+# without any fallback.
 SAFE_SEEDS = (1, 6, 7, 14, 17, 20, 23, 24, 27, 35)
 OTHER_SEEDS = (5, 11, 12, 21, 36, 37)
 
 
+@pytest.mark.parametrize("clamp", (False, True))
 @pytest.mark.parametrize("method", METHODS)
-def test_certified_commands_satisfy_every_row_at_any_k_and_under_loss(method):
+def test_certified_commands_satisfy_every_row_at_any_k_and_under_loss(method, clamp):
     for seed in SAFE_SEEDS + OTHER_SEEDS:
         scn, p, extra, uh, u_ref = _state(seed)
         rows = RowBuilder(scn).build(p, extra)
         for K in (1, 3, 10):
             for drop in (0.0, 0.2):
-                ctl = DistributedController(scn, method, iterations=K, drop=drop, bus_seed=seed)
+                ctl = DistributedController(
+                    scn, method, iterations=K, drop=drop, bus_seed=seed, clamp=clamp
+                )
                 for k in range(2):
                     out = ctl.tick(k, 0.0, p, extra, uh, u_ref)
                     lhs = rows.lhs(out.u)
                     where = f"seed {seed} K={K} drop={drop} tick {k}"
-                    assert (lhs >= -1e-6).all(), f"{where}: min row {lhs.min():.2e}"
+                    if clamp or seed in SAFE_SEEDS:
+                        assert (lhs >= -1e-6).all(), f"{where}: min row {lhs.min():.2e}"
                     if seed in SAFE_SEEDS:
                         assert not set(out.status.tolist()) & FALLBACK, f"{where}: {out.status}"
                     # never a silent violation: a violated row touches a robot that reports it
@@ -177,10 +181,6 @@ def test_the_settle_step_hands_a_budget_deficit_to_the_partner(method, monkeypat
     """A robot whose certified QP is infeasible hands its shortfall over and the partner
     absorbs it: every row holds. Without the settle exchange the same states violate rows."""
     from cbfmix.core.distributed.dual import EdgeSolver
-
-    # the clamp of unsettled proposals (dual.CLAMP_MOVE) makes these states certify without
-    # a shortfall; the settle step is for the unclamped splits, so test it without the clamp
-    monkeypatch.setattr(dual_mod, "CLAMP_MOVE", float("inf"))
 
     def run(seed):
         scn, p, extra, uh, u_ref = _state(seed)

@@ -227,7 +227,7 @@ class EdgeSolver:
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, settle_rounds: int = SETTLE_ROUNDS,
-        **_: object,
+        clamp: bool = False, **_: object,
     ):  # fmt: skip
         if not (isinstance(settle_rounds, int) and 1 <= settle_rounds <= len(SETTLE_KINDS)):
             raise ValueError(
@@ -235,6 +235,7 @@ class EdgeSolver:
                 f"got {settle_rounds!r}"
             )
         self.settle_rounds = settle_rounds
+        self.clamp = bool(clamp)
         self.view = view
         self.id = view.id
         self.w = float(view.weight)
@@ -394,10 +395,16 @@ class EdgeSolver:
             data["z"] = 1
 
     def _unsettled(self, j: int, p: tuple) -> bool:
-        """Whether proposal p is still moving: either endpoint's iterate moved more than
-        CLAMP_MOVE since the previous proposal of this tick (or there is none). Such a split
-        is clamped to [0, b] (budgets.split): far from convergence a proposal can ask a robot
-        to make room it does not have, while with every budget >= 0 standing still meets them."""
+        """With ``clamp`` (option, off by default): whether proposal p is still moving, i.e.
+        either endpoint's iterate moved more than CLAMP_MOVE since the previous proposal of
+        this tick (or there is none). Such a split is clamped to [0, b] (budgets.split): far
+        from convergence a proposal can ask a robot to make room it does not have, while with
+        every budget >= 0 standing still meets them. Off by default: in closed loop it held
+        robots still at start-up and after jumps (K5 HuIL, K = 1: 22 ticks more than 0.01 m/s
+        off centralized instead of 6) and multiplied the fallbacks on S13b (admm K = 1: 474
+        robot-ticks instead of 14), for no fewer violations there."""
+        if not self.clamp:
+            return False
         last = max(
             ((k, v) for k, v in self._hist.get(j, {}).items() if v[1] == self.tick),
             default=None,
@@ -837,9 +844,10 @@ class DualSolver(EdgeSolver):
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, nesterov: bool = True, restart: bool = True,
-        normalise: bool = True, settle_rounds: int = SETTLE_ROUNDS, **_: object,
+        normalise: bool = True, settle_rounds: int = SETTLE_ROUNDS, clamp: bool = False,
+        **_: object,
     ):  # fmt: skip
-        super().__init__(view, certify=certify, settle_rounds=settle_rounds)
+        super().__init__(view, certify=certify, settle_rounds=settle_rounds, clamp=clamp)
         self.nesterov = bool(nesterov)
         self.restart = bool(restart)
         self.normalise = bool(normalise)
