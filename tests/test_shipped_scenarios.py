@@ -94,3 +94,18 @@ def test_the_team_yields_to_the_extra_human():
     # the extra agent moves and the team moves out of its way: the filter is active
     assert np.linalg.norm(np.diff(rec.extra_p, axis=0), axis=2).sum() > 1.0
     assert deviation(rec).max() > 0.1
+
+
+@pytest.mark.parametrize("method", ["half", "consensus", "dual", "admm"])
+@pytest.mark.parametrize("path", FILES, ids=[f.stem for f in FILES])
+def test_every_distributed_method_runs_on_every_shipped_scenario(path, method):
+    """The done-when of the distributed methods: a short run of each method on each file
+    (with the centralized comparison), finite throughout, and a verdict and gap recorded."""
+    scn = load_scenario(path)
+    rec = simulate(scn, method=method, iterations=3, duration=0.2, compare_centralized=True,
+                   progress=False)  # fmt: skip
+    s = rec.summary()
+    assert rec.steps == round(0.2 * scn.control.rate_hz)
+    assert np.isfinite(rec.u).all() and np.isfinite(rec.h).all()
+    assert np.isfinite(s["max_gap_to_centralized"])
+    assert set(s["min_h"]) and "violations" in s
