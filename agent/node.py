@@ -123,7 +123,7 @@ class AgentNode:
         clock: Callable[[], float] = time.perf_counter,
         **options: object,
     ):
-        from cbfmix.team import SOLVERS, _load_methods
+        from cbfmix.team import SOLVERS, _load_methods, build_solver
 
         if not 1 <= robot <= scenario.n:
             raise CbfmixError(
@@ -151,7 +151,7 @@ class AgentNode:
         if self.iterations < 0:
             raise CbfmixError(f"agent: --iterations must be >= 0, got {self.iterations}")
         self.view = robot_view(scenario, self.i, **opts)
-        self.solver = SOLVERS[method](self.view, **opts)
+        self.solver = build_solver(scenario, method, self.view, opts)
         phases = int(getattr(self.solver, "phases", 0))
         closings = int(getattr(self.solver, "closings", 1))
         self.plan = (["round"] * (phases * self.iterations) if phases else []) + (

@@ -18,13 +18,22 @@ from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.distributed.half import HalfSolver
 from cbfmix.core.distributed.view import Observation, robot_view
 from cbfmix.errors import CbfmixError
-from cbfmix.scenario import Scenario
+from cbfmix.scenario import Scenario, ScenarioError
 
 SOLVERS: dict[str, Callable[..., object]] = {"half": HalfSolver}
 
 
 def register(name: str, factory: Callable[..., object]) -> None:
     SOLVERS[name] = factory
+
+
+def build_solver(scenario: Scenario, method: str, view, opts: dict):
+    """One robot's solver; a bad method parameter (from the scenario's ``control`` section or
+    its ``options``) is a scenario error that names the file and the parameter."""
+    try:
+        return SOLVERS[method](view, **opts)
+    except (ValueError, TypeError) as exc:
+        raise ScenarioError(scenario.source, [("control", f"{method}: {exc}")]) from None
 
 
 class DistributedController:
@@ -56,7 +65,7 @@ class DistributedController:
         self.tol = tol if tol is not None else opts.pop("tol", None)
         opts.pop("tol", None)
         self.views = [robot_view(scenario, i, **opts) for i in range(scenario.n)]
-        self.solvers = [SOLVERS[method](v, **opts) for v in self.views]
+        self.solvers = [build_solver(scenario, method, v, opts) for v in self.views]
         seed = scenario.sim.seed if bus_seed is None else bus_seed
         self.bus = InMemoryBus(scenario.n, drop=drop, delay=delay, seed=seed)
         self.central = CentralizedFilter(scenario) if compare_centralized else None

@@ -225,6 +225,25 @@ def test_a_second_settle_round_passes_a_shortfall_on_and_is_never_silent(method)
         DistributedController(scn, method, settle_rounds=0)
 
 
+@pytest.mark.parametrize(
+    "method, options, says",
+    [(m, o, w) for m in METHODS for o, w in [({"settle_rounds": 0}, "settle_rounds"),
+                                             ({"settle_rounds": 1.5}, "settle_rounds"),
+                                             ({"clamp": "yes"}, "clamp")]]
+    + [("admm", {"rho": -1.0}, "rho")],
+)  # fmt: skip
+def test_a_bad_method_option_names_the_file_and_the_parameter(method, options, says):
+    from cbfmix.scenario import ScenarioError
+
+    d = base_dict(3)
+    d["control"]["method"] = method
+    d["control"]["options"] = options
+    scn = parse_scenario(d, source="bad.yaml")
+    with pytest.raises(ScenarioError) as err:
+        DistributedController(scn, method)
+    assert str(err.value).startswith("bad.yaml: control: ") and says in str(err.value)
+
+
 def _pair_scenario():
     """Two robots on one CM + OA edge, both rows close to active, a speed box."""
     d = base_dict(2, communication={"radius": 3.0}, collision={"radius": 0.9}, max_speed=1.0)

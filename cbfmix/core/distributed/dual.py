@@ -234,8 +234,10 @@ class EdgeSolver:
                 f"settle_rounds must be an integer from 1 to {len(SETTLE_KINDS)}, "
                 f"got {settle_rounds!r}"
             )
+        if not isinstance(clamp, bool):
+            raise ValueError(f"clamp must be true or false, got {clamp!r}")
         self.settle_rounds = settle_rounds
-        self.clamp = bool(clamp)
+        self.clamp = clamp
         self.view = view
         self.id = view.id
         self.w = float(view.weight)
