@@ -222,7 +222,7 @@ def test_a_second_settle_round_passes_a_shortfall_on_and_is_never_silent(method)
         if seed in HANDOVER_SEEDS[method]:
             assert (lhs >= -1e-6).all(), f"seed {seed}: min row {lhs.min():.2e}"
     with pytest.raises(ValueError, match="settle_rounds"):
-        DistributedController(scn, method, settle_rounds=0)
+        (AdmmSolver if method == "admm" else DualSolver)(robot_view(scn, 0), settle_rounds=0)
 
 
 @pytest.mark.parametrize(
