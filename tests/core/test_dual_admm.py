@@ -278,6 +278,46 @@ def test_a_lost_budget_falls_back_to_the_newest_proposal_safely(method):
 
 
 @pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("lost", [None, "ct", "sd-up", "sd-down"])
+def test_the_owner_drops_its_hedge_only_when_the_partner_confirms(method, lost):
+    """One edge, one message kind lost on purpose: the closing (budgets), the partner's settle
+    message (confirmation 'g') or the owner's. The two final budgets of each row add up to at
+    most b in every case, to exactly b only when the partner confirmed the budgets sent."""
+    scn = _pair_scenario()
+    p = np.array(scn.start, dtype=float)
+    ctl = DistributedController(scn, method, iterations=3)
+    orig = ctl.bus.deliver
+
+    def deliver(msgs):
+        def keep(m):
+            if lost == "ct":
+                return m.kind != "ct"
+            if lost == "sd-up":  # partner (1) -> owner (0)
+                return not (m.kind == "sd" and m.src == 1)
+            if lost == "sd-down":
+                return not (m.kind == "sd" and m.src == 0)
+            return True
+
+        return orig([m for m in msgs if keep(m)])
+
+    ctl.bus.deliver = deliver
+    rows = RowBuilder(scn).build(p, None)
+    for k in range(3):
+        out = ctl.tick(k, 0.0, p, None, None, None)
+        owner, partner = ctl.solvers
+        assert owner.view.owns(1) and not partner.view.owns(0)
+        total = np.add(owner._cs[1], partner._cs[0])
+        b = np.array([r.b for r in owner.edges[1]])
+        assert (total <= b + 1e-9).all(), (lost, total - b)
+        confirmed = 1 in owner._confirmed
+        assert confirmed == (lost not in ("ct", "sd-up"))
+        if confirmed and not owner._handed and not partner._handed:
+            np.testing.assert_allclose(total, b, rtol=0, atol=1e-9)
+        assert (rows.lhs(out.u) >= -1e-6).all()
+        assert (out.status == Status.OK).all() == (lost is None)
+
+
+@pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("K", (1, 3, 10))
 def test_k5_huil_closed_loop_with_loss_has_no_violation(method, K):
     scn = load_scenario(K5)
