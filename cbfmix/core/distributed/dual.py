@@ -331,11 +331,10 @@ class EdgeSolver:
                 box[j] = (m.round, m.data)
             if m.kind == self.DOWN and not self.view.owns(j):
                 self._hold(j, m.data)
-            elif m.kind == self.UP and "k" in m.data and self.view.owns(j):
-                k = _floats(m.data, "k", len(self.edges[j]))
-                if k is not None and min(k) >= 0.0:
-                    self._k_in[j] = k
             elif m.kind == self.UP and self.view.owns(j):
+                kappa = _floats(m.data, "k", len(self.edges[j])) if "k" in m.data else None
+                if kappa is not None and min(kappa) >= 0.0:
+                    self._k_in[j] = kappa
                 a = m.data.get("a")
                 if isinstance(a, int) and a in self._hist.get(j, {}) and a > self._acked.get(j, -1):
                     self._acked[j] = a
