@@ -202,8 +202,8 @@ unit = st.floats(0.0, 2 * np.pi).map(lambda a: (float(np.cos(a)), float(np.sin(a
 @given(d=unit, scale=st.floats(0.1, 10), active=st.lists(unit, max_size=4))
 @settings(max_examples=300)
 def test_stiffness_is_the_shortest_move_that_raises_the_row(d, scale, active):
-    """Oracle: the exact 2-D QP min |du|^2 s.t. d.du >= 1, a.du >= 0 (dual.exact_2d)."""
-    from cbfmix.core.distributed.dual import exact_2d
+    """Oracle: the exact 2-D QP min |du|^2 s.t. d.du >= 1, a.du >= 0 (edge.exact_2d)."""
+    from cbfmix.core.distributed.edge import exact_2d
 
     dd = (scale * d[0], scale * d[1])
     got = budgets.stiffness(dd, active)

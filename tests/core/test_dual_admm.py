@@ -15,7 +15,8 @@ import pytest
 
 from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.distributed.admm import AdmmSolver, project_halfspaces
-from cbfmix.core.distributed.dual import DualSolver, exact_2d
+from cbfmix.core.distributed.dual import DualSolver
+from cbfmix.core.distributed.edge import exact_2d
 from cbfmix.core.distributed.view import Message, robot_view
 from cbfmix.core.mixer import Mixer
 from cbfmix.core.rows import RowBuilder
@@ -180,7 +181,7 @@ HANDOVER_SEEDS = {"admm": (16, 37), "dual": (16, 18, 22)}
 def test_the_settle_step_hands_a_budget_deficit_to_the_partner(method, monkeypatch):
     """A robot whose certified QP is infeasible hands its shortfall over and the partner
     absorbs it: every row holds. Without the settle exchange the same states violate rows."""
-    from cbfmix.core.distributed.dual import EdgeSolver
+    from cbfmix.core.distributed.edge import EdgeSolver
 
     def run(seed):
         scn, p, extra, uh, u_ref = _state(seed)

@@ -22,7 +22,7 @@ One iteration, with over-relaxation ``u_hat = a u + (1 - a) w_e`` (Boyd et al. 3
 Messages per iteration and edge (one round trip): *up* (partner -> owner) ``v`` = u_hat_j +
 s_e^j (2 floats) and ``a``, the newest proposal number held (certification; an int); *down*
 (owner -> partner) ``w_e^j``: with certification as the numbered proposal ``q``/``p`` =
-(w_e^i, w_e^j) (4 floats, see :class:`~cbfmix.core.distributed.dual.EdgeSolver`), else ``w``
+(w_e^i, w_e^j) (4 floats, see :class:`~cbfmix.core.distributed.edge.EdgeSolver`), else ``w``
 (2 floats). ``begin`` does the u-step with the warm-started (w, s) and sends the first up.
 ``closing`` (owner -> partner) is one more w-step on the final up messages (``w``, 2 floats:
 it continues the ADMM state into the next tick) and the partner's budgets ``c``, split around
@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from cbfmix.core.distributed.dual import INF, SETTLE_ROUNDS, EdgeSolver, _pair
+from cbfmix.core.distributed.edge import INF, SETTLE_ROUNDS, EdgeSolver, _pair
 from cbfmix.core.distributed.view import Message, Observation, RobotView
 from cbfmix.core.status import Status
 
