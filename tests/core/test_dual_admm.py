@@ -55,6 +55,29 @@ def test_exact_2d_matches_an_active_set_oracle():
             np.testing.assert_allclose(x, y.ravel(), atol=1e-6)
 
 
+def test_the_plain_float_projection_is_exact_2d():
+    """project_small (the u-step's projection) gives exact_2d's answer, to round-off, on random
+    small problems with and without a speed box, feasible or empty."""
+    from cbfmix.core.distributed.edge import project_small
+
+    rng = np.random.default_rng(11)
+    empty = 0
+    for _ in range(3000):
+        n = int(rng.integers(0, 7))
+        G, b = rng.normal(size=(n, 2)), rng.uniform(-0.5, 1.0, n)
+        q = rng.normal(size=2) * 2
+        vmax = None if rng.random() < 0.3 else float(rng.uniform(0.2, 2.0))
+        want = exact_2d(q, G, b, vmax)
+        rows = [(float(g[0]), float(g[1]), float(c)) for g, c in zip(G, b, strict=True)]
+        got = project_small(float(q[0]), float(q[1]), rows, vmax)
+        assert (want is None) == (got is None)
+        if want is None:
+            empty += 1
+        else:
+            np.testing.assert_allclose(got, want, rtol=0, atol=1e-12)
+    assert 0 < empty < 3000
+
+
 def test_the_slab_projection_is_the_euclidean_projection():
     """ADMM's w-step: the generic two-half-space projection and the closed form agree with DAQP."""
     rng = np.random.default_rng(3)

@@ -115,6 +115,59 @@ def exact_2d(q: np.ndarray, G: np.ndarray, b: np.ndarray, vmax: float | None) ->
     return cand[np.argmin(np.sum((cand - q[None, :]) ** 2, axis=1))].copy()
 
 
+def project_small(
+    qx: float, qy: float, rows: list[tuple[float, float, float]], vmax: float | None
+) -> tuple[float, float] | None:
+    """:func:`exact_2d` in plain floats for a handful of rows (the u-steps' projection onto a
+    robot's individual rows and box, K times a tick): the same candidates (q, the feet on the
+    violated rows' lines, then the vertices of two rows) and the same tolerance, without
+    numpy's per-call overhead (PIQP took about 50 us per u-step on S8). None when the set is
+    empty or a row is zero."""
+    rs = list(rows)
+    if vmax is not None:
+        v = float(vmax)
+        rs += [(-1.0, 0.0, v), (1.0, 0.0, v), (0.0, -1.0, v), (0.0, 1.0, v)]
+    norms = []
+    for gx, gy, b in rs:
+        n = math.hypot(gx, gy)
+        if not n > 0.0 or not math.isfinite(b):
+            return None
+        norms.append(n)
+
+    def feasible(x: float, y: float) -> bool:
+        size = math.hypot(x, y)
+        return all(
+            gx * x + gy * y + b >= -(EXACT_TOL + 1e-12 * (abs(b) + n * size))
+            for (gx, gy, b), n in zip(rs, norms, strict=True)
+        )
+
+    if feasible(qx, qy):
+        return qx, qy
+    best, best_d = None, INF
+    for (gx, gy, b), n in zip(rs, norms, strict=True):
+        viol = gx * qx + gy * qy + b
+        if viol < 0.0:
+            t = viol / (n * n)
+            x, y = qx - t * gx, qy - t * gy
+            d = (x - qx) ** 2 + (y - qy) ** 2
+            if d < best_d and feasible(x, y):
+                best, best_d = (x, y), d
+    if best is not None:
+        return best
+    for i in range(len(rs)):
+        ax, ay, bi = rs[i]
+        for j in range(i + 1, len(rs)):
+            cx, cy, bj = rs[j]
+            det = ax * cy - ay * cx
+            if abs(det) <= 1e-12 * norms[i] * norms[j]:
+                continue
+            x, y = (-bi * cy + bj * ay) / det, (-bj * ax + bi * cx) / det
+            d = (x - qx) ** 2 + (y - qy) ** 2
+            if d < best_d and feasible(x, y):
+                best, best_d = (x, y), d
+    return best
+
+
 def least_violation(
     q: np.ndarray, G: np.ndarray, b: np.ndarray, fam: np.ndarray, vmax: float | None
 ) -> tuple[np.ndarray | None, float]:
@@ -147,6 +200,7 @@ def least_violation(
     return exact_2d(q, G, b + hi * scale, vmax), float(hi * scale.max(initial=0.0))
 
 
+SMALL_ROWS = 6  # the u-step projects exactly in plain floats up to this many individual rows
 SETTLE_KINDS = ("sd", "s2", "s3")  # message kind of each settle round
 SETTLE_ROUNDS = 1  # settle rounds per tick with certification (closings = 1 + this)
 CLAMP_MOVE = 0.01  # [m/s] a proposal moving more than this between rounds is split clamped
@@ -550,6 +604,12 @@ class EdgeSolver:
             if all(gx * mx + gy * my + b >= 0.0 for gx, gy, b in self._ind):
                 self.inner_status = int(Status.OK)
                 return mx, my
+        if len(self._ind) <= SMALL_ROWS:
+            x = project_small(mx, my, self._ind, self.vmax)
+            if x is not None:
+                self.inner_status = int(Status.OK)
+                self.max_slack = 0.0
+                return x
         u, self.inner_status = self._solve(
             np.array([mx, my]), self.G_ind, self.b_ind, self.f_ind, weight
         )
