@@ -6,9 +6,9 @@ Seeded random teams (``tests.helpers.random_team``, N from 3 to 30, crowded, mos
 their safe set but often without a speed box and with references of tens of m/s), each
 certified from a cold start for two ticks at the same state, for K in (1, 3, 10) and message
 loss in (0, 0.2). Prints per method: states (seed, K, tick) with a violated row of the
-centralized problem, how many of them have a
-violated row next to no robot reporting a fallback (must be 0: never silent), and fallback
-robot-ticks. This is the survey the test seeds and docs/distributed.md quote.
+centralized problem, how many of them have a violated row next to no robot reporting a
+fallback (must be 0: never silent), and fallback robot-ticks. This is the survey the test
+seeds and docs/distributed.md quote.
 """
 
 from __future__ import annotations
