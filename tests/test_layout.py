@@ -54,3 +54,25 @@ def test_a_plain_import_operator_from_the_checkout_is_the_standard_library():
         [sys.executable, "-S", "-c", code], cwd=root, capture_output=True, text=True, timeout=60
     )
     assert r.returncode == 0, r.stderr
+
+
+def test_every_package_folder_is_listed_for_the_wheel():
+    """pyproject lists packages by hand (discovery cannot map agent/ to cbfmix.agent): a new
+    package folder missing from the list would be left out of every non-editable install."""
+    import tomllib
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    conf = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(conf["packages"])
+    mapped = {folder: name for name, folder in conf["package-dir"].items()}
+    found = set()
+    for init in root.glob("*/**/__init__.py"):
+        rel = init.parent.relative_to(root)
+        top = rel.parts[0]
+        if top not in mapped:
+            continue
+        found.add(".".join([mapped[top], *rel.parts[1:]]))
+    assert found, "no package folders found"
+    assert found <= listed, f"missing from pyproject's packages: {sorted(found - listed)}"
+    assert listed <= found, f"listed but not a package folder: {sorted(listed - found)}"
