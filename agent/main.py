@@ -1,12 +1,18 @@
 """``cbfmix agent SCENARIO --id I``: one robot's agent process on Zenoh (wiring, loop, shutdown).
 
 The control logic is :class:`cbfmix.agent.node.AgentNode`; this module only moves bytes.
-Zenoh callbacks store: each appends ``(key, payload, receive time)`` to one queue under a
-lock and notifies a condition (stack-notes 1.5, gotchas 7-9: callbacks stay tiny, the loop
-does the work). They run inline on Zenoh's receive thread (see :func:`_inline`), so samples
-reach the queue in the order they arrived. The loop drains the queue into the node,
-publishes what ``poll`` returns, and sleeps on the condition until new input or the node's
-next deadline.
+Everything the agent receives arrives in **one** ``FifoChannel`` subscriber, its *inbox*
+(``Keys.inbox(I)`` = ``{ns}/agent/*/to/**/{I}/**``, which covers the solver messages
+``solver(*, I)``), drained by blocking ``recv()`` on the loop thread: no Python runs on Zenoh's
+receive thread for that traffic, and the loop wakes as soon as a sample is in (measured:
+about half the per-exchange cost of Python callbacks + a condition,
+``benchmarks/bench_transport_floor.py``). The node's other subscriptions (clock, own pose,
+neighbour states, human, extra agents) are forwarded into the inbox by a tiny inline callback
+(a session-local put with the original key in the attachment), so they keep their wire order
+(pose before the clock of the same instant). ``recv()`` has no timeout: a small timer thread
+wakes the loop at the node's next deadline (and on stop) with a session-local put on
+``Keys.wake(I)``, which the inbox matches. The loop drains the inbox into the node, publishes
+what ``poll`` returns (one publisher per key, declared once at start) and blocks again.
 
 Start-up: publishers, then subscribers, then the liveliness token ``{ns}/alive/agent/{id}``,
 so a process that sees the token knows the agent is subscribed. Shutdown (SIGINT, SIGTERM,
@@ -41,9 +47,10 @@ from cbfmix import signals, transport
 from cbfmix.protocol import Keys
 from cbfmix.scenario import load_scenario
 
-IDLE_WAIT = 0.1  # [s] the loop re-checks its stop flag at least this often
-QUEUE_MAX = 100_000  # samples waiting for the loop; beyond this they are dropped ("overflow")
+IDLE_WAIT = 0.1  # [s] the timer thread re-checks the stop flag at least this often
+QUEUE_MAX = 100_000  # inbox capacity; when full, Zenoh's receive thread waits (nothing is lost)
 METHOD_CHOICES = ("half", "consensus", "dual", "admm")
+WAKE_EARLY = 0.0  # [s] the timer fires this long before a deadline (measured: not needed)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -115,65 +122,136 @@ def build_node(args: argparse.Namespace, scenario=None) -> AgentNode:
     )
 
 
+class _Waker:
+    """A thread that wakes the loop (a session-local put on the wake key) at a deadline.
+
+    ``due(t)`` arms it for monotonic time ``t`` (None: disarmed); ``kick()`` fires it now.
+    """
+
+    def __init__(self, publisher, stopped):
+        self._pub = publisher
+        self._stopped = stopped  # callable: the agent is stopping (fire, keep firing)
+        self._cond = threading.Condition()  # an RLock: kick() is safe inside a signal handler
+        self._due: float | None = None
+        self._kicked = False
+        self._done = False
+        self.fired = 0
+        self._thread = threading.Thread(target=self._run, name="cbfmix-agent-waker", daemon=True)
+        self._thread.start()
+
+    def due(self, t: float | None) -> None:
+        with self._cond:
+            if t == self._due:
+                return
+            earlier = t is not None and (self._due is None or t < self._due)
+            self._due = t
+            if earlier:
+                self._cond.notify()
+
+    def kick(self) -> None:
+        with self._cond:
+            self._kicked = True
+            self._cond.notify()
+
+    def close(self) -> None:
+        with self._cond:
+            self._done = True
+            self._cond.notify()
+        self._thread.join(1.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while True:
+                    if self._done:
+                        return
+                    now = time.monotonic()
+                    if self._kicked or self._stopped():
+                        self._kicked = False
+                        break
+                    if self._due is not None and now >= self._due - WAKE_EARLY:
+                        self._due = None
+                        break
+                    wait = IDLE_WAIT if self._due is None else self._due - WAKE_EARLY - now
+                    self._cond.wait(min(wait, IDLE_WAIT))
+            try:
+                self._pub.put(b"")
+                self.fired += 1
+            except Exception:  # noqa: BLE001 - the session is closing
+                return
+
+
 class ZenohAgent:
     """An :class:`AgentNode` on a Zenoh session: ``serve()`` blocks until ``stop()``."""
 
     def __init__(self, node: AgentNode, config: zenoh.Config):
         self.node = node
         self.config = config
-        self._cond = threading.Condition()  # an RLock: stop() is safe inside a signal handler
-        self._queue: list[tuple[str, bytes, float]] = []
-        self._overflow = 0
         self._stop = False
         self.ready = threading.Event()  # set once subscribed and the token is declared
         self.session: zenoh.Session | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
+        self._waker: _Waker | None = None
         self.put_errors = 0
+        keys = node.keys
+        self.inbox_key = keys.inbox(node.rid)
+        self.wake_key = keys.wake(node.rid)
+        self.forward_key = keys.forward(node.rid)
+        self.forwarded = 0  # samples that came through the inline forwarding callback
 
-    # ------------------------------------------------------------------ callbacks (tiny)
+    # ------------------------------------------------------------------ forwarding (tiny)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
-        try:
-            item = (str(sample.key_expr), sample.payload.to_bytes(), time.monotonic())
-        except Exception:  # noqa: BLE001 - never raise into Zenoh
-            return
-        with self._cond:
-            if len(self._queue) >= QUEUE_MAX:
-                self._overflow += 1
-                return
-            self._queue.append(item)
-            self._cond.notify()
+    def _forwarder(self, pub: zenoh.Publisher):
+        def forward(sample: zenoh.Sample) -> None:
+            try:  # the payload is passed on as it is (no copy into Python bytes)
+                pub.put(sample.payload, attachment=str(sample.key_expr))
+            except Exception:  # noqa: BLE001 - never raise into Zenoh
+                pass
+
+        return forward
 
     def matched(self) -> bool:
-        """Every declared publisher has a matching subscriber (tests wait on this before tick 0)."""
+        """Every remote publisher has a matching subscriber (tests wait on this before tick 0)."""
         try:
-            return bool(self._pubs) and all(
-                p.matching_status.matching for p in list(self._pubs.values())
-            )
+            pubs = [p for k, p in list(self._pubs.items()) if k not in self._local]
+            return bool(pubs) and all(p.matching_status.matching for p in pubs)
         except Exception:  # noqa: BLE001 - session closed
             return False
 
     def stop(self) -> None:
         self._stop = True
-        with self._cond:
-            self._cond.notify_all()
+        w = self._waker
+        if w is not None:
+            w.kick()
 
     # ------------------------------------------------------------------ run
 
     def serve(self) -> int:
         """Open the session, run until stopped, fail safe and close on every path."""
+        self._local: set[str] = set()
         with transport.open_session(self.config) as s:
             self.session = s
             token = None
             try:
                 for key in self.node.publications():
                     self._publisher(key)
+                local = zenoh.Locality.SESSION_LOCAL
+                wake = s.declare_publisher(self.wake_key, allowed_destination=local)
+                fwd = s.declare_publisher(self.forward_key, allowed_destination=local)
+                self._local |= {self.wake_key, self.forward_key}
+                inbox = s.declare_subscriber(self.inbox_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
+                covers = zenoh.KeyExpr(self.inbox_key)
+                forward = self._forwarder(fwd)
                 for key in self.node.subscriptions():
-                    s.declare_subscriber(key, _inline(self._on_sample))
+                    if not covers.includes(zenoh.KeyExpr(key)):
+                        s.declare_subscriber(key, _inline(forward))
+                self._waker = _Waker(wake, lambda: self._stop)
                 token = s.liveliness().declare_token(self.node.keys.alive("agent", self.node.rid))
                 self.ready.set()
-                self._loop()
+                self._loop(inbox)
             finally:
+                if self._waker is not None:
+                    self._waker.close()
                 self._fail_safe()
                 if token is not None:
                     try:
@@ -187,9 +265,9 @@ class ZenohAgent:
         pub = self._pubs.get(key)
         if pub is None:
             # Control traffic (state, solver rounds, command) blocks rather than drops: with the
-            # default DROP a put waits only 1 ms for one of the 2 queued batches of its priority,
-            # so a burst of express messages on a loaded 2-core machine lost samples (measured in
-            # the tests). Telemetry may drop; its own priority queue never delays control.
+            # default DROP a put waits only 1 ms for queue space, and a burst of express messages
+            # on a loaded 2-core machine lost samples (measured in the tests). Telemetry may
+            # drop. Priorities only matter on links that use QoS (not the low-latency default).
             telemetry = key == self.node.keys.telemetry(self.node.rid)
             pub = self.session.declare_publisher(
                 key,
@@ -210,23 +288,36 @@ class ZenohAgent:
             if self.put_errors <= 3:
                 print(f"cbfmix agent {self.node.rid}: put on {key} failed: {exc}", file=sys.stderr)
 
-    def _loop(self) -> None:
-        node = self.node
+    def _take(self, sample, batch: list) -> None:
+        key = str(sample.key_expr)
+        if key == self.wake_key:
+            return
+        if key == self.forward_key:
+            att = sample.attachment
+            if att is None:
+                return
+            key = att.to_string()
+            self.forwarded += 1
+        batch.append((key, sample.payload.to_bytes()))
+
+    def _loop(self, inbox) -> None:
+        node, waker = self.node, self._waker
         while not self._stop:
-            with self._cond:
-                if not self._queue and not self._stop:
-                    dl = node.deadline()
-                    wait = IDLE_WAIT if dl is None else min(IDLE_WAIT, dl - time.monotonic())
-                    if wait > 0.0:
-                        self._cond.wait(wait)
-                batch, self._queue = self._queue, []
-                overflow, self._overflow = self._overflow, 0
+            batch: list[tuple[str, bytes]] = []
+            dl = node.deadline()
+            if dl is None or dl > time.monotonic():
+                waker.due(dl)
+                try:
+                    self._take(inbox.recv(), batch)  # blocks: a sample, a wake or the stop
+                except zenoh.ZError:  # the session was closed under us
+                    break
+            while (smp := inbox.try_recv()) is not None:
+                self._take(smp, batch)
             if self._stop:
                 break
-            for _ in range(overflow):
-                node.drops.drop("overflow")
-            for key, payload, t in batch:
-                node.ingest(key, payload, t)
+            now = time.monotonic()
+            for key, payload in batch:
+                node.ingest(key, payload, now)
             while not self._stop:
                 out = node.poll(time.monotonic())
                 if out is None:
@@ -244,12 +335,13 @@ class ZenohAgent:
 
 
 def _inline(fn):
-    """Run the (tiny) callback on Zenoh's receive thread: samples reach the queue in wire order.
+    """Run the (tiny) forwarding callback on Zenoh's receive thread: samples keep wire order.
 
     With the default handler every subscriber has its own Python thread, and a clock published
     right after the poses of the same instant overtook its own pose in about a quarter of the
     ticks on a busy 2-core machine (measured); inline, the mocap bridge's pose-then-clock order
-    holds. Inline callbacks also do not keep the process alive at exit (stack-notes gotcha 1).
+    holds (the forwarded put lands in the inbox before the callback returns). Inline callbacks
+    also do not keep the process alive at exit (stack-notes gotcha 1).
     """
     try:
         return zenoh.handlers.Callback(fn, indirect=False)

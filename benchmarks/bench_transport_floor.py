@@ -1,21 +1,36 @@
 """The transport floor: what the swarm's message rounds cost on this machine with no solver at all.
 
     python benchmarks/bench_transport_floor.py          # k5 star and 21-robot tree, E = 1 and 14
-    python benchmarks/bench_transport_floor.py --quick  # k5 only, shorter
+    python benchmarks/bench_transport_floor.py --quick  # k5 only, shorter runs
 
-N processes, one per robot, talk over Zenoh exactly as the agents do (``cbfmix.transport``
-peer sessions on 127.0.0.1 with a router hub, gossip on, multicast off; publishers as in
-``cbfmix.agent.main``: express, BLOCK, INTERACTIVE_HIGH; inline callbacks; GIL switch interval
-0.5 ms). Every 20 ms (50 Hz) each process runs E *exchanges*: it publishes one 64-byte message
-to each graph neighbour and waits until it has one from each of them (deadline: the rest of
-the period), then starts the next exchange. No solver, no msgpack schema, no validation.
+N processes, one per robot, run E *exchanges* every 20 ms (50 Hz): each publishes its data for
+every graph neighbour and waits until it holds the data of each neighbour (deadline: the end of
+the period), then starts the next exchange. No solver, no msgpack schema, no validation. E = 14
+is one tick of ``cbfmix swarm --method admm --iterations 5`` with certification (the state,
+begin, 10 rounds, 2 closings); E = 1 is a state exchange alone.
 
-E = 14 is what one tick of ``cbfmix swarm --method admm --iterations 5`` with certification
-exchanges (the state, begin, 10 rounds, 2 closings); E = 1 is a state exchange alone.
-Per row: ``tick`` (first publication to the last message of the last exchange, p50 / p99 over
-all processes' ticks), ``exchange`` p50, the share of ticks that missed their 20 ms, and CPU
-per process (CPU time / wall time). This is the baseline the swarm table is compared to: a
-tick of the real agents cannot be shorter than the floor for the same graph and E.
+Variants, side by side in one run (every session on 127.0.0.1, multicast scouting off):
+
+- ``old-floor``: the previous floor: ``session.put`` on a fresh key per neighbour and message,
+  inline Python callbacks + a ``threading.Condition``, default transport, peers meshed by gossip
+  through a router hub.
+- ``old-agent``: what ``agent/main.py`` did before: one declared publisher per neighbour
+  (express, BLOCK, INTERACTIVE_HIGH), inline callbacks + Condition, default transport, gossip mesh.
+- ``new-mesh``: (a) one declared publisher per process carrying every neighbour's data in one
+  publication (key ``floor/{i}/to/{d1}/.../{dk}``), (b) one ``FifoChannel`` subscriber
+  (``floor/*/to/**/{i}/**``) drained by blocking ``recv()`` on the loop thread, woken at the
+  deadline by a timer thread's session-local put on a key the channel matches, (c)
+  ``transport/unicast/lowlatency`` true, QoS off, single-worker ``ZENOH_RUNTIME``; gossip mesh
+  (with the low-latency transport gossip sometimes leaves a pair of peers unlinked for good: the
+  ``delivered`` column shows it; ``cbfmix.transport`` therefore never combines the two).
+- ``new-nbrs``: the same, gossip off, each peer linked to its graph neighbours (and the router).
+- ``new-client``: the same, every process a client of the router (router also lowlatency).
+
+Per row: ``tick`` (first publication to the last message of the last exchange, p50 / p99 over all
+processes' ticks), ``exchange`` p50, the share of ticks that missed their 20 ms, CPU per process
+(CPU time / wall time, mean and max) and CPU per delivered message (all processes' and the
+router's CPU time divided by the neighbour messages delivered). A tick of the real agents cannot
+be shorter than the floor of their transport for the same graph and E.
 """
 
 from __future__ import annotations
@@ -25,6 +40,7 @@ import json
 import os
 import platform
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -33,7 +49,13 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 PERIOD = 0.02
-PAYLOAD = b"x" * 64
+DATA = b"x" * 64  # one neighbour's data per exchange
+HEAD = struct.Struct("<iii")  # tick, exchange, source (new variants' payload header)
+SINGLE_WORKER = (
+    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app),"
+    " rx: (handover: app), net: (handover: app))"
+)
+VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-client")
 
 
 def graphs() -> dict[str, list[tuple[int, int]]]:
@@ -47,150 +69,290 @@ def graphs() -> dict[str, list[tuple[int, int]]]:
     return out
 
 
-def child(i: int, nbrs: list[int], port: int, exchanges: int, ticks: int, t_start: float) -> None:
+def config(variant: str, *, mode: str, listen: list[str], connect: list[str]):
     import zenoh
 
-    from cbfmix import transport
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(mode))
+    if mode != "client":
+        c.insert_json5("listen/endpoints", json.dumps(listen))
+    c.insert_json5("connect/endpoints", json.dumps(connect))
+    c.insert_json5("scouting/multicast/enabled", "false")
+    c.insert_json5("scouting/gossip/enabled", json.dumps(variant not in ("new-nbrs",)))
+    c.insert_json5("transport/link/tx/lease", "1000")
+    if variant.startswith("new"):
+        c.insert_json5("transport/unicast/lowlatency", "true")
+        c.insert_json5("transport/unicast/qos/enabled", "false")
+    return c
+
+
+def _wait_tick(t_due: float) -> None:
+    while True:
+        rem = t_due - time.time()
+        if rem <= 0:
+            return
+        time.sleep(min(rem, 0.002) if rem > 0.0005 else 0.0001)
+
+
+def child(a: dict) -> None:
+    import zenoh
 
     sys.setswitchinterval(0.0005)
-    cfg = transport.make_config(
-        mode="peer", listen=["tcp/127.0.0.1:0"], connect=[f"tcp/127.0.0.1:{port}"]
-    )
-    cond = threading.Condition()
+    i, nbrs, variant = a["i"], a["nbrs"], a["variant"]
+    router = f"tcp/127.0.0.1:{a['router']}"
+    if variant == "new-client":
+        cfg = config(variant, mode="client", listen=[], connect=[router])
+    elif variant == "new-nbrs":  # one link per edge: the larger id connects to the smaller
+        conn = [router] + [f"tcp/127.0.0.1:{a['ports'][str(j)]}" for j in nbrs if j < i]
+        cfg = config(variant, mode="peer", listen=[f"tcp/127.0.0.1:{a['ports'][str(i)]}"],
+                     connect=conn)  # fmt: skip
+    else:
+        cfg = config(variant, mode="peer", listen=["tcp/127.0.0.1:0"], connect=[router])
+    ticks, exchanges, t_start = a["ticks"], a["exchanges"], a["t_start"]
+    deg = len(nbrs)
     got: dict[tuple[int, int], int] = {}
-
-    def cb(sample) -> None:
-        parts = str(sample.key_expr).split("/")
-        key = (int(parts[3]), int(parts[4]))
-        with cond:
-            got[key] = got.get(key, 0) + 1
-            cond.notify()
-
+    ticks_ms, ex_ms, missed, delivered, dup = [], [], 0, 0, 0
     with zenoh.open(cfg) as s:
-        s.declare_subscriber(f"floor/to/{i}/**", zenoh.handlers.Callback(cb, indirect=False))
-        time.sleep(max(0.0, t_start - time.time() - 0.5))
-        ticks_ms, ex_ms, missed = [], [], 0
+        if variant.startswith("old"):
+            cond = threading.Condition()
+
+            def cb(sample) -> None:
+                parts = str(sample.key_expr).split("/")
+                key = (int(parts[-2]), int(parts[-1])) if variant == "old-floor" else None
+                if key is None:
+                    k, e, _ = HEAD.unpack_from(sample.payload.to_bytes())
+                    key = (k, e)
+                with cond:
+                    got[key] = got.get(key, 0) + 1
+                    cond.notify()
+
+            if variant == "old-floor":
+                s.declare_subscriber(
+                    f"floor/to/{i}/**", zenoh.handlers.Callback(cb, indirect=False)
+                )
+            else:
+                s.declare_subscriber(f"floor/*/to/{i}", zenoh.handlers.Callback(cb, indirect=False))
+                pubs = [
+                    s.declare_publisher(
+                        f"floor/{i}/to/{j}",
+                        express=True,
+                        congestion_control=zenoh.CongestionControl.BLOCK,
+                        priority=zenoh.Priority.INTERACTIVE_HIGH,
+                    )  # fmt: skip
+                    for j in nbrs
+                ]
+        else:
+            sub = s.declare_subscriber(f"floor/*/to/**/{i}/**", zenoh.handlers.FifoChannel(4096))
+            pub = s.declare_publisher(
+                f"floor/{i}/to/" + "/".join(map(str, sorted(nbrs))), express=True,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                priority=zenoh.Priority.INTERACTIVE_HIGH,
+            )  # fmt: skip
+            wake = s.declare_publisher(
+                f"floor/{i}/to/{i}/wake", allowed_destination=zenoh.Locality.SESSION_LOCAL
+            )
+
+            def timer() -> None:  # wakes the loop at each tick's deadline (recv has no timeout)
+                for k in range(ticks):
+                    _wait_tick(t_start + (k + 1) * PERIOD)
+                    wake.put(HEAD.pack(k, -1, i))
+
+        _wait_tick(t_start - 0.5)
+        if variant.startswith("new"):
+            threading.Thread(target=timer, daemon=True).start()
         cpu0, w0 = time.process_time(), time.monotonic()
+        woken = -1  # newest tick whose deadline wake the loop has seen
         for k in range(ticks):
-            t_due = t_start + k * PERIOD
-            while time.time() < t_due:
-                time.sleep(0.0002)
+            _wait_tick(t_start + k * PERIOD)
             t0 = time.monotonic()
             dl = t0 + PERIOD
             late = False
             for e in range(exchanges):
                 te = time.monotonic()
-                for j in nbrs:
-                    s.put(
-                        f"floor/to/{j}/{k}/{e}/{i}", PAYLOAD, express=True,
-                        congestion_control=zenoh.CongestionControl.BLOCK,
-                        priority=zenoh.Priority.INTERACTIVE_HIGH,
-                    )  # fmt: skip
-                with cond:
-                    while got.get((k, e), 0) < len(nbrs):
-                        rem = dl - time.monotonic()
-                        if rem <= 0:
+                if variant == "old-floor":
+                    for j in nbrs:
+                        s.put(
+                            f"floor/to/{j}/{i}/{k}/{e}", DATA, express=True,
+                            congestion_control=zenoh.CongestionControl.BLOCK,
+                            priority=zenoh.Priority.INTERACTIVE_HIGH,
+                        )  # fmt: skip
+                elif variant == "old-agent":
+                    for p in pubs:
+                        p.put(HEAD.pack(k, e, i) + DATA)
+                else:
+                    pub.put(HEAD.pack(k, e, i) + DATA * deg)
+                if variant.startswith("old"):
+                    with cond:
+                        while got.get((k, e), 0) < deg:
+                            rem = dl - time.monotonic()
+                            if rem <= 0:
+                                late = True
+                                break
+                            cond.wait(rem)
+                else:
+                    while got.get((k, e), 0) < deg:
+                        if woken >= k:  # this tick's deadline has passed
                             late = True
                             break
-                        cond.wait(rem)
+                        smp = sub.recv()
+                        kk, ee, src = HEAD.unpack_from(smp.payload.to_bytes())
+                        if ee < 0:  # the timer's wake for tick kk
+                            woken = max(woken, kk)
+                            continue
+                        got[(kk, ee)] = got.get((kk, ee), 0) + 1
                 ex_ms.append(1e3 * (time.monotonic() - te))
                 if late:
                     break
             ticks_ms.append(1e3 * (time.monotonic() - t0))
             missed += int(late)
-            with cond:
-                for key in [key for key in got if key[0] < k]:
-                    del got[key]
-        cpu = 100.0 * (time.process_time() - cpu0) / (time.monotonic() - w0)
+            if variant.startswith("old"):
+                cond.acquire()
+            for key in [key for key in got if key[0] <= k]:
+                c = got.pop(key)
+                delivered += min(c, deg)
+                dup += max(0, c - deg)
+            if variant.startswith("old"):
+                cond.release()
+        cpu_s = time.process_time() - cpu0
+        wall_s = time.monotonic() - w0
         time.sleep(0.3)  # let the others finish their last exchange
-    print(json.dumps({"ticks_ms": ticks_ms, "ex_ms": ex_ms, "missed": missed, "cpu": cpu}))
+    print(json.dumps({"ticks_ms": ticks_ms, "ex_ms": ex_ms, "missed": missed, "cpu_s": cpu_s,
+                      "wall_s": wall_s, "delivered": delivered, "dup": dup}))  # fmt: skip
 
 
-def run_case(name: str, edges, exchanges: int, seconds: float) -> dict:
+def router(a: dict) -> None:
+    """The hub: a router-mode session; CPU time measured over the run's ticks."""
     import zenoh
 
-    from cbfmix import transport
+    cfg = config(a["variant"], mode="router", listen=[f"tcp/127.0.0.1:{a['router']}"], connect=[])
+    with zenoh.open(cfg):
+        print("ready", flush=True)
+        _wait_tick(a["t_start"])
+        c0 = time.process_time()
+        _wait_tick(a["t_start"] + a["ticks"] * PERIOD)
+        c1 = time.process_time()
+        sys.stdin.read()  # until the parent closes it
+    print(json.dumps({"cpu_s": c1 - c0}), flush=True)
+
+
+def _free_ports(n: int) -> list[int]:
+    socks = []
+    for _ in range(n):
+        so = socket.socket()
+        so.bind(("127.0.0.1", 0))
+        socks.append(so)
+    ports = [so.getsockname()[1] for so in socks]
+    for so in socks:
+        so.close()
+    return ports
+
+
+def run_case(name: str, edges, variant: str, exchanges: int, seconds: float) -> dict:
+    import numpy as np
 
     n = max(max(e) for e in edges)
     nbrs = {i: [] for i in range(1, n + 1)}
     for a, b in edges:
         nbrs[a].append(b)
         nbrs[b].append(a)
-    so = socket.socket()
-    so.bind(("127.0.0.1", 0))
-    port = so.getsockname()[1]
-    so.close()
+    ports = _free_ports(n + 1)
     ticks = int(seconds / PERIOD)
-    with zenoh.open(
-        transport.make_config(mode="router", listen=[f"tcp/127.0.0.1:{port}"], connect=[])
-    ):
-        t_start = time.time() + 2.0 + 0.05 * n
-        procs = [
-            subprocess.Popen(
-                [
-                    sys.executable,
-                    __file__,
-                    "--child",
-                    str(i),
-                    ",".join(map(str, nbrs[i])),
-                    str(port),
-                    str(exchanges),
-                    str(ticks),
-                    repr(t_start),
-                ],
-                stdout=subprocess.PIPE,
-                text=True,
-                cwd=ROOT,
-                env={**os.environ, "PYTHONPATH": str(ROOT)},
-            )  # fmt: skip
-            for i in range(1, n + 1)
-        ]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env.pop("ZENOH_RUNTIME", None)
+    if variant.startswith("new"):
+        env["ZENOH_RUNTIME"] = SINGLE_WORKER
+    base = {"variant": variant, "router": ports[0], "ticks": ticks, "exchanges": exchanges,
+            "ports": {str(i): ports[i] for i in range(1, n + 1)}}  # fmt: skip
+    # the processes start after the router is up; tick 0 once all had time to link and declare
+    t_start = time.time() + 2.5 + 0.12 * n
+    base["t_start"] = t_start
+    r = subprocess.Popen(
+        [sys.executable, __file__, "--router", json.dumps(base)], stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env,
+    )  # fmt: skip
+    assert r.stdout.readline().strip() == "ready"
+    procs = [
+        subprocess.Popen(
+            [sys.executable, __file__, "--child", json.dumps({**base, "i": i, "nbrs": nbrs[i]})],
+            stdout=subprocess.PIPE,
+            text=True,
+            cwd=ROOT,
+            env=env,
+        )  # fmt: skip
+        for i in range(1, n + 1)
+    ]
+    try:
         outs = [json.loads(p.communicate(timeout=120)[0].strip().splitlines()[-1]) for p in procs]
-    import numpy as np
-
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        r_out = json.loads(r.communicate("", timeout=30)[0].strip().splitlines()[-1])
     tk = np.concatenate([o["ticks_ms"] for o in outs])
     ex = np.concatenate([o["ex_ms"] for o in outs])
+    cpu = [100.0 * o["cpu_s"] / o["wall_s"] for o in outs]
+    delivered = sum(o["delivered"] for o in outs)
+    cpu_all = sum(o["cpu_s"] for o in outs) + r_out["cpu_s"]
     return {
-        "case": name, "n": n, "exchanges": exchanges,
+        "case": name, "variant": variant, "n": n, "exchanges": exchanges,
         "tick_p50": float(np.percentile(tk, 50)), "tick_p99": float(np.percentile(tk, 99)),
         "ex_p50": float(np.percentile(ex, 50)),
         "missed": sum(o["missed"] for o in outs) / (n * ticks),
-        "cpu": float(np.mean([o["cpu"] for o in outs])), "cpu_max": max(o["cpu"] for o in outs),
+        "cpu": float(np.mean(cpu)), "cpu_max": float(max(cpu)),
+        "router_cpu": 100.0 * r_out["cpu_s"] / (ticks * PERIOD),
+        "us_per_msg": 1e6 * cpu_all / max(delivered, 1),
+        "delivered": delivered, "expected": ticks * exchanges * sum(len(v) for v in nbrs.values()),
+        "dup": sum(o["dup"] for o in outs),
     }  # fmt: skip
 
 
 def main(argv=None) -> int:
-    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--child":
-        a = sys.argv[2:]
-        child(int(a[0]), [int(x) for x in a[1].split(",") if x], int(a[2]), int(a[3]),
-              int(a[4]), float(a[5]))  # fmt: skip
+    if argv is None and len(sys.argv) > 2 and sys.argv[1] in ("--child", "--router"):
+        (child if sys.argv[1] == "--child" else router)(json.loads(sys.argv[2]))
         return 0
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--quick", action="store_true", help="k5 only, 4 s per run")
-    p.add_argument("--seconds", type=float, default=None, help="wall seconds per run (default 8)")
+    p.add_argument("--quick", action="store_true", help="k5 only, 3 s per run")
+    p.add_argument("--seconds", type=float, default=None, help="wall seconds per run (default 5)")
+    p.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset")
+    p.add_argument("--graphs", default=None, help="comma-separated subset of k5,tree21")
+    p.add_argument("--exchanges", default="1,14", help="comma-separated exchanges per tick")
+    p.add_argument("--json", type=Path, default=None, help="also write the rows here")
     args = p.parse_args(argv)
-    seconds = args.seconds or (4.0 if args.quick else 8.0)
+    seconds = args.seconds or (3.0 if args.quick else 5.0)
     g = graphs()
-    cases = ["k5"] if args.quick else ["k5", "tree21"]
+    cases = (args.graphs or ("k5" if args.quick else "k5,tree21")).split(",")
+    variants = args.variants.split(",")
+    bad = [v for v in variants if v not in VARIANTS] + [c for c in cases if c not in g]
+    if bad:
+        p.error(f"unknown variant or graph: {', '.join(bad)}")
     load = os.getloadavg()
     print(
         f"# transport floor ({platform.machine()}, {os.cpu_count()} cores, python "
-        f"{platform.python_version()}, load {load[0]:.2f}); {seconds:.0f} s per run, 50 Hz"
+        f"{platform.python_version()}, load {load[0]:.2f}); {seconds:g} s per run, 50 Hz"
     )
     print(
-        "| graph | N | exchanges | tick p50 / p99 [ms] | exchange p50 [ms] | ticks over 20 ms "
-        "| CPU per process mean (max) |"
+        "| graph | N | E | variant | tick p50 / p99 [ms] | exchange p50 [ms] | ticks over 20 ms "
+        "| CPU per process mean (max) | router CPU | CPU per delivered msg | delivered |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    rows = []
     for name in cases:
-        for e in (1, 14):
-            r = run_case(name, g[name], e, seconds)
-            print(
-                f"| {name} | {r['n']} | {e} | {r['tick_p50']:.2f} / {r['tick_p99']:.1f} | "
-                f"{r['ex_p50']:.2f} | {100 * r['missed']:.0f} % | "
-                f"{r['cpu']:.0f} % ({r['cpu_max']:.0f} %) |",
-                flush=True,
-            )
+        for e in (int(x) for x in args.exchanges.split(",")):
+            for v in variants:
+                r = run_case(name, g[name], v, e, seconds)
+                rows.append(r)
+                print(
+                    f"| {name} | {r['n']} | {e} | {v} | {r['tick_p50']:.2f} / {r['tick_p99']:.1f}"
+                    f" | {r['ex_p50']:.2f} | {100 * r['missed']:.1f} % | {r['cpu']:.0f} %"
+                    f" ({r['cpu_max']:.0f} %) | {r['router_cpu']:.0f} % | {r['us_per_msg']:.0f} us"
+                    f" | {100 * r['delivered'] / r['expected']:.1f} %"
+                    + (f" (+{r['dup']} dup)" if r["dup"] else "")
+                    + " |",
+                    flush=True,
+                )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=1))
     return 0
 
 

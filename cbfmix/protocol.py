@@ -69,6 +69,21 @@ class Keys:
     def telemetry(self, rid: int | str) -> str:
         return f"{self.ns}/agent/{rid}/telemetry"
 
+    def inbox(self, rid: int | str) -> str:
+        """Everything addressed to agent ``rid`` under ``agent/*/to/``: its solver messages
+        (``solver(*, rid)``), a message for several destinations ``agent/{src}/to/{d1}/.../{dk}/
+        {kind}`` that lists ``rid``, and its own :meth:`wake` and :meth:`forward` keys."""
+        return f"{self.ns}/agent/*/to/**/{rid}/**"
+
+    def wake(self, rid: int | str) -> str:
+        """Session-local only: agent ``rid``'s timer wakes its own loop (empty payload)."""
+        return f"{self.ns}/agent/{rid}/to/{rid}/wake"
+
+    def forward(self, rid: int | str) -> str:
+        """Session-local only: agent ``rid`` moves a sample of another key into its inbox (the
+        original key in the attachment)."""
+        return f"{self.ns}/agent/{rid}/to/{rid}/forward"
+
     def truth(self) -> str:
         """Simulator ground truth (all robots and extra agents in one message)."""
         return f"{self.ns}/sim/truth"

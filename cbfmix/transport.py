@@ -4,6 +4,12 @@ Every config made here binds 127.0.0.1 and disables multicast scouting (multicas
 machine) unless the caller passes endpoints explicitly. :func:`open_session` is a context
 manager; sessions opened through it are also tracked so tests (and ``atexit``) can close any
 leaked one, because a process with an open session and a callback subscriber hangs at exit.
+
+Transport defaults (measured, ``benchmarks/bench_transport_floor.py``; docs/protocol.md 3.6):
+``transport/unicast/lowlatency`` on with QoS off (both ends must agree, else the link falls back
+to the default transport), and every process command runs Zenoh's runtimes on one worker
+thread (:data:`SINGLE_WORKER` in ``ZENOH_RUNTIME``, set by :func:`use_single_worker_runtime`
+before the first session unless the environment already names a runtime).
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 import argparse
 import atexit
 import json
+import os
 import socket
 import threading
 from collections.abc import Iterator, Sequence
@@ -30,6 +37,26 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
+RUNTIME_ENV = "ZENOH_RUNTIME"
+# Every Zenoh runtime (rx, tx, acceptor, net) handed over to one single-thread "app" runtime:
+# on 2 cores the default 4-5 runtime threads per process only compete with the Python thread.
+SINGLE_WORKER = (
+    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app),"
+    " rx: (handover: app), net: (handover: app))"
+)
+
+
+def use_single_worker_runtime(env: dict | None = None) -> str:
+    """Set ``ZENOH_RUNTIME`` to :data:`SINGLE_WORKER` unless it is already set; returns it.
+
+    With ``env`` (a child's environment) that mapping is changed; without, this process's
+    environment, which only takes effect before the process opens its first Zenoh session
+    (the runtimes read it once, when they start).
+    """
+    target = os.environ if env is None else env
+    return target.setdefault(RUNTIME_ENV, SINGLE_WORKER)
+
+
 def make_config(
     *,
     mode: str = "peer",
@@ -37,8 +64,20 @@ def make_config(
     connect: Sequence[str] = (),
     lease_ms: int = 1000,
     config_file: str | Path | None = None,
+    gossip: bool = True,
+    lowlatency: bool | None = None,
 ) -> zenoh.Config:
-    """A session config; with no config file: loopback only, multicast scouting off, gossip on."""
+    """A session config; with no config file: loopback only, multicast scouting off.
+
+    ``gossip`` (on by default) lets peers that connect to one hub mesh; off, a peer talks to
+    the sessions it links to itself (and, through a router, to the router's other sessions).
+    ``lowlatency`` sets ``transport/unicast/lowlatency`` and turns QoS off (the low-latency
+    transport has no priorities); a link whose two ends disagree uses the default transport.
+    By default (None) it is on except for a peer with gossip: peers that meshed through gossip
+    with the low-latency transport sometimes left one pair unlinked for good (measured: 1 run
+    in 3 with 6 peers; that pair then cannot talk, since peers do not forward for each other),
+    which never happened with the default transport. A config file is used as it is.
+    """
     if config_file is not None:
         return zenoh.Config.from_file(str(config_file))
     if mode not in ("peer", "client", "router"):
@@ -49,9 +88,14 @@ def make_config(
         c.insert_json5("listen/endpoints", json.dumps(list(listen or [])))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", "true")
+    c.insert_json5("scouting/gossip/enabled", json.dumps(bool(gossip)))
     c.insert_json5("timestamping/enabled", "true")
     c.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    if lowlatency is None:
+        lowlatency = not (mode == "peer" and gossip)
+    if lowlatency:
+        c.insert_json5("transport/unicast/lowlatency", "true")
+        c.insert_json5("transport/unicast/qos/enabled", "false")
     return c
 
 
@@ -119,6 +163,16 @@ def add_common_arguments(p) -> None:
         help="a Zenoh JSON5 config file (overrides the flags)",
     )
     p.add_argument(
+        "--no-gossip",
+        action="store_true",
+        help="peers do not mesh: talk only over the links in --connect/--listen (and a router)",
+    )
+    p.add_argument(
+        "--no-lowlatency",
+        action="store_true",
+        help="Zenoh's default transport (batching, QoS) instead of the low-latency one",
+    )
+    p.add_argument(
         "--rerun",
         default="off",
         metavar="off|save:FILE|connect:URL",
@@ -153,10 +207,18 @@ def add_parent_pid_argument(p) -> None:
 
 
 def session_config(args, *, mode: str = "peer") -> zenoh.Config:
-    """The session config for parsed common arguments: loopback defaults, multicast off."""
+    """The session config for parsed common arguments: loopback defaults, multicast off.
+
+    Called by every process command before it opens its session, so it also selects the
+    single-worker Zenoh runtime (:func:`use_single_worker_runtime`; an explicit
+    ``ZENOH_RUNTIME`` in the environment wins).
+    """
+    use_single_worker_runtime()
     return make_config(
         mode=mode,
         listen=args.listen if args.listen else ["tcp/127.0.0.1:0"],
         connect=args.connect if args.connect else [DEFAULT_HUB],
         config_file=args.zenoh_config,
+        gossip=not getattr(args, "no_gossip", False),
+        lowlatency=False if getattr(args, "no_lowlatency", False) else None,
     )

@@ -3,14 +3,25 @@
 Subscribes ``Keys.cmd(i)`` for every robot (one wildcard subscription, validated with
 :func:`cbfmix.protocol.decode`; bad payloads are dropped and counted), integrates every robot
 with :class:`cbfmix.sim.plant.Plant` at ``sim.rate_hz`` paced by the wall clock (times
-``--realtime-factor``), holds each robot's latest command and applies zero to a robot whose
-latest command is older than ``--cmd-timeout`` seconds of wall time (a real robot's watchdog).
-Extra agents follow their scripts (the plant moves them). Every sim step it publishes ground
-truth on ``Keys.truth()``:
+``--realtime-factor``) and holds each robot's latest command. A held command is applied only
+while both of these hold, and zero is applied otherwise:
+
+- **source time**: its ``stamp`` (the source time of the pose it was computed from: the clock
+  stamp of its tick) is within ``--cmd-max-age`` seconds (default two control periods) of the
+  sim's own time, in either direction. A command cut off by this rule is counted once as
+  ``expired``;
+- **wall clock**: it was received less than ``--cmd-timeout`` seconds ago (a real robot's
+  watchdog).
+
+A command that is not finite, or faster than the scenario's speed box (``|vx|`` or ``|vy|``
+above ``safety.max_speed``, relative tolerance 1e-9), is refused: the robot's held command
+becomes zero, counted as ``out of range``. Extra agents follow their scripts (the plant moves
+them). Every sim step it publishes ground truth on ``Keys.truth()``:
 
     {"v": 1, "id": 0, "seq", "stamp": sim time [s], "step": sim steps taken,
      "p": [x1, y1, x2, y2, ...] [m], "yaw": [yaw1, ...] [rad], "extra": [x1, y1, ...] [m],
-     "wall": time.time() [s]}
+     "applied": [vx1, vy1, ...] [m/s] (the commands the step just taken integrated),
+     "refused": {"expired": n, "out of range": m} (cumulative), "wall": time.time() [s]}
 
 Sim time stays at 0 (truth is published, nothing moves) until a ``Keys.control()`` message
 with ``command: "start"`` arrives, or from the first step with ``--autostart``; ``"stop"``
@@ -20,8 +31,10 @@ ends the process (exit 0), as do SIGTERM and SIGINT. Liveliness token ``Keys.ali
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +45,9 @@ from cbfmix.scenario import Scenario, load_scenario
 from cbfmix.signals import stop_on_signals
 
 DEFAULT_CMD_TIMEOUT = 0.25  # [s] wall
+CMD_MAX_AGE_PERIODS = 2.0  # --cmd-max-age default, in control periods of the scenario
+SPEED_RTOL = 1e-9  # relative tolerance of the speed-box check
+AGE_EPS = 1e-9  # [s] stamps and sim times are k / rate sums
 MAX_LAG = 0.2  # [s] wall: further behind than this, the pacer rebases instead of bursting steps
 
 
@@ -46,17 +62,28 @@ class SimNode:
         scenario: Scenario,
         *,
         cmd_timeout: float = DEFAULT_CMD_TIMEOUT,
+        cmd_max_age: float | None = None,
         keys: Keys | None = None,
         seed: int | None = None,
     ):
         self.scenario = scenario
         self.keys = keys or Keys()
         self.cmd_timeout = float(cmd_timeout)
+        self.cmd_max_age = float(
+            cmd_max_age
+            if cmd_max_age is not None
+            else CMD_MAX_AGE_PERIODS / scenario.control.rate_hz
+        )
+        self.max_speed = scenario.safety.max_speed  # None: no speed box
         self.plant = Plant(scenario, seed=seed)
         self.n = scenario.n
         self.valid_ids = range(1, self.n + 1)
         self.u_latest = np.zeros((self.n, 2))
         self.t_latest = np.full(self.n, -np.inf)  # monotonic receipt time of the latest command
+        self.stamp_latest = np.full(self.n, np.nan)  # its source time stamp [s]
+        self._expired = np.zeros(self.n, dtype=bool)  # the held command was counted expired
+        self.u_applied = np.zeros((self.n, 2))  # what the last step integrated
+        self.refused: Counter = Counter()  # "expired", "out of range"
         self.drops = DropCounter()
         self.started = False
         self.stop_requested = False
@@ -64,19 +91,61 @@ class SimNode:
 
     # ---- inputs
     def on_cmd(self, key: str, payload: bytes, now: float) -> bool:
-        """Store a command if it validates; count and drop it otherwise."""
+        """Hold a command if it validates (True); refuse an out-of-range one (its robot's held
+        command becomes zero, counted); drop and count anything else."""
         try:
             kind, ids = self.keys.parse(key)
             if kind != "cmd":
                 raise ProtocolError("bad key", key)
             msg = decode("cmd", payload, key_ids=ids, valid_ids=self.valid_ids)
         except ProtocolError as exc:
+            if exc.reason == "bad field" and self._non_finite(key, payload, now):
+                return False
             self.drops.drop(exc.reason)
             return False
         i = msg["id"] - 1
-        self.u_latest[i] = (float(msg["vx"]), float(msg["vy"]))
+        vx, vy = float(msg["vx"]), float(msg["vy"])
+        ms = self.max_speed
+        if ms is not None and max(abs(vx), abs(vy)) > ms * (1.0 + SPEED_RTOL):
+            self._refuse(i, now, float(msg["stamp"]))
+            return False
+        self.u_latest[i] = (vx, vy)
         self.t_latest[i] = now
+        self.stamp_latest[i] = float(msg["stamp"])
+        self._expired[i] = False
         self.received += 1
+        return True
+
+    def _refuse(self, i: int, now: float, stamp: float) -> None:
+        self.refused["out of range"] += 1
+        self.u_latest[i] = 0.0
+        self.t_latest[i] = now
+        self.stamp_latest[i] = stamp
+        self._expired[i] = True  # zero already: never counted as expired on top
+
+    def _non_finite(self, key: str, payload: bytes, now: float) -> bool:
+        """A command that is well formed except for a non-finite velocity: refused (zero), not
+        merely dropped, so the robot does not keep its previous command."""
+        import msgpack
+
+        try:
+            _, ids = self.keys.parse(key)
+            msg = msgpack.unpackb(payload, raw=False)
+        except Exception:  # noqa: BLE001
+            return False
+        if not isinstance(msg, dict) or msg.get("v") != 1 or not ids:
+            return False
+        rid = msg.get("id")
+        if rid != ids[0] or rid not in self.valid_ids:
+            return False
+        vel = [msg.get(f) for f in ("vx", "vy", "wz")]
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in vel):
+            return False
+        if all(math.isfinite(v) for v in vel):
+            return False  # the bad field is another one: an ordinary drop
+        stamp = msg.get("stamp")
+        ok = isinstance(stamp, float) and math.isfinite(stamp)
+        self._refuse(rid - 1, now, stamp if ok else math.nan)
         return True
 
     def on_control(self, payload: bytes) -> str | None:
@@ -98,17 +167,32 @@ class SimNode:
 
     # ---- step
     def commands(self, now: float) -> np.ndarray:
-        """(N, 2) command applied now: the latest one, zero where it is older than the timeout."""
-        fresh = (now - self.t_latest) <= self.cmd_timeout
-        return np.where(fresh[:, None], self.u_latest, 0.0)
+        """(N, 2) command applied now: the held one, zero where it is too old (wall clock) or
+        its stamp is more than ``cmd_max_age`` from sim time (source time)."""
+        return np.where(self.applicable(now)[:, None], self.u_latest, 0.0)
+
+    def applicable(self, now: float) -> np.ndarray:
+        """(N,) whether each robot's held command may be applied now."""
+        with np.errstate(invalid="ignore"):
+            recent = np.abs(self.plant.t - self.stamp_latest) <= self.cmd_max_age + AGE_EPS
+        return ~self.stale(now) & recent
 
     def stale(self, now: float) -> np.ndarray:
         return (now - self.t_latest) > self.cmd_timeout
 
     def step(self, now: float) -> None:
         """One sim step of 1/sim.rate_hz if started (sim time stands still before)."""
-        if self.started:
-            self.plant.step(self.commands(now))
+        if not self.started:
+            self.u_applied = np.zeros((self.n, 2))
+            return
+        ok = self.applicable(now)
+        with np.errstate(invalid="ignore"):
+            old = ~(np.abs(self.plant.t - self.stamp_latest) <= self.cmd_max_age + AGE_EPS)
+        newly = old & np.isfinite(self.t_latest) & ~self._expired
+        self.refused["expired"] += int(newly.sum())
+        self._expired |= newly
+        self.u_applied = np.where(ok[:, None], self.u_latest, 0.0)
+        self.plant.step(self.u_applied)
 
     def truth_fields(self) -> dict:
         pl = self.plant
@@ -119,6 +203,8 @@ class SimNode:
             "p": [float(x) for x in pl.p.ravel()],
             "yaw": [float(x) for x in pl.yaw.ravel()],
             "extra": [float(x) for x in pl.extra_p.ravel()],
+            "applied": [float(x) for x in self.u_applied.ravel()],
+            "refused": {k: int(self.refused[k]) for k in ("expired", "out of range")},
         }
 
 
@@ -133,6 +219,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="S",
         help="a robot whose latest command is older than S seconds (wall) gets zero"
         f" (default {DEFAULT_CMD_TIMEOUT})",
+    )
+    p.add_argument(
+        "--cmd-max-age",
+        type=float,
+        default=None,
+        metavar="S",
+        help="[s] source time: a command whose stamp is more than S from sim time is not"
+        f" applied (zero; counted expired; default {CMD_MAX_AGE_PERIODS:g} control periods)",
     )
     p.add_argument(
         "--autostart",
@@ -162,12 +256,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.cmd_timeout > 0 or not args.realtime_factor > 0:
         print("cbfmix sim: --cmd-timeout and --realtime-factor must be > 0", file=sys.stderr)
         return 2
+    if args.cmd_max_age is not None and not args.cmd_max_age > 0:
+        print("cbfmix sim: --cmd-max-age must be > 0", file=sys.stderr)
+        return 2
     import zenoh
 
     from cbfmix import transport
 
     keys = Keys(args.namespace)
-    node = SimNode(scn, cmd_timeout=args.cmd_timeout, keys=keys, seed=args.seed)
+    node = SimNode(
+        scn, cmd_timeout=args.cmd_timeout, cmd_max_age=args.cmd_max_age, keys=keys, seed=args.seed
+    )
     node.started = bool(args.autostart)
     period = 1.0 / (scn.sim.rate_hz * args.realtime_factor)
     end_step = None
@@ -212,6 +311,8 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"cbfmix sim: stopped at t = {node.plant.t:.3f} s ({node.plant.k} steps),"
                 f" {node.received} commands, dropped {node.drops.as_dict() or 0},"
+                f" refused {node.refused.get('expired', 0)} expired,"
+                f" {node.refused.get('out of range', 0)} out of range,"
                 f" rebased {rebased}",
                 file=sys.stderr,
             )

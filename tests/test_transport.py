@@ -45,3 +45,63 @@ def test_sessions_are_closed_even_when_the_body_raises():
             raise RuntimeError("boom")
     assert s.is_closed()
     assert close_all() == 0
+
+
+def test_lowlatency_is_the_default_except_for_a_gossiping_peer():
+    def ll(c):
+        return json.loads(c.get_json("transport/unicast/lowlatency")), json.loads(
+            c.get_json("transport/unicast/qos/enabled")
+        )
+
+    assert ll(make_config(mode="client", connect=["tcp/127.0.0.1:7447"])) == (True, False)
+    assert ll(make_config(mode="router")) == (True, False)
+    assert ll(make_config(gossip=False)) == (True, False)
+    assert ll(make_config()) == (False, True)  # peer + gossip: Zenoh's default transport
+    assert ll(make_config(mode="client", lowlatency=False)) == (False, True)
+    assert json.loads(make_config(gossip=False).get_json("scouting/gossip/enabled")) is False
+
+
+def test_lowlatency_sessions_exchange_through_a_router_and_over_a_direct_link():
+    port, direct = free_port(), free_port()
+    got = []
+    ev = threading.Event()
+    hub = f"tcp/127.0.0.1:{port}"
+    with (
+        open_session(make_config(mode="router", listen=[hub])),
+        open_session(make_config(mode="client", connect=[hub])) as a,
+        open_session(make_config(gossip=False, listen=[f"tcp/127.0.0.1:{direct}"])) as b,
+        open_session(
+            make_config(gossip=False, connect=[hub, f"tcp/127.0.0.1:{direct}"], listen=[])
+        ) as c,
+    ):
+        subs = [
+            s.declare_subscriber(
+                f"cbfmix/test/{n}", lambda smp: (got.append(str(smp.key_expr)), ev.set())
+            )
+            for n, s in (("a", a), ("b", b))
+        ]
+        pubs = [c.declare_publisher("cbfmix/test/a"), c.declare_publisher("cbfmix/test/b")]
+        for pub in pubs:
+            matched = threading.Event()
+            lst = pub.declare_matching_listener(
+                lambda st, m=matched: m.set() if st.matching else None
+            )
+            assert matched.is_set() or matched.wait(5.0)
+            lst.undeclare()
+            pub.put(b"x")
+        end = threading.Event()
+        while len(got) < 2 and not end.wait(0.01):
+            if not ev.wait(5.0):
+                break
+            ev.clear()
+        del subs
+    assert sorted(got) == ["cbfmix/test/a", "cbfmix/test/b"]
+
+
+def test_single_worker_runtime_is_set_unless_the_environment_has_one():
+    from cbfmix.transport import RUNTIME_ENV, SINGLE_WORKER, use_single_worker_runtime
+
+    env = {}
+    assert use_single_worker_runtime(env) == SINGLE_WORKER and env[RUNTIME_ENV] == SINGLE_WORKER
+    env = {RUNTIME_ENV: "(app: (worker_threads: 2))"}
+    assert use_single_worker_runtime(env) == "(app: (worker_threads: 2))"

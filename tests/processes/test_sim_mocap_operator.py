@@ -217,7 +217,8 @@ def _cmd(rid: int, seq: int, vx: float, vy: float, **over) -> bytes:
 
 
 def test_sim_waits_for_start_then_integrates_a_constant_command_and_stops_on_request(hub, tmp_path):
-    p = hub.spawn("sim", str(scenario(tmp_path)), "--cmd-timeout", "2.0")
+    # every command here is stamped 0: the source-time rule is off (tested on its own below)
+    p = hub.spawn("sim", str(scenario(tmp_path)), "--cmd-timeout", "2.0", "--cmd-max-age", "1e6")
     assert hub.alive.wait(K.alive("sim", 0), timeout=TIMEOUT), stderr_of(p)
     truth = K.truth()
     hub.seen.wait(lambda: hub.seen.count(truth) >= 20, what="truth before start")
@@ -265,7 +266,8 @@ def test_sim_waits_for_start_then_integrates_a_constant_command_and_stops_on_req
 
 
 def test_sim_watchdog_stops_a_robot_and_malformed_commands_are_ignored(hub, tmp_path):
-    p = hub.spawn("sim", str(scenario(tmp_path)), "--autostart")  # default watchdog 0.25 s
+    # default wall watchdog 0.25 s; the commands are stamped 0, so the source-time rule is off
+    p = hub.spawn("sim", str(scenario(tmp_path)), "--autostart", "--cmd-max-age", "1e6")
     truth = K.truth()
     pub1, pub2 = hub.publisher(K.cmd(1)), hub.publisher(K.cmd(2))
     # robot 2 only ever receives garbage: it must not move
@@ -313,6 +315,105 @@ def test_sim_watchdog_stops_a_robot_and_malformed_commands_are_ignored(hub, tmp_
         "unknown robot",
     ):
         assert reason in err, err
+
+
+def _sim_node(tmp_path: Path, **scenario_extra):
+    from cbfmix.sim.main import SimNode
+
+    from cbfmix.scenario import load_scenario
+
+    node = SimNode(load_scenario(scenario(tmp_path, **scenario_extra)), cmd_timeout=10.0)
+    node.started = True
+    return node
+
+
+def test_sim_node_applies_a_command_only_while_its_stamp_is_within_the_max_age(tmp_path):
+    node = _sim_node(tmp_path)  # control at 50 Hz: default max age 2 periods = 0.04 s
+    assert node.cmd_max_age == pytest.approx(0.04)
+    assert node.on_cmd(K.cmd(1), _cmd(1, 0, 0.3, 0.1, stamp=0.0), 0.0)
+    assert node.on_cmd(K.cmd(2), _cmd(2, 0, 0.2, 0.0, stamp=0.5), 0.0)  # from the future
+    applied = []
+    for k in range(12):  # sim steps of 5 ms; the wall clock stays fresh (timeout 10 s)
+        node.step(0.001 * k)
+        applied.append(node.u_applied.copy())
+    applied = np.array(applied)
+    # robot 1: applied at sim times 0 .. 0.04 (9 steps), zero after; counted once as expired
+    assert (applied[:9, 0] == [0.3, 0.1]).all() and (applied[9:, 0] == 0.0).all()
+    # robot 2: its stamp is 0.5 s ahead of sim time: never applied
+    assert (applied[:, 1] == 0.0).all()
+    assert node.refused["expired"] == 2
+    np.testing.assert_allclose(node.plant.p[0], [0.3 * 0.045, 0.1 * 0.045], atol=1e-12)
+    assert node.truth_fields()["refused"] == {"expired": 2, "out of range": 0}
+    # a fresh command (stamp = sim time) is applied again, and is not counted
+    t = node.plant.t
+    assert node.on_cmd(K.cmd(1), _cmd(1, 1, -0.1, 0.0, stamp=t), 1.0)
+    node.step(1.0)
+    assert node.truth_fields()["applied"][:2] == [-0.1, 0.0]
+    assert node.refused["expired"] == 2
+
+
+def test_sim_node_refuses_non_finite_and_too_fast_commands_with_a_zero(tmp_path):
+    node = _sim_node(tmp_path, safety={"alpha": 1.0, "max_speed": 0.5})
+    assert node.on_cmd(K.cmd(1), _cmd(1, 0, 0.4, 0.0), 0.0)
+    node.step(0.0)
+    assert node.u_applied[0].tolist() == [0.4, 0.0]
+    # faster than the speed box: refused, the held command becomes zero (not the previous one)
+    assert not node.on_cmd(K.cmd(1), _cmd(1, 1, 0.0, -0.5000001), 0.0)
+    node.step(0.0)
+    assert node.u_applied[0].tolist() == [0.0, 0.0]
+    # on the box (and within the 1e-9 relative tolerance): applied
+    assert node.on_cmd(K.cmd(1), _cmd(1, 2, 0.5 * (1 + 1e-10), -0.5), 0.0)
+    node.step(0.0)
+    assert node.u_applied[0].tolist() == [0.5 * (1 + 1e-10), -0.5]
+    # not finite: refused with a zero as well, counted out of range (not a plain drop)
+    bad = msgpack.packb(
+        {"v": 1, "id": 1, "seq": 3, "stamp": 0.0, "vx": math.nan, "vy": 0.0, "wz": 0.0,
+         "status": 0}
+    )  # fmt: skip
+    assert not node.on_cmd(K.cmd(1), bad, 0.0)
+    node.step(0.0)
+    assert node.u_applied[0].tolist() == [0.0, 0.0]
+    assert node.refused["out of range"] == 2 and node.refused["expired"] == 0
+    assert node.drops.total == 0
+    # a non-finite command on another robot's key is a sender mismatch, not a refusal
+    assert not node.on_cmd(K.cmd(2), bad, 0.0)
+    assert node.refused["out of range"] == 2 and node.drops.counts["bad field"] == 1
+    # without a speed box any finite speed is applied
+    free = _sim_node(tmp_path)
+    assert free.scenario.safety.max_speed is None
+    assert free.on_cmd(K.cmd(1), _cmd(1, 0, 7.0, 0.0), 0.0)
+
+
+def test_sim_process_applies_fresh_commands_refuses_old_and_too_fast_ones(hub, tmp_path):
+    scn = scenario(tmp_path, safety={"alpha": 1.0, "max_speed": 0.5})
+    p = hub.spawn("sim", str(scn), "--autostart", "--cmd-timeout", "100", "--cmd-max-age", "0.2")
+    truth = K.truth()
+    pub1, pub2 = hub.publisher(K.cmd(1)), hub.publisher(K.cmd(2))
+    hub.seen.wait(lambda: hub.seen.last(truth, "stamp", 0) >= 0.5, what="sim t = 0.5 s")
+    pub1.put(_cmd(1, 0, 0.3, 0.0, stamp=0.0))  # computed from a pose 0.5 s old: expired
+    pub2.put(_cmd(2, 0, 0.6, 0.0, stamp=hub.seen.last(truth, "stamp")))  # too fast
+    hub.seen.wait(
+        lambda: (
+            hub.seen.last(truth, "refused", {}).get("expired", 0) >= 1
+            and hub.seen.last(truth, "refused", {}).get("out of range", 0) >= 1
+        ),
+        what="both refusals in the truth",
+    )
+    # a fresh command (stamped with the newest sim time) is applied: it shows in the truth
+    t = hub.seen.last(truth, "stamp")
+    pub1.put(_cmd(1, 1, 0.25, -0.1, stamp=t))
+    hub.seen.wait(
+        lambda: hub.seen.last(truth, "applied", [0.0])[:2] == [0.25, -0.1],
+        what="the fresh command applied",
+    )
+    msgs = hub.seen.of(truth)
+    assert all(m["applied"][2:] == [0.0, 0.0] for m in msgs), "robot 2's command was applied"
+    assert all(m["p"][2:] == [2.0, 0.0] for m in msgs)
+    first = next(i for i, m in enumerate(msgs) if m["applied"][:2] != [0.0, 0.0])
+    assert msgs[first - 1]["p"][:2] == [0.0, 0.0]  # robot 1 never moved on its expired command
+    terminate(p)
+    err = stderr_of(p)
+    assert "1 expired" in err and "1 out of range" in err, err
 
 
 # ------------------------------------------------------------------ mocap
