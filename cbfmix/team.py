@@ -50,6 +50,7 @@ class DistributedController:
         delay: float = 0.0,
         bus_seed: int | None = None,
         compare_centralized: bool = False,
+        schedule: str | None = None,
         **options: object,
     ):
         _load_methods()
@@ -59,15 +60,25 @@ class DistributedController:
             )
         self.scenario = scenario
         self.name = method
+        self.schedule = schedule or getattr(scenario.control, "schedule", None) or "lockstep"
+        if self.schedule not in SCHEDULES:
+            raise CbfmixError(
+                f"unknown schedule {self.schedule!r} (available: {', '.join(SCHEDULES)})"
+            )
         opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
         self.iterations = int(iterations if iterations is not None else opts.pop("iterations", 10))
         opts.pop("iterations", None)
         self.tol = tol if tol is not None else opts.pop("tol", None)
         opts.pop("tol", None)
         self.views = [robot_view(scenario, i, **opts) for i in range(scenario.n)]
-        self.solvers = [build_solver(scenario, method, v, opts) for v in self.views]
+        if self.schedule == "pipelined":
+            self.iterations = 1
+            self.solvers = [build_pipelined(scenario, method, v, opts) for v in self.views]
+        else:
+            self.solvers = [build_solver(scenario, method, v, opts) for v in self.views]
         seed = scenario.sim.seed if bus_seed is None else bus_seed
         self.bus = InMemoryBus(scenario.n, drop=drop, delay=delay, seed=seed)
+        self._inbox: list[list] = [[] for _ in range(scenario.n)]  # pipelined: for the next tick
         self.central = CentralizedFilter(scenario) if compare_centralized else None
         self.human = scenario.human
 
@@ -88,6 +99,47 @@ class DistributedController:
         return obs
 
     def tick(self, k: int, t: float, p, extra_p, u_human, u_ref):
+        if self.schedule == "pipelined":
+            return self._tick_pipelined(k, t, p, extra_p, u_human, u_ref)
+        return self._tick_lockstep(k, t, p, extra_p, u_human, u_ref)
+
+    def _tick_pipelined(self, k: int, t: float, p, extra_p, u_human, u_ref):
+        """One call per robot: this tick's command from the messages of earlier ticks; what it
+        sends goes through the bus (drop, delay: one tick later) to the next tick."""
+        from cbfmix.simulate import TickOutput
+
+        n = self.scenario.n
+        self.bus.new_tick()
+        obs = self.observations(k, t, p, extra_p, u_human)
+        compute = np.zeros(n)
+        res, outs = [], []
+        for i, s in enumerate(self.solvers):
+            c0 = time.perf_counter()
+            r, out = s.step(obs[i], self._inbox[i])
+            compute[i] = time.perf_counter() - c0
+            res.append(r)
+            outs.extend(out)
+        self._inbox = self.bus.deliver(outs)
+        return TickOutput(*self._output(res, compute, p, extra_p, u_ref))
+
+    def _output(self, res, compute, p, extra_p, u_ref):
+        bus = self.bus
+        u = np.array([r.u for r in res])
+        status = np.array([r.status for r in res], dtype=np.int64)
+        extras = {
+            "iterations": np.array([r.iterations for r in res], dtype=np.int64),
+            "messages": int(bus.sent.sum()),
+            "message_bytes": int(bus.sent_bytes.sum()),
+            "messages_per_robot": bus.sent.copy(),
+            "bytes_per_robot": bus.sent_bytes.copy(),
+            "compute_s": compute.copy(),
+            "local_u_ref": np.array([r.u_ref for r in res]),
+        }
+        if self.central is not None:
+            extras["u_central"] = self.central.step(p, extra_p, u_ref).u
+        return u, status, float(compute.max()) if len(res) else 0.0, extras
+
+    def _tick_lockstep(self, k: int, t: float, p, extra_p, u_human, u_ref):
         from cbfmix.simulate import TickOutput
 
         n = self.scenario.n
@@ -122,20 +174,38 @@ class DistributedController:
         inb = bus.deliver([m for o in outs for m in o])
         res = each(lambda i, s, inb=inb: s.finish(inb[i]))
         wall = time.perf_counter() - t0
-        u = np.array([r.u for r in res])
-        status = np.array([r.status for r in res], dtype=np.int64)
-        extras = {
-            "iterations": np.array([r.iterations for r in res], dtype=np.int64),
-            "messages": int(bus.sent.sum()),
-            "message_bytes": int(bus.sent_bytes.sum()),
-            "messages_per_robot": bus.sent.copy(),
-            "bytes_per_robot": bus.sent_bytes.copy(),
-            "compute_s": compute.copy(),
-            "local_u_ref": np.array([r.u_ref for r in res]),
-        }
-        if self.central is not None:
-            extras["u_central"] = self.central.step(p, extra_p, u_ref).u
-        return TickOutput(u, status, float(compute.max()) if n else wall, extras)
+        u, status, solve, extras = self._output(res, compute, p, extra_p, u_ref)
+        return TickOutput(u, status, solve if n else wall, extras)
+
+
+SCHEDULES = ("lockstep", "pipelined")
+PIPELINED: dict[str, Callable[..., object]] = {}
+
+
+class RoundFree:
+    """A method without solver messages (half) on the pipelined schedule: begin, then finish."""
+
+    schedule = "pipelined"
+
+    def __init__(self, solver):
+        self.solver = solver
+
+    def step(self, obs, inbox):
+        self.solver.begin(obs)
+        return self.solver.finish([]), []
+
+
+def build_pipelined(scenario: Scenario, method: str, view, opts: dict):
+    """One robot's solver on the pipelined schedule (a scenario error for a bad parameter)."""
+    if method not in PIPELINED:
+        raise CbfmixError(
+            f"method {method!r} has no pipelined schedule"
+            f" (pipelined: {', '.join(sorted(PIPELINED))}; use --schedule lockstep)"
+        )
+    try:
+        return PIPELINED[method](view, **opts)
+    except (ValueError, TypeError) as exc:
+        raise ScenarioError(scenario.source, [("control", f"{method}: {exc}")]) from None
 
 
 def _load_methods() -> None:
@@ -156,3 +226,8 @@ def _load_methods() -> None:
                 raise
             continue
         SOLVERS[name] = getattr(module, cls)
+    if not PIPELINED:
+        from cbfmix.core.distributed.pipelined import PipelinedAdmm
+
+        PIPELINED["half"] = lambda view, **o: RoundFree(HalfSolver(view, **o))
+        PIPELINED["admm"] = PipelinedAdmm

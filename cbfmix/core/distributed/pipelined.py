@@ -1,0 +1,374 @@
+"""The pipelined schedule: one solver exchange per tick, never a round trip inside a tick.
+
+In the lockstep schedule (:class:`~cbfmix.team.DistributedController`'s default for the
+iterative methods) a tick runs ``begin``, K iterations of message rounds and the closing
+exchanges before any robot may move: 2K + 3 sequential message hops per tick, which a real
+network (or nine processes on two cores) cannot fit into a 20 ms period. Here a robot's
+command for tick k depends only on its own pose of tick k, its neighbours' positions of the
+same frame, and the solver messages its neighbours sent at ticks <= k - 1. After its command
+it sends one message per neighbour, which the neighbour uses at tick k + 1. Pose-to-command
+latency is local compute only; one solver iteration runs per tick, warm-started, so the
+iterate tracks the time-varying QP (Chen, Santillo, Jankovic, Ames: online ADMM with warm
+starts).
+
+One call per tick: :meth:`PipelinedAdmm.step` ``(obs, inbox) -> (result, messages)``; the
+inbox holds whatever solver messages arrived since the previous call (any earlier tick).
+
+**ADMM, one iteration per tick** (edge copies w_e, scaled duals s_e, as in :mod:`.admm`).
+At tick k robot i
+
+1. as the owner of edge e = (i, j): projects ``(v_i, v_j)`` onto the edge's CM + OA slab *at
+   frame k*, with ``v_i = u_i^(k-1) + s_e^i`` and ``v_j`` the newest ``u_j + s_e^j`` j sent;
+   sets ``s_e^i = v_i - w_e^i`` and will send ``w_e^j`` with the tick of the ``v_j`` it used;
+2. as the partner: takes the newest ``w_e^i`` its owner sent and sets ``s_e^i = v_i(t) - w_e^i``
+   with ``v_i(t)`` the value it sent at the tick the owner used;
+3. u-step: ``m = (w_i u_ref + (rho/2) sum_e (w_e^i - s_e^i)) / (w_i + rho deg / 2)``, projected
+   onto its individual rows and the speed box: the iterate u_i^k (uncertified, as the lockstep
+   rounds' iterates: an iterate constrained by budgets split around its own previous value
+   can only ratchet, and on S6 the team locked into a common drift 0.25 m/s off at p50);
+4. applies the certified command below (without certification: the iterate);
+5. sends up ``v = u_i^k + s_e^i``, ``u_i^k`` and the acknowledgement ``a`` to its owners, down
+   ``w_e^j``, the tick ``t`` of the up value used, and the proposal ``p`` to its partners.
+
+**Certification without closing rounds.** Every row ``g_i.u_i + g_j.u_j + b >= 0`` of edge e
+is split into budgets ``g_i.u_i + c_i >= 0`` and ``g_j.u_j + c_j >= 0``. The split is a
+deterministic function of data both endpoints hold at tick k: the row evaluated at frame k
+(bit-identical at both ends: canonical orientation, the same frame), and a *proposal*
+``P^t = (u_owner^t, u_partner)`` that the owner sent at tick t, ``budgets.repair`` then
+``budgets.split`` exactly as in the lockstep closing. The proposal is numbered by its tick.
+
+The applied command solves ``min w_i |u - u_ref|^2`` over the robot's individual rows, the
+box and its budget rows (the lockstep closing's certified QP): at a split around the optimum
+the optimum solves it, so near convergence certification costs nothing.
+
+- The partner uses the newest proposal it holds of tick k - 1 or k - 2, else the half split
+  ``c = b/2`` (status DEGRADED). It acknowledges the newest proposal it holds in every up
+  message (``a``).
+- The owner cannot know which of these the partner holds (the message of tick k - 1 is in
+  flight while both compute tick k), so it takes the smallest own share over every choice the
+  partner can make: ``c_own = min over candidates of (b - c_partner)``, the candidates being
+  the proposals of ticks k - 1 and k - 2 it sent, plus the half split unless the partner
+  acknowledged the proposal of tick k - 2 (which it then still holds).
+
+Whatever was lost or late, ``c_own + c_partner <= b`` for every row: if every robot's
+certified u-step is feasible, every row of the centralized problem holds at tick k
+(tests/core/test_pipelined.py checks the sum on random teams under random loss and delay).
+In steady state the two newest proposals agree to within one tick's change of the iterate, so
+the hedge costs little. At tick 0 there is no proposal: both endpoints take the half split, so
+the first tick is as safe as :class:`~.half.HalfSolver` (rows that start at h = 0 included).
+
+A robot whose certified u-step is infeasible applies the L1-priced relaxation of its budget
+rows (its individual rows kept whenever they can be) and reports UNCERTIFIED: never silent.
+There is no settle step (it would be a round trip); its partner learns of the shortfall only
+through the next proposals. ``certify=False`` projects onto the individual rows and the box
+only (the raw iterate, for study).
+
+**Staleness and loss.** The owner projects with the newest up value it has, even one several
+ticks old; the partner's dual step looks up the value it sent at that tick (kept for
+``HISTORY`` ticks). An edge silent for more than ``RESET_TICKS`` ticks has its ADMM state reset
+(w = the last command, s = 0); proposals are never dropped early, since the hedge relies on
+what each side sent and holds (an edge that leaves and re-enters the active set, which both
+ends see at the same frame, forgets them at both ends at once). Over-relaxation
+is off by default here (``relax = 1``): with one-tick-old partners' values the extrapolation
+drove the copies apart.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cbfmix.core.distributed import budgets
+from cbfmix.core.distributed.admm import AdmmSolver
+from cbfmix.core.distributed.edge import HANDOVER_PRICE, _floats, _pair, project_small
+from cbfmix.core.distributed.view import LocalResult, Message, Observation, RobotView
+from cbfmix.core.status import Status
+
+KIND = "pl"  # the one message kind of the pipelined schedule
+HISTORY = 8  # ticks of sent values / proposals kept
+RESET_TICKS = 5  # an edge silent for longer is reset
+SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
+
+
+class PipelinedAdmm(AdmmSolver):
+    """Edge-consensus ADMM on the pipelined schedule (see the module docstring)."""
+
+    schedule = "pipelined"
+
+    def __init__(
+        self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = 1.0,
+        lazy: bool = True, **_: object,
+    ):  # fmt: skip
+        super().__init__(view, certify=certify, rho=rho, relax=relax, lazy=lazy)
+        self._a = self.relax
+        self.u = (0.0, 0.0)
+        self.cmd = (0.0, 0.0)  # the command applied this tick (certified)
+        self._started = False
+        self._up_in: dict[int, tuple[int, dict]] = {}  # owner: newest up message (tick, data)
+        self._dn_in: dict[int, tuple[int, dict]] = {}  # partner: newest down message
+        self._dn_done: dict[int, int] = {}  # partner: tick of the down message last used
+        self._vsent: dict[int, dict[int, tuple[float, float]]] = {}  # partner: v sent per tick
+        self._props: dict[int, dict[int, tuple]] = {}  # owner: sent / partner: held, per tick
+        self._ackd: dict[int, int] = {}  # owner: newest proposal tick the partner holds
+        self._heard_at: dict[int, int] = {}  # last tick a message of the neighbour arrived
+
+    # ------------------------------------------------------------------ protocol
+
+    def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
+        """Tick ``obs.tick``: the command and the messages for the neighbours' next tick."""
+        self._start(obs)
+        k = self.tick
+        self._forget_gone_edges()
+        self._take(inbox, k)
+        cold = [j for j in self.edges if j not in self.wv]
+        for j in cold:
+            self.wv[j], self.sv[j] = self.ur, (0.0, 0.0)
+        for j in self.edges:
+            if j not in cold and k - self._heard_at.get(j, k) > RESET_TICKS:
+                self._reset_edge(j)
+        self._prepare_slabs()
+        self._res = {j: 0.0 for j in self.edges}
+        if cold and len(cold) == len(self.edges) and not self._started:
+            self._half_start()  # (w, s) where the half split is a fixed point of the u-step
+        self._started = True
+        down = {j: self._owner_wstep(j) for j in self._owned}
+        fallback = [j for j in self._others if not self._partner_dual(j)]
+        mx, my, W = self._target()
+        self.u = self.project(mx, my, W)  # the ADMM iterate: individual rows and box only
+        raw_status, slack = int(self.inner_status), self.max_slack
+        self.iters = 1
+        if self.certify:
+            cs, halves = self._certified_budgets(k)
+            self._last_cs = cs
+            u, status, slack = self._certified_command(cs)
+        else:
+            cs, halves = {}, []
+            u, status = np.array(self.u), raw_status
+        out = self._messages(k, down)
+        late = sorted(j for j in self.edges if self._heard_at.get(j, -1) < k - 1 and k > 0)
+        if status == Status.OK and (halves or late):
+            status = int(Status.DEGRADED)
+        info = {
+            "missing": sorted(set(halves) | set(late)),
+            "half_split": sorted(halves),
+            "no_down": sorted(fallback),
+            "max_slack": slack,
+            "budgets": {j: list(c) for j, c in cs.items()},
+        }
+        res = LocalResult(
+            u, u_ref=self.u_ref, u_nom=self.u_nom, status=int(status),
+            iterations=1, residual=self.residual(), info=info,
+        )  # fmt: skip
+        return res, out
+
+    # ------------------------------------------------------------------ inbox
+
+    def _forget_gone_edges(self) -> None:
+        for d in (self.wv, self.sv, self._up_in, self._dn_in, self._dn_done, self._vsent,
+                  self._props, self._ackd):  # fmt: skip
+            for j in [j for j in d if j not in self.edges]:
+                del d[j]  # topology change: the edge is gone (or has become vacuous)
+
+    def _take(self, inbox: list[Message], k: int) -> None:
+        """Keep the newest message of each neighbour (by tick); proposals and acknowledgements."""
+        for m in inbox:
+            if m.kind != KIND or m.dst != self.id or m.src not in self.edges or m.tick >= k:
+                continue
+            if not isinstance(m.data, dict) or m.tick < 0:
+                continue
+            j, t, data = m.src, m.tick, m.data
+            self._heard_at[j] = max(self._heard_at.get(j, -1), t)
+            if self.view.owns(j):
+                if t > self._up_in.get(j, (-1, None))[0]:
+                    self._up_in[j] = (t, data)
+                a = data.get("a")
+                if isinstance(a, int) and a in self._props.get(j, {}):
+                    self._ackd[j] = max(self._ackd.get(j, -1), a)
+            else:
+                if t > self._dn_in.get(j, (-1, None))[0]:
+                    self._dn_in[j] = (t, data)
+                p = _floats(data, "p", 4)
+                if p is not None:
+                    self._props.setdefault(j, {})[t] = tuple(p)
+        for props in self._props.values():
+            for t in [t for t in props if t < k - HISTORY]:
+                del props[t]
+
+    def _reset_edge(self, j: int) -> None:
+        """Restart edge j's ADMM state. Its proposals stay: the partner's choice of split
+        depends only on what it holds, and the owner's hedge on what it sent."""
+        self.wv[j], self.sv[j] = self.u, (0.0, 0.0)
+        for d in (self._up_in, self._dn_in, self._dn_done, self._vsent):
+            d.pop(j, None)
+
+    # ------------------------------------------------------------------ ADMM
+
+    def _owner_wstep(self, j: int) -> tuple[tuple[float, float], int] | None:
+        """Owner: the w-step of edge j with the newest up value; (w_j to send, its up tick)."""
+        got = self._up_in.get(j)
+        vj = None if got is None else _pair(got[1], "v")
+        if vj is None:
+            self._res[j] = math.inf
+            return None
+        ux, uy = self.u
+        sx, sy = self.sv[j]
+        w = self._project_edge(j, (ux + sx, uy + sy, vj[0], vj[1]))
+        wi = (w[0], w[1])
+        fresh = got[0] == self.tick - 1
+        self._res[j] = self._edge_residual(j, wi) if fresh else math.inf
+        self.sv[j] = (ux + sx - wi[0], uy + sy - wi[1])
+        self.wv[j] = wi
+        return (w[2], w[3]), got[0]
+
+    def _partner_dual(self, j: int) -> bool:
+        """Partner: the dual step with the newest w the owner sent (False: none new)."""
+        got = self._dn_in.get(j)
+        if got is None or got[0] <= self._dn_done.get(j, -1):
+            self._res[j] = math.inf
+            return False
+        self._dn_done[j] = got[0]
+        wj = _pair(got[1], "w")
+        t = got[1].get("t")
+        v = self._vsent.get(j, {}).get(t) if isinstance(t, int) else None
+        if wj is None or v is None:
+            self._res[j] = math.inf
+            return False
+        self._res[j] = self._edge_residual(j, wj)
+        self.sv[j] = (v[0] - wj[0], v[1] - wj[1])
+        self.wv[j] = wj
+        return True
+
+    def _target(self) -> tuple[float, float, float]:
+        """The u-step's unconstrained minimiser m and its weight W."""
+        h = 0.5 * self.rho
+        W = self.w
+        ax, ay = self.w * self.ur[0], self.w * self.ur[1]
+        for j in self.edges:
+            (wx, wy), (sx, sy) = self.wv[j], self.sv[j]
+            if self.lazy and sx == 0.0 and sy == 0.0:
+                continue
+            W += h
+            ax += h * (wx - sx)
+            ay += h * (wy - sy)
+        return ax / W, ay / W, W
+
+    # ------------------------------------------------------------------ certification
+
+    def _certified_budgets(self, k: int) -> tuple[dict[int, list[float]], list[int]]:
+        """This robot's budget per incident edge row at tick k, and the partners it took the
+        half split for (no proposal of tick k - 1 or k - 2 held)."""
+        cs: dict[int, list[float]] = {}
+        halves: list[int] = []
+        for j, rows in self.edges.items():
+            half = [0.5 * r.b for r in rows]
+            props = self._props.get(j, {})
+            if self.view.owns(j):
+                cands = [props[t] for t in (k - 1, k - 2) if t in props]
+                shares = [[c for c, _ in self._split(j, p)] for p in cands]
+                if self._ackd.get(j, -1) < k - 2 or not shares:
+                    shares.append(half)
+                cs[j] = [min(col) for col in zip(*shares, strict=True)]
+            else:
+                t = max((t for t in (k - 1, k - 2) if t in props), default=None)
+                if t is None:
+                    cs[j] = half
+                    if k > 0:
+                        halves.append(j)
+                else:
+                    cs[j] = [c for _, c in self._split(j, props[t])]
+        return cs, halves
+
+    def _split(self, j: int, p: tuple) -> list[tuple[float, float]]:
+        """(c_owner, c_partner) per row of edge j around proposal p, computed identically at
+        both endpoints (owner orientation, rows at this frame): the lockstep repair and split.
+
+        The proposal is the two iterates (ADMM's allocation of the row). Tried and dropped:
+        splitting around the applied commands (they satisfied their budgets, so they need no
+        repair; but they carry no allocation, and on S6 the gap to centralized went from
+        0.0012 to 0.30 m/s at p50), around a point between the commands and the iterates
+        (S6: 225 violating ticks, from budgets a robot's edges could not meet together),
+        around the owner's edge copies w_e (S13b: 182 violating ticks instead of 23)."""
+        own = self.view.owns(j)
+        rows = [
+            (r.b, *((r.g_self, r.g_other) if own else (r.g_other, r.g_self))) for r in self.edges[j]
+        ]
+        po, pt = budgets.repair(rows, np.array(p[:2]), np.array(p[2:]))
+        return [budgets.split(b, go, gt, po, pt, self.vmax) for b, go, gt in rows]
+
+    def _certified_command(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, int, float]:
+        """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
+        the budget rows (as the lockstep closing's certified QP). Budget rows that hold for
+        every command in the box are left out (exact). Infeasible: the L1-priced relaxation of
+        the budget rows, individual rows kept where they can be (UNCERTIFIED)."""
+        rows = list(self._ind)
+        fams = list(self.f_ind)
+        for j, edge_rows in self.edges.items():
+            for r, c in zip(edge_rows, cs[j], strict=True):
+                if c >= budgets.contribution_bound(r.g_self, self.vmax):
+                    continue  # vacuous in the box
+                rows.append((float(r.g_self[0]), float(r.g_self[1]), float(c)))
+                fams.append(int(r.family))
+        n_ind = len(self._ind)
+        q = np.array(self.ur)
+        if len(rows) <= SMALL:
+            x = project_small(q[0], q[1], rows, self.vmax)
+            if x is not None:
+                return np.array(x), int(Status.OK), 0.0
+        G = np.array([r[:2] for r in rows], dtype=float).reshape(-1, 2)
+        b = np.array([r[2] for r in rows], dtype=float)
+        fam = np.array(fams, dtype=int)
+        u, st = self._solve(q, G, b, fam, self.w)
+        if st == Status.OK:
+            return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
+        if np.isfinite(q).all() and len(b) > n_ind:
+            gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
+            soft = np.arange(len(b)) >= n_ind
+            sol = self.qp.relaxed(q, G, b, np.where(soft, HANDOVER_PRICE, 1e8) / gn, self.w)
+            if sol.status != Status.STOPPED and self._individual_ok(np.asarray(sol.u)):
+                slack = float(np.max(np.maximum(0.0, -(G @ sol.u + b)), initial=0.0))
+                return np.asarray(sol.u, dtype=float), int(Status.UNCERTIFIED), slack
+        st = int(Status.UNCERTIFIED) if st == Status.RELAXED else int(st)
+        return np.asarray(u, dtype=float), st, self.max_slack
+
+    # ------------------------------------------------------------------ outbox
+
+    def _messages(self, k: int, down: dict) -> list[Message]:
+        out = []
+        ux, uy = self.u
+        for j in self.edges:
+            data: dict = {}
+            if self.view.owns(j):
+                got = down.get(j)
+                if got is not None:
+                    (wx, wy), t = got
+                    data["w"], data["t"] = [wx, wy], t
+                if self.certify:
+                    up = self._up_in.get(j)
+                    uj = None if up is None else _pair(up[1], "u")
+                    if uj is None:
+                        uj = self.wv[j] if got is None else got[0]
+                    p = (ux, uy, float(uj[0]), float(uj[1]))
+                    props = self._props.setdefault(j, {})
+                    props[k] = p
+                    for t in [t for t in props if t < k - HISTORY]:
+                        del props[t]
+                    data["p"] = list(p)
+            else:
+                sx, sy = self.sv[j]
+                v = (ux + sx, uy + sy)
+                sent = self._vsent.setdefault(j, {})
+                sent[k] = v
+                for t in [t for t in sent if t < k - HISTORY]:
+                    del sent[t]
+                data["v"], data["u"] = [v[0], v[1]], [ux, uy]
+                held = self._props.get(j)
+                if held:
+                    data["a"] = max(held)
+            out.append(Message(KIND, k, 0, self.id, j, data))
+        return out
+
+    # ------------------------------------------------------------------ lockstep API
+
+    def begin(self, obs: Observation) -> list[Message]:  # pragma: no cover - guard
+        raise TypeError("PipelinedAdmm runs on the pipelined schedule only: call step()")
