@@ -231,3 +231,4 @@ def _load_methods() -> None:
 
         PIPELINED["half"] = lambda view, **o: RoundFree(HalfSolver(view, **o))
         PIPELINED["admm"] = PipelinedAdmm
+        PIPELINED["consensus"] = SOLVERS["consensus"]  # step(): one update per tick by nature

@@ -526,6 +526,9 @@ def composite_centralized(
 # ------------------------------------------------------------------ the per-robot solver
 
 
+PIPE_KIND = "pc"  # the pipelined schedule's one message kind (y, c, s, m)
+
+
 class ConsensusSolver:
     """One robot's consensus solver: begin -> y messages, closing -> c messages, finish -> u.
 
@@ -577,36 +580,91 @@ class ConsensusSolver:
     def closing(self, inbox: list[Message]) -> list[Message]:
         assert self._terms is not None and self._ref is not None, "begin() first"
         k = self._tick
-        heard = {j: v[0] for j, v in self._received(inbox, "y", ("y",)).items()}
+        heard = {j: (v[0], k) for j, v in self._received(inbox, "y", ("y",)).items()}
+        if not self._local_step(heard):
+            return []
+        data = {"c": self._step.c, "s": self._step.s, "m": self._allowance()}
+        return [Message("c", k, 1, self.view.id, j, dict(data)) for j in self.peers]
+
+    def _local_step(self, heard: dict[int, tuple[float, int]]) -> bool:
+        """The local step with ``heard`` = {peer: (y_j, the tick that value is y_j of)}; a peer
+        whose value is not of this tick counts at the lowest value it can have now."""
+        k = self._tick
         Ly = 0.0
         self._missing_y = []
         for j in self.peers:
-            if j in heard:
-                self._known[j] = (heard[j], k)
-                yj = heard[j]
-            else:  # the lowest y_j can be now: |dy| <= k0 dt per tick
-                y_last, k_last = self._known[j]
-                yj = y_last - self.prm.k0 * self.dt * max(k - k_last, 0)
+            if j in heard and heard[j][1] >= self._known[j][1]:
+                self._known[j] = heard[j]
+            y_last, k_last = self._known[j]
+            # the lowest y_j can be now: |dy| <= k0 dt per tick (y_last itself when current)
+            yj = y_last - self.prm.k0 * self.dt * max(k - k_last, 0)
+            if not (j in heard and heard[j][1] >= k):
                 self._missing_y.append(j)
             Ly += self.y - yj
         self._Ly = Ly
         t, (_, u_ref) = self._terms, self._ref
         if not (np.isfinite(t.a).all() and math.isfinite(t.b) and np.isfinite(u_ref).all()):
             self._step = Step(np.zeros(2), math.inf, math.nan, 0.0, False, False, -math.inf)
-            return []
+            return False
         self._step = local_step(
             t.a, u_ref, self.view.weight, -(t.b + Ly), self.vmax, eps=self.prm.eps,
             g_abs=t.g_abs, reserve=self.prm.reserve, price=self.prm.price,
         )  # fmt: skip
-        data = {"c": self._step.c, "s": self._step.s, "m": self._allowance()}
-        return [Message("c", k, 1, self.view.id, j, dict(data)) for j in self.peers]
+        return True
 
     def finish(self, inbox: list[Message]) -> LocalResult:
         assert self._step is not None, "closing() first"
+        return self._finish(self._received(inbox, "c", ("c", "s", "m")))
+
+    def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
+        """The pipelined schedule (:mod:`.pipelined`): one call and one message per peer per
+        tick. The message a peer sent at tick k - 1 carries its y *after* its y step, which is
+        exactly the y_j it uses at tick k, so the local constraints sum to the global one as in
+        lockstep; its c (of tick k - 1) drives this robot's y step, one tick late. A value
+        missing or late is taken at the lowest it can be now (the module's missing rule)."""
+        self.begin(obs)
+        k = obs.tick
+        heard_y: dict[int, tuple[float, int]] = {}
+        heard_c: dict[int, tuple] = {}
+        for j, (t, vals) in self._newest(inbox, k).items():
+            heard_y[j] = (vals[0], t + 1)
+            if t == k - 1:
+                heard_c[j] = vals[1:]
+        if self._local_step(heard_y):
+            res = self._finish(heard_c)
+        else:
+            res = self._finish({})
+        data = {"y": float(self.y), "c": self._step.c, "s": self._step.s, "m": self._allowance()}
+        if not all(math.isfinite(v) for v in data.values()):
+            data = {"y": float(self.y)}
+        i = self.view.id
+        return res, [Message(PIPE_KIND, k, 0, i, j, dict(data)) for j in self.peers]
+
+    def _newest(self, inbox: list[Message], k: int) -> dict[int, tuple[int, tuple]]:
+        """Pipelined: each peer's newest message of an earlier tick as {src: (tick, (y, c, s,
+        m))}; c, s, m are None when absent or not finite."""
+        got: dict[int, tuple[int, tuple]] = {}
+        for m in inbox:
+            if m.kind != PIPE_KIND or m.dst != self.view.id or m.src not in self.peers:
+                continue
+            if not (isinstance(m.tick, int) and 0 <= m.tick < k):
+                continue
+            vals = [m.data.get(key) for key in ("y", "c", "s", "m")]
+            ok = [
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                for v in vals
+            ]
+            if not ok[0] or (m.src in got and got[m.src][0] >= m.tick):
+                continue
+            rest = tuple(float(v) for v in vals[1:]) if all(ok[1:]) else None
+            got[m.src] = (m.tick, (float(vals[0]), *(rest if rest else (None,) * 3)))
+        return {j: v for j, v in got.items()}
+
+    def _finish(self, heard: dict[int, tuple]) -> LocalResult:
         st, t = self._step, self._terms
         u_nom, u_ref = self._ref
         y_used = self.y
-        heard = self._received(inbox, "c", ("c", "s", "m"))
+        heard = {j: v for j, v in heard.items() if v and v[0] is not None}
         Lc = 0.0
         if math.isfinite(st.c):
             Lc = self.weighted_lc(

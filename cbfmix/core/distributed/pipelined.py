@@ -91,29 +91,27 @@ RESET_TICKS = 5  # an edge silent for longer is reset
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
 
 
-class PipelinedAdmm(AdmmSolver):
-    """Edge-consensus ADMM on the pipelined schedule (see the module docstring)."""
+class PipelinedEdge:
+    """The pipelined schedule's bookkeeping and certification, for an EdgeSolver subclass.
+
+    A method supplies :meth:`_iterate` (one iteration from the newest messages; returns its
+    payload per neighbour, sets ``self.u`` to the iterate) and may extend
+    :meth:`_forget_gone_edges`. Up messages (partner -> owner) always carry the iterate ``u``
+    and, with certification, the acknowledgement ``a``; down messages the proposal ``p``.
+    """
 
     schedule = "pipelined"
 
-    def __init__(
-        self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = 1.0,
-        lazy: bool = True, **_: object,
-    ):  # fmt: skip
-        super().__init__(view, certify=certify, rho=rho, relax=relax, lazy=lazy)
-        self._a = self.relax
+    def _pipe_init(self) -> None:
         self.u = (0.0, 0.0)
         self.cmd = (0.0, 0.0)  # the command applied this tick (certified)
         self._started = False
         self._up_in: dict[int, tuple[int, dict]] = {}  # owner: newest up message (tick, data)
         self._dn_in: dict[int, tuple[int, dict]] = {}  # partner: newest down message
-        self._dn_done: dict[int, int] = {}  # partner: tick of the down message last used
-        self._vsent: dict[int, dict[int, tuple[float, float]]] = {}  # partner: v sent per tick
         self._props: dict[int, dict[int, tuple]] = {}  # owner: sent / partner: held, per tick
         self._ackd: dict[int, int] = {}  # owner: newest proposal tick the partner holds
         self._heard_at: dict[int, int] = {}  # last tick a message of the neighbour arrived
-
-    # ------------------------------------------------------------------ protocol
+        self._last_cs: dict[int, list[float]] = {}
 
     def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
         """Tick ``obs.tick``: the command and the messages for the neighbours' next tick."""
@@ -121,38 +119,24 @@ class PipelinedAdmm(AdmmSolver):
         k = self.tick
         self._forget_gone_edges()
         self._take(inbox, k)
-        cold = [j for j in self.edges if j not in self.wv]
-        for j in cold:
-            self.wv[j], self.sv[j] = self.ur, (0.0, 0.0)
-        for j in self.edges:
-            if j not in cold and k - self._heard_at.get(j, k) > RESET_TICKS:
-                self._reset_edge(j)
-        self._prepare_slabs()
-        self._res = {j: 0.0 for j in self.edges}
-        if cold and len(cold) == len(self.edges) and not self._started:
-            self._half_start()  # (w, s) where the half split is a fixed point of the u-step
-        self._started = True
-        down = {j: self._owner_wstep(j) for j in self._owned}
-        fallback = [j for j in self._others if not self._partner_dual(j)]
-        mx, my, W = self._target()
-        self.u = self.project(mx, my, W)  # the ADMM iterate: individual rows and box only
-        raw_status, slack = int(self.inner_status), self.max_slack
+        payload, raw_status = self._iterate(k)
         self.iters = 1
+        slack = self.max_slack
         if self.certify:
             cs, halves = self._certified_budgets(k)
-            self._last_cs = cs
             u, status, slack = self._certified_command(cs)
         else:
             cs, halves = {}, []
             u, status = np.array(self.u), raw_status
-        out = self._messages(k, down)
+        self._last_cs = cs
+        self.cmd = (float(u[0]), float(u[1]))
+        out = self._messages(k, payload)
         late = sorted(j for j in self.edges if self._heard_at.get(j, -1) < k - 1 and k > 0)
         if status == Status.OK and (halves or late):
             status = int(Status.DEGRADED)
         info = {
             "missing": sorted(set(halves) | set(late)),
             "half_split": sorted(halves),
-            "no_down": sorted(fallback),
             "max_slack": slack,
             "budgets": {j: list(c) for j, c in cs.items()},
         }
@@ -162,11 +146,13 @@ class PipelinedAdmm(AdmmSolver):
         )  # fmt: skip
         return res, out
 
+    def _iterate(self, k: int) -> tuple[dict[int, dict], int]:  # pragma: no cover - abstract
+        raise NotImplementedError
+
     # ------------------------------------------------------------------ inbox
 
     def _forget_gone_edges(self) -> None:
-        for d in (self.wv, self.sv, self._up_in, self._dn_in, self._dn_done, self._vsent,
-                  self._props, self._ackd):  # fmt: skip
+        for d in (self._up_in, self._dn_in, self._props, self._ackd):
             for j in [j for j in d if j not in self.edges]:
                 del d[j]  # topology change: the edge is gone (or has become vacuous)
 
@@ -195,63 +181,10 @@ class PipelinedAdmm(AdmmSolver):
             for t in [t for t in props if t < k - HISTORY]:
                 del props[t]
 
-    def _reset_edge(self, j: int) -> None:
-        """Restart edge j's ADMM state. Its proposals stay: the partner's choice of split
-        depends only on what it holds, and the owner's hedge on what it sent."""
-        self.wv[j], self.sv[j] = self.u, (0.0, 0.0)
-        for d in (self._up_in, self._dn_in, self._dn_done, self._vsent):
-            d.pop(j, None)
-
-    # ------------------------------------------------------------------ ADMM
-
-    def _owner_wstep(self, j: int) -> tuple[tuple[float, float], int] | None:
-        """Owner: the w-step of edge j with the newest up value; (w_j to send, its up tick)."""
+    def _partner_u(self, j: int) -> tuple[float, float] | None:
+        """Owner: the partner's newest iterate (its up message's ``u``)."""
         got = self._up_in.get(j)
-        vj = None if got is None else _pair(got[1], "v")
-        if vj is None:
-            self._res[j] = math.inf
-            return None
-        ux, uy = self.u
-        sx, sy = self.sv[j]
-        w = self._project_edge(j, (ux + sx, uy + sy, vj[0], vj[1]))
-        wi = (w[0], w[1])
-        fresh = got[0] == self.tick - 1
-        self._res[j] = self._edge_residual(j, wi) if fresh else math.inf
-        self.sv[j] = (ux + sx - wi[0], uy + sy - wi[1])
-        self.wv[j] = wi
-        return (w[2], w[3]), got[0]
-
-    def _partner_dual(self, j: int) -> bool:
-        """Partner: the dual step with the newest w the owner sent (False: none new)."""
-        got = self._dn_in.get(j)
-        if got is None or got[0] <= self._dn_done.get(j, -1):
-            self._res[j] = math.inf
-            return False
-        self._dn_done[j] = got[0]
-        wj = _pair(got[1], "w")
-        t = got[1].get("t")
-        v = self._vsent.get(j, {}).get(t) if isinstance(t, int) else None
-        if wj is None or v is None:
-            self._res[j] = math.inf
-            return False
-        self._res[j] = self._edge_residual(j, wj)
-        self.sv[j] = (v[0] - wj[0], v[1] - wj[1])
-        self.wv[j] = wj
-        return True
-
-    def _target(self) -> tuple[float, float, float]:
-        """The u-step's unconstrained minimiser m and its weight W."""
-        h = 0.5 * self.rho
-        W = self.w
-        ax, ay = self.w * self.ur[0], self.w * self.ur[1]
-        for j in self.edges:
-            (wx, wy), (sx, sy) = self.wv[j], self.sv[j]
-            if self.lazy and sx == 0.0 and sy == 0.0:
-                continue
-            W += h
-            ax += h * (wx - sx)
-            ay += h * (wy - sy)
-        return ax / W, ay / W, W
+        return None if got is None else _pair(got[1], "u")
 
     # ------------------------------------------------------------------ certification
 
@@ -333,21 +266,14 @@ class PipelinedAdmm(AdmmSolver):
 
     # ------------------------------------------------------------------ outbox
 
-    def _messages(self, k: int, down: dict) -> list[Message]:
+    def _messages(self, k: int, payload: dict[int, dict]) -> list[Message]:
         out = []
         ux, uy = self.u
         for j in self.edges:
-            data: dict = {}
+            data = dict(payload.get(j, {}))
             if self.view.owns(j):
-                got = down.get(j)
-                if got is not None:
-                    (wx, wy), t = got
-                    data["w"], data["t"] = [wx, wy], t
                 if self.certify:
-                    up = self._up_in.get(j)
-                    uj = None if up is None else _pair(up[1], "u")
-                    if uj is None:
-                        uj = self.wv[j] if got is None else got[0]
+                    uj = self._partner_u(j) or self._partner_fallback(j)
                     p = (ux, uy, float(uj[0]), float(uj[1]))
                     props = self._props.setdefault(j, {})
                     props[k] = p
@@ -355,20 +281,127 @@ class PipelinedAdmm(AdmmSolver):
                         del props[t]
                     data["p"] = list(p)
             else:
-                sx, sy = self.sv[j]
-                v = (ux + sx, uy + sy)
-                sent = self._vsent.setdefault(j, {})
-                sent[k] = v
-                for t in [t for t in sent if t < k - HISTORY]:
-                    del sent[t]
-                data["v"], data["u"] = [v[0], v[1]], [ux, uy]
+                data["u"] = [ux, uy]
                 held = self._props.get(j)
-                if held:
+                if self.certify and held:
                     data["a"] = max(held)
             out.append(Message(KIND, k, 0, self.id, j, data))
         return out
 
-    # ------------------------------------------------------------------ lockstep API
+    def _partner_fallback(self, j: int) -> tuple[float, float]:
+        """Owner: the partner's half of a proposal before any up message (its own command)."""
+        return self.u
 
     def begin(self, obs: Observation) -> list[Message]:  # pragma: no cover - guard
-        raise TypeError("PipelinedAdmm runs on the pipelined schedule only: call step()")
+        raise TypeError(f"{type(self).__name__} runs on the pipelined schedule only: call step()")
+
+
+class PipelinedAdmm(PipelinedEdge, AdmmSolver):
+    """Edge-consensus ADMM on the pipelined schedule (see the module docstring)."""
+
+    def __init__(
+        self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = 1.0,
+        lazy: bool = True, **_: object,
+    ):  # fmt: skip
+        AdmmSolver.__init__(self, view, certify=certify, rho=rho, relax=relax, lazy=lazy)
+        self._pipe_init()
+        self._a = self.relax
+        self._dn_done: dict[int, int] = {}  # partner: tick of the down message last used
+        self._vsent: dict[int, dict[int, tuple[float, float]]] = {}  # partner: v sent per tick
+
+    def _forget_gone_edges(self) -> None:
+        super()._forget_gone_edges()
+        for d in (self.wv, self.sv, self._dn_done, self._vsent):
+            for j in [j for j in d if j not in self.edges]:
+                del d[j]
+
+    def _iterate(self, k: int) -> tuple[dict[int, dict], int]:
+        cold = [j for j in self.edges if j not in self.wv]
+        for j in cold:
+            self.wv[j], self.sv[j] = self.ur, (0.0, 0.0)
+        for j in self.edges:
+            if j not in cold and k - self._heard_at.get(j, k) > RESET_TICKS:
+                self._reset_edge(j)
+        self._prepare_slabs()
+        self._res = {j: 0.0 for j in self.edges}
+        if cold and len(cold) == len(self.edges) and not self._started:
+            self._half_start()  # (w, s) where the half split is a fixed point of the u-step
+        self._started = True
+        payload: dict[int, dict] = {}
+        for j in self._owned:
+            got = self._owner_wstep(j)
+            if got is not None:
+                (wx, wy), t = got
+                payload[j] = {"w": [wx, wy], "t": t}
+        for j in self._others:
+            self._partner_dual(j)
+        mx, my, W = self._target()
+        self.u = self.project(mx, my, W)  # the ADMM iterate: individual rows and box only
+        for j in self._others:
+            sx, sy = self.sv[j]
+            v = (self.u[0] + sx, self.u[1] + sy)
+            sent = self._vsent.setdefault(j, {})
+            sent[k] = v
+            for t in [t for t in sent if t < k - HISTORY]:
+                del sent[t]
+            payload[j] = {"v": [v[0], v[1]]}
+        return payload, int(self.inner_status)
+
+    def _partner_fallback(self, j: int) -> tuple[float, float]:
+        return self.wv[j]
+
+    def _reset_edge(self, j: int) -> None:
+        """Restart edge j's ADMM state. Its proposals stay: the partner's choice of split
+        depends only on what it holds, and the owner's hedge on what it sent."""
+        self.wv[j], self.sv[j] = self.u, (0.0, 0.0)
+        for d in (self._up_in, self._dn_in, self._dn_done, self._vsent):
+            d.pop(j, None)
+
+    def _owner_wstep(self, j: int) -> tuple[tuple[float, float], int] | None:
+        """Owner: the w-step of edge j with the newest up value; (w_j to send, its up tick)."""
+        got = self._up_in.get(j)
+        vj = None if got is None else _pair(got[1], "v")
+        if vj is None:
+            self._res[j] = math.inf
+            return None
+        ux, uy = self.u
+        sx, sy = self.sv[j]
+        w = self._project_edge(j, (ux + sx, uy + sy, vj[0], vj[1]))
+        wi = (w[0], w[1])
+        fresh = got[0] == self.tick - 1
+        self._res[j] = self._edge_residual(j, wi) if fresh else math.inf
+        self.sv[j] = (ux + sx - wi[0], uy + sy - wi[1])
+        self.wv[j] = wi
+        return (w[2], w[3]), got[0]
+
+    def _partner_dual(self, j: int) -> bool:
+        """Partner: the dual step with the newest w the owner sent (False: none new)."""
+        got = self._dn_in.get(j)
+        if got is None or got[0] <= self._dn_done.get(j, -1):
+            self._res[j] = math.inf
+            return False
+        self._dn_done[j] = got[0]
+        wj = _pair(got[1], "w")
+        t = got[1].get("t")
+        v = self._vsent.get(j, {}).get(t) if isinstance(t, int) else None
+        if wj is None or v is None:
+            self._res[j] = math.inf
+            return False
+        self._res[j] = self._edge_residual(j, wj)
+        self.sv[j] = (v[0] - wj[0], v[1] - wj[1])
+        self.wv[j] = wj
+        return True
+
+    def _target(self) -> tuple[float, float, float]:
+        """The u-step's unconstrained minimiser m and its weight W."""
+        h = 0.5 * self.rho
+        W = self.w
+        ax, ay = self.w * self.ur[0], self.w * self.ur[1]
+        for j in self.edges:
+            (wx, wy), (sx, sy) = self.wv[j], self.sv[j]
+            if self.lazy and sx == 0.0 and sy == 0.0:
+                continue
+            W += h
+            ax += h * (wx - sx)
+            ay += h * (wy - sy)
+        return ax / W, ay / W, W
