@@ -21,8 +21,9 @@ Variants, side by side in one run (every session on 127.0.0.1, multicast scoutin
   (``floor/*/to/**/{i}/**``) drained by blocking ``recv()`` on the loop thread, woken at the
   deadline by a timer thread's session-local put on a key the channel matches, (c)
   ``transport/unicast/lowlatency`` true, QoS off, single-worker ``ZENOH_RUNTIME``; gossip mesh
-  (with the low-latency transport gossip sometimes leaves a pair of peers unlinked for good: the
-  ``delivered`` column shows it; ``cbfmix.transport`` therefore never combines the two).
+  (with the low-latency transport, gossip sometimes leaves a pair of peers badly linked for good:
+  their messages are lost, or a BLOCK put hangs; the ``delivered`` column and "stuck" show it;
+  ``cbfmix.transport`` therefore never combines the two).
 - ``new-nbrs``: the same, gossip off, each peer linked to its graph neighbours (and the router).
 - ``new-client``: the same, every process a client of the router (router also lowlatency).
 
@@ -95,7 +96,13 @@ def _wait_tick(t_due: float) -> None:
 
 
 def child(a: dict) -> None:
+    import faulthandler
+
     import zenoh
+
+    # a stuck child says where (stderr) and exits instead of holding the run
+    limit = a["t_start"] - time.time() + a["ticks"] * PERIOD + 10
+    faulthandler.dump_traceback_later(limit, exit=True)
 
     sys.setswitchinterval(0.0005)
     i, nbrs, variant = a["i"], a["nbrs"], a["variant"]
@@ -281,14 +288,22 @@ def run_case(name: str, edges, variant: str, exchanges: int, seconds: float) -> 
         )  # fmt: skip
         for i in range(1, n + 1)
     ]
+    outs, stuck = [], 0
     try:
-        outs = [json.loads(p.communicate(timeout=120)[0].strip().splitlines()[-1]) for p in procs]
+        for p in procs:  # a stuck child exits through its faulthandler timeout, with no row
+            lines = p.communicate(timeout=ticks * PERIOD + 60)[0].strip().splitlines()
+            if lines and lines[-1].startswith("{"):
+                outs.append(json.loads(lines[-1]))
+            else:
+                stuck += 1
     finally:
         for p in procs:
             if p.poll() is None:
                 p.kill()
                 p.wait()
         r_out = json.loads(r.communicate("", timeout=30)[0].strip().splitlines()[-1])
+    if not outs:
+        raise RuntimeError(f"{name} {variant}: every process was stuck")
     tk = np.concatenate([o["ticks_ms"] for o in outs])
     ex = np.concatenate([o["ex_ms"] for o in outs])
     cpu = [100.0 * o["cpu_s"] / o["wall_s"] for o in outs]
@@ -303,7 +318,7 @@ def run_case(name: str, edges, variant: str, exchanges: int, seconds: float) -> 
         "router_cpu": 100.0 * r_out["cpu_s"] / (ticks * PERIOD),
         "us_per_msg": 1e6 * cpu_all / max(delivered, 1),
         "delivered": delivered, "expected": ticks * exchanges * sum(len(v) for v in nbrs.values()),
-        "dup": sum(o["dup"] for o in outs),
+        "dup": sum(o["dup"] for o in outs), "stuck": stuck,
     }  # fmt: skip
 
 
@@ -348,6 +363,7 @@ def main(argv=None) -> int:
                     f" ({r['cpu_max']:.0f} %) | {r['router_cpu']:.0f} % | {r['us_per_msg']:.0f} us"
                     f" | {100 * r['delivered'] / r['expected']:.1f} %"
                     + (f" (+{r['dup']} dup)" if r["dup"] else "")
+                    + (f" ({r['stuck']} of {r['n']} processes stuck)" if r["stuck"] else "")
                     + " |",
                     flush=True,
                 )

@@ -3,9 +3,12 @@
 Starts, each with :mod:`subprocess` (``python -m cbfmix ...``, its own process group, stdout
 and stderr into a log file, never a pipe), a router on ``tcp/127.0.0.1:P``, the simulator,
 the operator (if the scenario has a human), one agent per robot and last the mocap bridge,
-all connecting to the router: as peers that mesh through gossip for small teams, as clients
-of the router beyond ``PEER_MAX_AGENTS`` agents (``--zenoh-mode``; a generated JSON5 config,
-the processes have no mode flag). It opens its own Zenoh session the same way, waits on
+all connecting to the router. By default (``--zenoh-mode neighbours``) each agent is a peer
+that links directly to its graph neighbours (gossip off) and every other process is a client
+of the router; ``client`` puts the agents behind the router too, ``peer`` meshes everything
+through gossip (a generated JSON5 config for clients: the processes have no mode flag). Every
+child gets the single-worker Zenoh runtime (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`).
+It opens its own Zenoh session (a client of the router unless ``peer``), waits on
 liveliness tokens until every process has come up (the startup timeout names who is
 missing), waits for tick 0's commands (the mocap bridge is started last so that every agent
 hears clock 0), sends ``start`` on ``Keys.control()`` and runs until sim time reaches the
@@ -77,20 +80,25 @@ TICK0_AFTER_CLOCK = 1.0  # [s] wall: ... but at most this long once clock 0 was 
 STALL_TIMEOUT = 10.0  # [s] wall without sim time advancing: the run has failed
 FINAL_WAIT = 0.5  # [s] wall: after the last tick, wait this long for its commands
 LOG_TAIL = 12
-PEER_MAX_AGENTS = 8  # --zenoh-mode auto: a peer mesh up to this many agents, clients beyond
+PEER_MAX_AGENTS = 8  # before neighbours mode: --zenoh-mode auto meshed up to this many agents
 LEASE_MS = 1000  # as transport.make_config: a hung process is noticed in about 1 s
 # Every child in client mode talks to the router only (config/zenoh/swarm-client.json5 is the
 # same file with a fixed port). In peer mode, gossip meshes every pair of processes: at N = 50
 # that is ~1500 TCP links whose keep-alives and declarations starved 2 cores (load average
 # above 100, liveliness tokens flapping for minutes as 1 s leases expired); through the router
 # it is one link per process, for about 0.1 ms more per hop.
+# The low-latency transport with QoS off (both ends of a link must agree, so the router has it
+# too): measured about 1.5-2x cheaper per exchange than the default (bench_transport_floor.py).
 CLIENT_JSON5 = """{{
   // cbfmix swarm: a child process in client mode, connected to the launcher's router only
   mode: "client",
   connect: {{ endpoints: ["{endpoint}"] }},
   scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},
   timestamping: {{ enabled: true }},
-  transport: {{ link: {{ tx: {{ lease: {lease} }} }} }},
+  transport: {{
+    link: {{ tx: {{ lease: {lease} }} }},
+    unicast: {{ lowlatency: true, qos: {{ enabled: false }} }},
+  }},
 }}
 """
 LOOP_SLEEP = 0.02  # [s] the launcher's loop; receipt times are taken in the callbacks
@@ -148,11 +156,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--namespace", default="cbfmix", help="key prefix (default: cbfmix)")
     p.add_argument(
         "--zenoh-mode",
-        choices=("auto", "client", "peer"),
+        choices=("auto", "neighbours", "client", "peer"),
         default="auto",
-        help="peer: the processes mesh through gossip (one hop less, N^2 links);"
-        " client: every process talks through the router only; auto (default):"
-        f" peer up to {PEER_MAX_AGENTS} agents, else client",
+        help="neighbours (auto, the default): each agent is a peer linked directly to its"
+        " graph neighbours and to the router, gossip off, every other process a client of the"
+        " router (low-latency transport everywhere); client: every process talks through the"
+        " router only; peer: the processes mesh through gossip (N^2 links, Zenoh's default"
+        " transport)",
     )
     p.add_argument(
         "--startup-timeout",
@@ -767,8 +777,11 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.zenoh_mode = args.zenoh_mode
         if self.zenoh_mode == "auto":
-            self.zenoh_mode = "peer" if self.scn.n <= PEER_MAX_AGENTS else "client"
+            self.zenoh_mode = "neighbours"
         self.zenoh_file = self._zenoh_config()
+        self.agent_ports: dict[int, int] = {}  # neighbours mode: agent id -> listen port
+        if self.zenoh_mode == "neighbours":
+            self.agent_ports = {i: _free_port() for i in range(1, self.scn.n + 1)}
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -776,14 +789,16 @@ class Launcher:
             print(f"cbfmix swarm [{el:5.1f} s]: {msg}", file=sys.stderr, flush=True)
 
     # ---- children
-    def _common(self, name: str) -> list[str]:
+    def _common(self, name: str, agent: int | None = None) -> list[str]:
         from cbfmix.viz import child_sink
 
         url = self.server.grpc_url if self.server is not None else None
-        out = [
-            *self._parent(),
-            "--connect",
-            self.endpoint,
+        out = [*self._parent(), "--connect", self.endpoint]
+        if agent is not None and self.zenoh_mode == "neighbours":
+            out += self._agent_links(agent)
+        elif self.zenoh_file is not None:
+            out += ["--zenoh-config", str(self.zenoh_file)]
+        out += [
             "--namespace",
             self.keys.ns,
             "--recording-id",
@@ -791,9 +806,35 @@ class Launcher:
             "--rerun",
             child_sink(self.sink, name, url),
         ]
-        if self.zenoh_file is not None:
-            out += ["--zenoh-config", str(self.zenoh_file)]
         return out
+
+    def _agent_links(self, i: int) -> list[str]:
+        """Neighbours mode: agent i listens on its port and links to each graph neighbour with
+        a smaller id (one link per edge); gossip off. Agents that are not linked still reach
+        each other through the router (it forwards between the peers connected to it)."""
+        out = ["--listen", f"tcp/127.0.0.1:{self.agent_ports[i]}", "--no-gossip"]
+        for j in sorted(self._graph_neighbours(i)):
+            if j < i:
+                out += ["--connect", f"tcp/127.0.0.1:{self.agent_ports[j]}"]
+        return out
+
+    def _graph_neighbours(self, i: int) -> set[int]:
+        """1-based ids of the robots agent i exchanges states and solver messages with."""
+        if not hasattr(self, "_nbrs"):
+            from cbfmix.core.distributed.view import robot_view
+
+            opts = dict(self.scn.control.options)
+            opts.pop("iterations", None)
+            opts.pop("tol", None)
+            self._nbrs = {}
+            for r in range(self.scn.n):
+                try:
+                    v = robot_view(self.scn, r, **opts)
+                    ids = set(v.neighbours) | set(v.formation_neighbours)
+                except Exception:  # noqa: BLE001 - the formation graph is enough for links
+                    ids = set(self.scn.neighbours(r))
+                self._nbrs[r + 1] = {j + 1 for j in ids}
+        return self._nbrs[i]
 
     def _parent(self) -> list[str]:
         """``--parent-pid`` for every child: each stops cleanly once this launcher is gone, even
@@ -801,8 +842,9 @@ class Launcher:
         return ["--parent-pid", str(os.getpid())]
 
     def _zenoh_config(self) -> Path | None:
-        """Client mode: a JSON5 config for every child (the processes have no mode flag)."""
-        if self.zenoh_mode != "client":
+        """Client and neighbours modes: a JSON5 client config for every child that is not an
+        agent in neighbours mode (the processes have no mode flag)."""
+        if self.zenoh_mode not in ("client", "neighbours"):
             return None
         f = self.log_dir / "zenoh-client.json5"
         f.write_text(CLIENT_JSON5.format(endpoint=self.endpoint, lease=LEASE_MS))
@@ -852,7 +894,7 @@ class Launcher:
                     f"agent-{i}",
                     "agent",
                     i,
-                    argv + self._common(f"agent-{i}"),
+                    argv + self._common(f"agent-{i}", agent=i),
                     d / f"agent-{i}.log",
                 )
             )
@@ -889,8 +931,12 @@ class Launcher:
         os.replace(tmp, f)
 
     def _env(self) -> dict:
+        from cbfmix.transport import use_single_worker_runtime
+
         env = dict(os.environ)
         env["PYTHONUNBUFFERED"] = "1"
+        # Zenoh's runtimes on one worker thread per process (an explicit ZENOH_RUNTIME wins)
+        use_single_worker_runtime(env)
         # one BLAS thread per process (unless the caller chose): every process here is
         # single-threaded numerics on tiny matrices, and N processes x cores BLAS threads only
         # compete for the same 2 cores
@@ -995,7 +1041,7 @@ class Launcher:
         data = col.data
         try:
             self._start_router(env)
-            if self.zenoh_mode == "client":
+            if self.zenoh_mode in ("client", "neighbours"):
                 conf = transport.make_config(mode="client", connect=[self.endpoint])
             else:
                 conf = transport.make_config(listen=["tcp/127.0.0.1:0"], connect=[self.endpoint])

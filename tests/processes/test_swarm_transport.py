@@ -1,0 +1,65 @@
+"""How ``cbfmix swarm`` wires its children's Zenoh sessions (no process is started here)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("zenoh")
+
+from cbfmix import swarm  # noqa: E402
+from cbfmix.transport import RUNTIME_ENV, SINGLE_WORKER  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def launcher(tmp_path, *extra: str) -> swarm.Launcher:
+    p = argparse.ArgumentParser()
+    swarm.add_arguments(p)
+    args = p.parse_args(
+        [str(ROOT / "config" / "scenarios" / "k5_huil.yaml"), "--log-dir", str(tmp_path), *extra]
+    )
+    return swarm.Launcher(args)
+
+
+def _values(argv: list[str], flag: str) -> list[str]:
+    return [argv[i + 1] for i, a in enumerate(argv) if a == flag]
+
+
+def test_default_links_each_agent_to_its_graph_neighbours_and_the_rest_through_the_router(
+    tmp_path, monkeypatch
+):
+    monkeypatch.delenv(RUNTIME_ENV, raising=False)
+    la = launcher(tmp_path)
+    assert la.zenoh_mode == "neighbours"
+    kids = {c.name: c for c in la._plan()}
+    ports = la.agent_ports
+    assert len(set(ports.values())) == 5
+    # k5_huil: robot 2 is the star's centre; one link per edge, from the larger id
+    for i in range(1, 6):
+        argv = kids[f"agent-{i}"].argv
+        assert "--no-gossip" in argv and "--zenoh-config" not in argv
+        assert _values(argv, "--listen") == [f"tcp/127.0.0.1:{ports[i]}"]
+        want = [la.endpoint] + ([f"tcp/127.0.0.1:{ports[2]}"] if i > 2 else [])
+        if i == 2:
+            want.append(f"tcp/127.0.0.1:{ports[1]}")
+        assert _values(argv, "--connect") == want
+    for name in ("sim", "mocap", "operator"):
+        argv = kids[name].argv
+        (conf,) = _values(argv, "--zenoh-config")
+        text = Path(conf).read_text()
+        assert 'mode: "client"' in text and "lowlatency: true" in text
+    env = la._env()
+    assert env[RUNTIME_ENV] == SINGLE_WORKER
+
+
+def test_peer_mode_keeps_the_gossip_mesh_and_an_explicit_runtime_wins(tmp_path, monkeypatch):
+    monkeypatch.setenv(RUNTIME_ENV, "(app: (worker_threads: 2))")
+    la = launcher(tmp_path, "--zenoh-mode", "peer")
+    kids = {c.name: c for c in la._plan()}
+    argv = kids["agent-3"].argv
+    assert "--no-gossip" not in argv and "--zenoh-config" not in argv
+    assert _values(argv, "--connect") == [la.endpoint]
+    assert la._env()[RUNTIME_ENV] == "(app: (worker_threads: 2))"
