@@ -7,8 +7,8 @@ import json
 import sys
 from pathlib import Path
 
-from cbfmix.errors import CbfmixError
-from cbfmix.scenario import METHODS, ScenarioError, load_scenario
+from cbfmix.errors import CbfmixError, UsageError
+from cbfmix.scenario import METHODS, SCHEDULES, ScenarioError, load_scenario
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
@@ -41,12 +41,16 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             "drop": args.drop,
             "delay": args.delay,
             "compare_centralized": args.compare_centralized,
+            "schedule": args.schedule,
         }
         if args.no_certify:
             options["certify"] = False
-    elif args.compare_centralized or args.iterations or args.tol or args.drop or args.no_certify:
+    elif (
+        args.compare_centralized or args.iterations or args.tol or args.drop or args.no_certify
+        or args.schedule
+    ):  # fmt: skip
         print(
-            "cbfmix: --iterations/--tol/--drop/--no-certify/--compare-centralized "
+            "cbfmix: --schedule/--iterations/--tol/--drop/--no-certify/--compare-centralized "
             "need a distributed --method",
             file=sys.stderr,
         )
@@ -103,7 +107,18 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         "--record", type=Path, default=None, help="write summary.json and trace.npz here"
     )
     p.add_argument(
-        "--iterations", type=int, default=None, help="dual/admm: rounds per tick at most (K)"
+        "--schedule",
+        choices=SCHEDULES,
+        default=None,
+        help="distributed methods: pipelined (one exchange per tick, no round trip inside a"
+        " tick) or lockstep (K rounds per tick); default: the scenario's control.schedule, else"
+        " lockstep with --iterations/--tol, else pipelined where the method has it",
+    )
+    p.add_argument(
+        "--iterations",
+        type=int,
+        default=None,
+        help="dual/admm, lockstep schedule: rounds per tick at most (K)",
     )
     p.add_argument(
         "--tol",
@@ -191,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
         return int(args.func(args))
     except ScenarioError as exc:
         print(str(exc), file=sys.stderr)
+        return EXIT_USAGE
+    except UsageError as exc:
+        print(f"cbfmix: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except CbfmixError as exc:
         print(f"cbfmix: {exc}", file=sys.stderr)

@@ -7,3 +7,7 @@ class CbfmixError(Exception):
 
 class SolverError(CbfmixError):
     """A QP solver misbehaved in a way the fallback chain could not absorb."""
+
+
+class UsageError(CbfmixError):
+    """A request that cannot be run as asked (bad option combination); commands exit 2."""

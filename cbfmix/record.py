@@ -151,9 +151,13 @@ def load_trace(directory: str | os.PathLike) -> dict[str, np.ndarray]:
 
 def format_summary(s: dict) -> str:
     """The verdict a person reads at the end of a run."""
+    method = s["method"]
+    if s.get("schedule") == "pipelined":
+        method += " (pipelined: one exchange per tick)"
+    elif s.get("schedule") == "lockstep":
+        method += f" (lockstep, K = {s.get('iterations_k', '?')})"
     lines = [
-        f"scenario {s['scenario']}  method {s['method']}  "
-        f"{s['steps']} ticks ({s['duration_s']:.1f} s)"
+        f"scenario {s['scenario']}  method {method}  {s['steps']} ticks ({s['duration_s']:.1f} s)"
     ]
     lines.append("  min h per family (counted ticks):")
     for f, v in s["min_h"].items():

@@ -25,6 +25,7 @@ from cbfmix.errors import CbfmixError
 SCHEMA_VERSION = 1
 SAME_SPOT_M = 1e-6
 METHODS = ("centralized", "half", "consensus", "dual", "admm")
+SCHEDULES = ("pipelined", "lockstep")  # distributed methods: one exchange per tick, or K rounds
 
 
 class ScenarioError(CbfmixError):
@@ -157,6 +158,7 @@ class Control:
     rate_hz: float
     method: str = "centralized"
     options: dict = field(default_factory=dict)  # method-specific parameters, validated later
+    schedule: str | None = None  # None: pipelined where the method has it (cbfmix.team)
 
 
 @dataclass(frozen=True)
@@ -528,7 +530,8 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
     control_rate: float | None = None  # kept apart so a bad method does not hide a rate mismatch
     ctl = top.get("control")
     if "control" in top and c.mapping(
-        ctl, "control", {"rate_hz", "method", "iterations", "tol", "rho", "certify", "options"},
+        ctl, "control",
+        {"rate_hz", "method", "schedule", "iterations", "tol", "rho", "certify", "options"},
         {"rate_hz"},
     ):  # fmt: skip
         rate = (
@@ -541,6 +544,12 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
         if not isinstance(method, str) or method not in METHODS:
             c.err("control.method", f"must be one of {', '.join(METHODS)}, got {_kind(method)}")
             method = None
+        schedule = ctl.get("schedule")
+        if "schedule" in ctl and schedule not in SCHEDULES:
+            c.err(
+                "control.schedule", f"must be one of {', '.join(SCHEDULES)}, got {_kind(schedule)}"
+            )
+            schedule = None
         opts: dict = {}
         if "iterations" in ctl:
             it = c.number(ctl["iterations"], "control.iterations", positive=True, integer=True)
@@ -565,7 +574,13 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
             else:
                 opts.update(ctl["options"])
         if rate is not None and method is not None:
-            control = Control(rate_hz=rate, method=method, options=opts)
+            if schedule == "pipelined" and "iterations" in opts:
+                c.err(
+                    "control.iterations",
+                    "is the lockstep schedule's rounds per tick; the pipelined schedule runs one"
+                    " iteration per tick (drop it, or set control.schedule: lockstep)",
+                )
+            control = Control(rate_hz=rate, method=method, options=opts, schedule=schedule)
 
     simd = top.get("sim")
     if "sim" in top and c.mapping(

@@ -126,6 +126,10 @@ def simulate(
     if show:
         sys.stderr.write("\n")
     extra_arrays, extra_summary = _distributed_metrics(extra_series, rec["u"])
+    if getattr(ctl, "schedule", None) is not None:
+        extra_summary["schedule"] = ctl.schedule
+        if ctl.schedule == "lockstep":
+            extra_summary["iterations_k"] = int(ctl.iterations)
     return Record(
         scenario=scenario.name,
         method=method,

@@ -17,8 +17,8 @@ from cbfmix.bus import InMemoryBus
 from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.distributed.half import HalfSolver
 from cbfmix.core.distributed.view import Observation, robot_view
-from cbfmix.errors import CbfmixError
-from cbfmix.scenario import Scenario, ScenarioError
+from cbfmix.errors import CbfmixError, UsageError
+from cbfmix.scenario import SCHEDULES, Scenario, ScenarioError
 
 SOLVERS: dict[str, Callable[..., object]] = {"half": HalfSolver}
 
@@ -60,12 +60,10 @@ class DistributedController:
             )
         self.scenario = scenario
         self.name = method
-        self.schedule = schedule or getattr(scenario.control, "schedule", None) or "lockstep"
-        if self.schedule not in SCHEDULES:
-            raise CbfmixError(
-                f"unknown schedule {self.schedule!r} (available: {', '.join(SCHEDULES)})"
-            )
         opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
+        rounds = (iterations, opts.get("iterations"), tol, opts.get("tol"))
+        asked = next((v for v in rounds if v is not None), None)
+        self.schedule = resolve_schedule(scenario, method, schedule, iterations=asked)
         self.iterations = int(iterations if iterations is not None else opts.pop("iterations", 10))
         opts.pop("iterations", None)
         self.tol = tol if tol is not None else opts.pop("tol", None)
@@ -178,8 +176,34 @@ class DistributedController:
         return TickOutput(u, status, solve if n else wall, extras)
 
 
-SCHEDULES = ("lockstep", "pipelined")
 PIPELINED: dict[str, Callable[..., object]] = {}
+
+
+def resolve_schedule(
+    scenario: Scenario, method: str, requested: str | None = None, *, iterations: object = None
+) -> str:
+    """The one rule for a distributed method's schedule: the request (``--schedule``), else
+    the scenario's ``control.schedule``, else lockstep when K iterations were asked for (they
+    are the lockstep schedule's rounds per tick), else pipelined where the method has it."""
+    _load_methods()
+    schedule = requested or scenario.control.schedule
+    if schedule is not None and schedule not in SCHEDULES:
+        raise UsageError(f"unknown schedule {schedule!r} (available: {', '.join(SCHEDULES)})")
+    if schedule is None:
+        schedule = "lockstep" if iterations is not None or method not in PIPELINED else "pipelined"
+    if schedule == "pipelined":
+        if method not in PIPELINED:
+            raise UsageError(
+                f"method {method!r} has no pipelined schedule (pipelined: "
+                f"{', '.join(sorted(PIPELINED))}); use --schedule lockstep"
+            )
+        if iterations is not None:
+            raise UsageError(
+                "--iterations/--tol (control.iterations, control.tol) bound the lockstep"
+                " schedule's rounds per tick; the pipelined schedule runs one iteration per"
+                " tick (use --schedule lockstep)"
+            )
+    return schedule
 
 
 class RoundFree:
@@ -197,11 +221,6 @@ class RoundFree:
 
 def build_pipelined(scenario: Scenario, method: str, view, opts: dict):
     """One robot's solver on the pipelined schedule (a scenario error for a bad parameter)."""
-    if method not in PIPELINED:
-        raise CbfmixError(
-            f"method {method!r} has no pipelined schedule"
-            f" (pipelined: {', '.join(sorted(PIPELINED))}; use --schedule lockstep)"
-        )
     try:
         return PIPELINED[method](view, **opts)
     except (ValueError, TypeError) as exc:
@@ -231,4 +250,7 @@ def _load_methods() -> None:
 
         PIPELINED["half"] = lambda view, **o: RoundFree(HalfSolver(view, **o))
         PIPELINED["admm"] = PipelinedAdmm
+        from cbfmix.core.distributed.pipelined_dual import PipelinedDual
+
+        PIPELINED["dual"] = PipelinedDual
         PIPELINED["consensus"] = SOLVERS["consensus"]  # step(): one update per tick by nature

@@ -87,7 +87,7 @@ def active_state(seed):
 def run_frozen(scn, pos, ep, uh, ticks, tol=1e-4, **options):
     """Repeat ticks at a frozen state until the command matches the composite reference."""
     ref = composite_centralized(scn, pos, ep, None, u_human=uh, **options)
-    ctl = DistributedController(scn, "consensus", **options)
+    ctl = DistributedController(scn, "consensus", schedule="lockstep", **options)
     sum_ly = []
     for k in range(ticks):
         out = ctl.tick(k, k / scn.control.rate_hz, pos, ep, uh, None)
@@ -385,7 +385,7 @@ def test_reserve_keeps_slack_and_stays_close_to_the_optimum(k5_centralized):
     scn = load_scenario(K5)
     pos, uh = k5_centralized.p[300], scn.human.script.at(6.0)
     ref = composite_centralized(scn, pos, None, None, u_human=uh)
-    ctl = DistributedController(scn, "consensus")
+    ctl = DistributedController(scn, "consensus", schedule="lockstep")
     for k in range(400):
         out = ctl.tick(k, k / 50, pos, None, uh, None)
     assert np.abs(out.u - ref.u).max() < 0.05
@@ -399,7 +399,13 @@ def test_reserve_keeps_slack_and_stays_close_to_the_optimum(k5_centralized):
 
 @pytest.fixture(scope="module")
 def k5_consensus():
-    return simulate(load_scenario(K5), method="consensus", progress=False, compare_centralized=True)
+    return simulate(
+        load_scenario(K5),
+        method="consensus",
+        schedule="lockstep",
+        progress=False,
+        compare_centralized=True,
+    )
 
 
 def test_k5_huil_closed_loop_has_no_violation(k5_consensus):
@@ -430,7 +436,7 @@ def test_k5_huil_closed_loop_tracks_the_composite_optimum(k5_consensus):
 def test_all_robots_start_at_one_point_error_region(p):
     """S12-R: a_i = 0 exactly at the start (CM only, as in the thesis): no NaN, no violation."""
     scn = k5a_scenario([[0.7, 0.7]] * 5, {"communication": {"radius": 2.0}}, options={"p": p})
-    ctl = DistributedController(scn, "consensus")
+    ctl = DistributedController(scn, "consensus", schedule="lockstep")
     pos = np.array(scn.start, dtype=float)
     u_ref = Mixer(scn).reference(Mixer(scn).nominal(pos), np.zeros(2))
     out = ctl.tick(0, 0.0, pos, None, np.zeros(2), u_ref)
@@ -441,7 +447,7 @@ def test_all_robots_start_at_one_point_error_region(p):
         assert (out.status == Status.OK).all()
     else:  # p = 1 is so conservative that H < 0 here: with a_i = 0 no robot can meet its share
         assert (out.status == Status.RELAXED).all()
-    rec = simulate(scn, method="consensus", progress=False)
+    rec = simulate(scn, method="consensus", schedule="lockstep", progress=False)
     assert rec.summary()["violations"] == 0
     assert np.isfinite(rec.u).all()
 
@@ -453,7 +459,7 @@ def test_robots_far_apart_do_not_overflow():
                        human=False, options={"p": 10.0}, duration=20.0)  # fmt: skip
     sol = composite_centralized(scn, np.array(far), None, None)
     assert np.isfinite(sol.a).all() and np.isfinite(sol.b).all() and np.isfinite(sol.H)
-    rec = simulate(scn, method="consensus", progress=False)
+    rec = simulate(scn, method="consensus", schedule="lockstep", progress=False)
     assert rec.summary()["violations"] == 0
     assert np.isfinite(rec.u).all()
     assert (rec.h[-1] >= 0).all(), "the team has come back inside every barrier"
@@ -466,7 +472,7 @@ def test_missing_y_is_replaced_by_a_conservative_bound():
     """With 30 % loss every robot's (L y)_i is an upper bound of the true one, so the local
     shares still add up to at least the global constraint."""
     scn = load_scenario(K5)
-    ctl = DistributedController(scn, "consensus", drop=0.3, bus_seed=4)
+    ctl = DistributedController(scn, "consensus", schedule="lockstep", drop=0.3, bus_seed=4)
     pos = np.array(scn.start, dtype=float)
     degraded = 0
     k0dt = Params.k0 / scn.control.rate_hz
@@ -509,7 +515,7 @@ def test_messages_of_another_tick_are_ignored():
 
 def test_message_payloads_are_plain_floats_and_options_are_read():
     scn = with_options(load_scenario(K5), p=12.0, k0=2.0, w=0.25, unknown_option="ignored")
-    ctl = DistributedController(scn, "consensus")
+    ctl = DistributedController(scn, "consensus", schedule="lockstep")
     assert (
         ctl.solvers[0].prm.p == 12.0
         and ctl.solvers[0].prm.k0 == 2.0

@@ -111,7 +111,8 @@ class PipelinedEdge:
         self._props: dict[int, dict[int, tuple]] = {}  # owner: sent / partner: held, per tick
         self._ackd: dict[int, int] = {}  # owner: newest proposal tick the partner holds
         self._heard_at: dict[int, int] = {}  # last tick a message of the neighbour arrived
-        self._last_cs: dict[int, list[float]] = {}
+        self._last_cs: dict[int, list[float]] = {}  # this tick's budgets (tests, telemetry)
+        self._last_halves: list[int] = []
 
     def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
         """Tick ``obs.tick``: the command and the messages for the neighbours' next tick."""
@@ -128,7 +129,7 @@ class PipelinedEdge:
         else:
             cs, halves = {}, []
             u, status = np.array(self.u), raw_status
-        self._last_cs = cs
+        self._last_cs, self._last_halves = cs, halves
         self.cmd = (float(u[0]), float(u[1]))
         out = self._messages(k, payload)
         late = sorted(j for j in self.edges if self._heard_at.get(j, -1) < k - 1 and k > 0)
@@ -199,7 +200,8 @@ class PipelinedEdge:
             if self.view.owns(j):
                 cands = [props[t] for t in (k - 1, k - 2) if t in props]
                 shares = [[c for c, _ in self._split(j, p)] for p in cands]
-                if self._ackd.get(j, -1) < k - 2 or not shares:
+                acked = self._ackd.get(j)  # (None: nothing acknowledged yet, even at tick 1)
+                if acked is None or acked < k - 2 or not shares:
                     shares.append(half)
                 cs[j] = [min(col) for col in zip(*shares, strict=True)]
             else:
@@ -301,9 +303,13 @@ class PipelinedAdmm(PipelinedEdge, AdmmSolver):
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = 1.0,
-        lazy: bool = True, **_: object,
+        lazy: bool = True, settle_rounds: int = 1, clamp: bool = False, **_: object,
     ):  # fmt: skip
-        AdmmSolver.__init__(self, view, certify=certify, rho=rho, relax=relax, lazy=lazy)
+        # settle_rounds and clamp belong to the lockstep closing: validated, not used here
+        AdmmSolver.__init__(
+            self, view, certify=certify, rho=rho, relax=relax, lazy=lazy,
+            settle_rounds=settle_rounds, clamp=clamp,
+        )  # fmt: skip
         self._pipe_init()
         self._a = self.relax
         self._dn_done: dict[int, int] = {}  # partner: tick of the down message last used

@@ -54,12 +54,16 @@ class PipelinedDual(PipelinedEdge, DualSolver):
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, normalise: bool = True,
-        nesterov: bool = True, **_: object,
+        nesterov: bool = True, settle_rounds: int = 1, clamp: bool = False, **_: object,
     ):  # fmt: skip
         certify = _flag("certify", certify)
         normalise = _flag("normalise", normalise)
         nesterov = _flag("nesterov", nesterov)
-        DualSolver.__init__(self, view, certify=certify, nesterov=nesterov, normalise=normalise)
+        # settle_rounds and clamp belong to the lockstep closing: validated, not used here
+        DualSolver.__init__(
+            self, view, certify=certify, nesterov=nesterov, normalise=normalise,
+            settle_rounds=settle_rounds, clamp=clamp,
+        )  # fmt: skip
         self._pipe_init()
         self._dn_used: dict[int, int] = {}  # partner: tick of the down message last taken
 

@@ -1,0 +1,193 @@
+"""The pipelined schedule: certification without closing rounds, start-up, loss and delay.
+
+The certification argument (cbfmix/core/distributed/pipelined.py, docs/distributed.md): the two
+budgets of every edge row sum to at most the row's b whatever was lost or late, so wherever
+every robot's certified command is feasible (status not UNCERTIFIED/RELAXED/STOPPED) every row
+of the centralized problem holds. The oracle is the team-wide row builder, not the solvers.
+"""
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from cbfmix.core import barriers as bar
+from cbfmix.core.mixer import Mixer
+from cbfmix.core.rows import RowBuilder
+from cbfmix.core.status import Status
+from cbfmix.errors import UsageError
+from cbfmix.scenario import load_scenario
+from cbfmix.simulate import simulate
+from cbfmix.team import DistributedController, resolve_schedule
+from tests.helpers import random_team
+
+FAILED = (Status.UNCERTIFIED, Status.RELAXED, Status.STOPPED)
+SCENARIOS = "config/scenarios"
+
+
+def _run_ticks(scn, p, extra, ticks, *, drop=0.0, delay=0.0, seed=0, method="admm"):
+    """Closed loop on a random team (Euler steps of one period), checking every tick."""
+    ctl = DistributedController(
+        scn, method, schedule="pipelined", drop=drop, delay=delay, bus_seed=seed
+    )
+    mix = Mixer(scn)
+    rows_of = RowBuilder(scn)
+    uh = np.zeros(2) if scn.human is not None else None
+    dt = 1.0 / scn.control.rate_hz
+    p = p.copy()
+    for k in range(ticks):
+        u_ref = mix.reference(mix.nominal(p), uh)
+        out = ctl.tick(k, k * dt, p, extra, uh, u_ref)
+        yield k, ctl, p.copy(), out, rows_of.build(p, extra)
+        p = p + dt * out.u
+
+
+def _budget_excess(ctl) -> float:
+    """Largest c_owner + c_partner - b over the edge rows of this tick (<= 0: sound)."""
+    worst = -np.inf
+    for s in ctl.solvers:
+        for j, rows in s.edges.items():
+            if not s.view.owns(j):
+                continue
+            other = ctl.solvers[j]
+            assert s.id in other.edges, "both endpoints see the same active rows"
+            for r, c_own, c_other in zip(rows, s._last_cs[j], other._last_cs[s.id], strict=True):
+                worst = max(worst, c_own + c_other - r.b)
+    return worst
+
+
+@settings(
+    max_examples=40, deadline=None, derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)  # fmt: skip
+@given(
+    seed=st.integers(0, 10_000),
+    drop=st.sampled_from([0.0, 0.1, 0.3, 0.6]),
+    delay=st.sampled_from([0.0, 0.2, 0.5]),
+)
+def test_budgets_never_exceed_the_row_and_feasible_robots_keep_every_row(seed, drop, delay):
+    scn, p, _, extra = random_team(seed, 2, 10)
+    for _k, ctl, _p, out, rows in _run_ticks(scn, p, extra, 6, drop=drop, delay=delay, seed=seed):
+        assert _budget_excess(ctl) <= 1e-9 * (1.0 + np.abs(rows.b).max(initial=0.0))
+        lhs = rows.lhs(out.u)
+        pair = (rows.family == bar.CM) | (rows.family == bar.OA)
+        ok = ~np.isin(out.status, FAILED)
+        both_ok = ok[rows.i] & np.where(rows.j >= 0, ok[np.maximum(rows.j, 0)], True)
+        # every row of robots whose certified command was feasible holds (continuous time)
+        sel = pair & both_ok
+        scale = 1.0 + np.abs(rows.b[sel])
+        assert (lhs[sel] >= -1e-6 * scale).all(), f"min row {lhs[sel].min(initial=0):.2e}"
+
+
+def test_the_first_tick_is_the_half_split_and_safe_on_every_shipped_scenario():
+    """No messages at tick 0: both endpoints take b/2, so every pair row holds at once (also
+    the rows that start at h = 0)."""
+    from pathlib import Path
+
+    for path in sorted(Path(SCENARIOS).glob("*.yaml")):
+        scn = load_scenario(path)
+        ctl = DistributedController(scn, "admm", schedule="pipelined")
+        mix = Mixer(scn)
+        p = np.array(scn.start, dtype=float)
+        ep = None
+        if scn.extras:
+            ep = np.array([e.start for e in scn.extras], dtype=float)
+        uh = scn.human.script.at(0.0) if scn.human is not None else None
+        u_ref = mix.reference(mix.nominal(p), uh)
+        out = ctl.tick(0, 0.0, p, ep, uh, u_ref)
+        rows = RowBuilder(scn).build(p, ep)
+        lhs = rows.lhs(out.u)
+        pair = (rows.family == bar.CM) | (rows.family == bar.OA)
+        inside = rows.h >= 0.0
+        ok = ~np.isin(out.status, FAILED)
+        both = ok[rows.i] & ok[np.maximum(rows.j, 0)]
+        sel = pair & inside & both
+        assert (lhs[sel] >= -1e-7 * (1 + np.abs(rows.b[sel]))).all(), path.name
+        for s in ctl.solvers:
+            for j, rows_j in s.edges.items():
+                np.testing.assert_allclose(s._last_cs[j], [0.5 * r.b for r in rows_j])
+
+
+def test_a_lost_proposal_makes_the_partner_take_the_half_split_and_the_owner_hedge():
+    """Drop everything after tick 2: the partner falls back to b/2 two ticks later (DEGRADED),
+    while the owner, whose acknowledgement is old, includes the half split in its hedge."""
+    scn = load_scenario(f"{SCENARIOS}/k5_huil.yaml")
+    ctl = DistributedController(scn, "admm", schedule="pipelined")
+    mix = Mixer(scn)
+    p = np.array(scn.start, dtype=float)
+    uh = scn.human.script.at(0.0)
+    statuses = []
+    for k in range(8):
+        if k == 3:
+            ctl.bus.drop = 0.999999  # (the bus wants a probability below 1)
+        out = ctl.tick(k, k / 50, p, None, uh, mix.reference(mix.nominal(p), uh))
+        assert _budget_excess(ctl) <= 1e-12
+        statuses.append(out.status.copy())
+        p = p + out.u / 50
+        if k == 7:
+            partners = [s for s in ctl.solvers if s._others]
+            assert partners
+            for s in partners:  # the newest proposal held is of tick 2 (k - 5): half split
+                assert s._last_halves == sorted(s._others)
+            owners = [s for s in ctl.solvers if s._owned]
+            for s in owners:  # the last acknowledgement is old: the hedge includes b/2
+                assert all(s._ackd.get(j, -1) < k - 2 for j in s._owned)
+    assert not (statuses[2] == Status.DEGRADED).any(), "nothing lost yet"
+    fallen = statuses[7][[s.id for s in partners]]
+    assert np.isin(fallen, (Status.DEGRADED, Status.UNCERTIFIED)).all(), "never silent"
+
+
+def test_a_delayed_message_is_used_a_tick_later_and_the_split_stays_sound():
+    scn, p, _, extra = random_team(11, 6, 10)
+    seen_degraded = False
+    for _k, ctl, _p, out, _rows in _run_ticks(scn, p, extra, 30, delay=0.5, seed=3):
+        assert _budget_excess(ctl) <= 1e-9
+        seen_degraded |= bool((out.status == Status.DEGRADED).any())
+    assert seen_degraded, "late messages are reported"
+
+
+@pytest.mark.parametrize(
+    "name", ["k5_huil", "s6_sml_k5_huil", "s7_sml_k5_wedge", "s8_sml_k5_extra", "s9_k3_huil"]
+)
+def test_pipelined_admm_closed_loop_is_safe_and_tracks_the_centralized_qp(name):
+    scn = load_scenario(f"{SCENARIOS}/{name}.yaml")
+    rec = simulate(
+        scn, method="admm", schedule="pipelined", compare_centralized=True, progress=False
+    )
+    assert rec.verdict().violations == 0
+    gap = np.linalg.norm(rec.u - rec.extra_arrays["u_central"], axis=2).max(axis=1)
+    assert np.median(gap) <= 0.01, "the issue's aim: p50 gap <= 0.01 m/s"
+    assert (rec.extra_arrays["iterations"] == 1).all(), "one iteration per tick"
+    per_tick = rec.extra_arrays["messages"]
+    assert per_tick.max() <= 2 * len(scn.edges), "one message per edge end per tick"
+
+
+def test_pipelined_consensus_keeps_the_composite_split():
+    """The y a peer sends after its step is the y_j it uses next tick: sum_i (Ly)_i = 0 when
+    nothing is lost, and >= 0 (conservative) under loss."""
+    scn = load_scenario(f"{SCENARIOS}/k5_huil.yaml")
+    for drop in (0.0, 0.3):
+        ctl = DistributedController(scn, "consensus", schedule="pipelined", drop=drop, bus_seed=1)
+        mix = Mixer(scn)
+        p = np.array(scn.start, dtype=float)
+        for k in range(60):
+            uh = scn.human.script.at(k / 50)
+            out = ctl.tick(k, k / 50, p, None, uh, mix.reference(mix.nominal(p), uh))
+            total = sum(s.Ly for s in ctl.solvers)
+            if drop == 0.0:
+                assert abs(total) <= 1e-9
+            else:
+                assert total >= -1e-9
+            p = p + out.u / 50
+
+
+def test_the_schedule_rule():
+    scn = load_scenario(f"{SCENARIOS}/k5_huil.yaml")
+    assert resolve_schedule(scn, "admm") == "pipelined"
+    assert resolve_schedule(scn, "consensus") == "pipelined"
+    assert resolve_schedule(scn, "admm", iterations=5) == "lockstep", "K rounds mean lockstep"
+    assert resolve_schedule(scn, "admm", "lockstep") == "lockstep"
+    with pytest.raises(UsageError, match="lockstep"):
+        resolve_schedule(scn, "admm", "pipelined", iterations=5)
+    with pytest.raises(UsageError, match="schedule"):
+        resolve_schedule(scn, "admm", "sideways")
