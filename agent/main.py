@@ -64,7 +64,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="distributed method (default: the scenario's if distributed, else admm)",
     )
-    p.add_argument("--iterations", type=int, default=None, help="dual/admm: rounds per tick (K)")
+    p.add_argument(
+        "--schedule",
+        choices=("pipelined", "lockstep"),
+        default=None,
+        help="pipelined: one solver exchange per tick, never waiting for a message of this tick;"
+        " lockstep: K rounds per tick (default: the scenario's control.schedule, else lockstep"
+        " with --iterations, else pipelined where the method has it)",
+    )
+    p.add_argument(
+        "--iterations", type=int, default=None, help="dual/admm, lockstep: rounds per tick (K)"
+    )
     p.add_argument(
         "--round-timeout",
         type=float,
@@ -113,6 +123,7 @@ def build_node(args: argparse.Namespace, scenario=None) -> AgentNode:
         args.robot,
         method=args.method,
         iterations=args.iterations,
+        schedule=getattr(args, "schedule", None),
         round_timeout=args.round_timeout,
         pose_timeout=args.pose_timeout,
         state_timeout=args.state_timeout,

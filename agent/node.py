@@ -54,6 +54,8 @@ DEFAULT_HUMAN_TIMEOUT = 0.5  # [s] (receive time) a human command older than thi
 MIN_SLOT = 0.25  # a solver step always gets at least this fraction of --round-timeout
 MAX_SLOTS = 2.0  # ... and at most this many
 EARLY_TICKS = 50  # messages for ticks further ahead of the newest clock are refused ("early")
+FRAMES_KEPT = 8  # pipelined: poses kept per robot, by stamp
+PIPE_KEEP = 8  # pipelined: solver messages of ticks older than k - PIPE_KEEP are "late"
 SKIP = "skip"  # solver-key notice "I run no (more) rounds this tick", sent with round SKIP_ROUND
 SKIP_ROUND = 2**31 - 1
 OUTPUT = list[tuple[str, bytes]]
@@ -119,11 +121,18 @@ class AgentNode:
         pose_timeout: float = DEFAULT_POSE_TIMEOUT,
         state_timeout: float | None = None,
         human_timeout: float = DEFAULT_HUMAN_TIMEOUT,
+        schedule: str | None = None,
         keys: Keys | None = None,
         clock: Callable[[], float] = time.perf_counter,
         **options: object,
     ):
-        from cbfmix.team import SOLVERS, _load_methods, build_solver
+        from cbfmix.team import (
+            SOLVERS,
+            _load_methods,
+            build_pipelined,
+            build_solver,
+            resolve_schedule,
+        )
 
         if not 1 <= robot <= scenario.n:
             raise CbfmixError(
@@ -145,18 +154,26 @@ class AgentNode:
         self.period = 1.0 / float(scenario.control.rate_hz)
         # solver options exactly as DistributedController builds them
         opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
+        asked = iterations if iterations is not None else opts.get("iterations")
+        self.schedule = resolve_schedule(scenario, method, schedule, iterations=asked)
+        self.pipelined = self.schedule == "pipelined"
         self.iterations = int(iterations if iterations is not None else opts.pop("iterations", 10))
         opts.pop("iterations", None)
         opts.pop("tol", None)  # a global residual test needs the whole team: not in an agent
         if self.iterations < 0:
             raise CbfmixError(f"agent: --iterations must be >= 0, got {self.iterations}")
         self.view = robot_view(scenario, self.i, **opts)
-        self.solver = build_solver(scenario, method, self.view, opts)
-        phases = int(getattr(self.solver, "phases", 0))
-        closings = int(getattr(self.solver, "closings", 1))
-        self.plan = (["round"] * (phases * self.iterations) if phases else []) + (
-            ["closing"] * closings + ["finish"]
-        )
+        if self.pipelined:
+            self.iterations = 1
+            self.solver = build_pipelined(scenario, method, self.view, opts)
+            self.plan = ["step"]
+        else:
+            self.solver = build_solver(scenario, method, self.view, opts)
+            phases = int(getattr(self.solver, "phases", 0))
+            closings = int(getattr(self.solver, "closings", 1))
+            self.plan = (["round"] * (phases * self.iterations) if phases else []) + (
+                ["closing"] * closings + ["finish"]
+            )
         self._expected_fn = getattr(self.solver, "expected_senders", None)
         # a solver that declares it handles a missing coupling neighbour conservatively itself
         # gets the observation without it; every other one makes the robot stop (DEGRADED)
@@ -193,6 +210,9 @@ class AgentNode:
         # newest state per neighbour, whatever its tick: (tick, x, y, pose stamp), for the
         # robust half split when a coupling neighbour's state of this tick is missing
         self.last_state: dict[int, tuple[int, float, float, float]] = {}
+        # pipelined: the last FRAMES_KEPT poses per stamp, own and neighbours'
+        self.own_poses: dict[float, dict] = {}
+        self.nb_pose: dict[int, dict[float, tuple[float, float]]] = {}
         # two mocap samples may each be off by 4 standard deviations
         self.pos_allowance = 8.0 * float(scenario.mocap.get("noise_std", 0.0) or 0.0)
         self._half_qp = LocalQP(self.view.max_speed)
@@ -242,7 +262,9 @@ class AgentNode:
         subs = [k.clock(), k.pose(self.rid), k.solver("*", self.rid)]
         if wildcard_states is None:
             wildcard_states = len(self.peers) > max(8, self.scenario.n // 2)
-        if wildcard_states:
+        if self.pipelined:  # the neighbours' positions come from the same mocap frame
+            subs += [k.pose("*")] if wildcard_states else [k.pose(j + 1) for j in self.peers]
+        elif wildcard_states:
             subs.append(k.state("*"))
         else:
             subs += [k.state(j + 1) for j in self.peers]
@@ -254,9 +276,8 @@ class AgentNode:
 
     def publications(self) -> list[str]:
         k = self.keys
-        return [self._k_cmd, self._k_state, self._k_tel] + [
-            k.solver(self.rid, j + 1) for j in self.peers
-        ]
+        own = [self._k_cmd, self._k_tel] + ([] if self.pipelined else [self._k_state])
+        return own + [k.solver(self.rid, j + 1) for j in self.peers]
 
     # ------------------------------------------------------------------ inputs
 
@@ -275,7 +296,20 @@ class AgentNode:
 
     def _on_pose(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
         if ids[0] != self.rid:
-            raise ProtocolError("not mine", f"pose of robot {ids[0]}")
+            j = ids[0] - 1
+            if not self.pipelined:
+                raise ProtocolError("not mine", f"pose of robot {ids[0]}")
+            if j not in self._peer_set:
+                return  # a wildcard subscription sees every robot: not an error, not ours
+            stamp = float(msg["stamp"])
+            old = self.last_state.get(j)
+            if old is None or stamp > old[3]:
+                self.last_state[j] = (-1, float(msg["x"]), float(msg["y"]), stamp)
+            hist = self.nb_pose.setdefault(j, {})
+            hist[stamp] = (float(msg["x"]), float(msg["y"]))
+            while len(hist) > FRAMES_KEPT:
+                del hist[min(hist)]
+            return
         wall = msg.get("wall")
         ok_wall = (
             isinstance(wall, (int, float)) and not isinstance(wall, bool) and math.isfinite(wall)
@@ -287,12 +321,22 @@ class AgentNode:
             "stamp": float(msg["stamp"]),
             "wall": float(wall) if ok_wall else None,
         }
+        if self.pipelined:
+            self.own_poses[self.pose["stamp"]] = self.pose
+            while len(self.own_poses) > FRAMES_KEPT:
+                del self.own_poses[min(self.own_poses)]
 
     def _on_clock(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
         if msg["tick"] < 0:
             raise ProtocolError("bad field", "tick")
         if self.clock is None or msg["tick"] > self.clock["tick"]:
-            self.clock = {"tick": int(msg["tick"]), "stamp": float(msg["stamp"])}
+            ps = msg.get("pose_stamp")  # the frame of this tick (extra field, mocap bridge)
+            ok = isinstance(ps, (int, float)) and not isinstance(ps, bool) and math.isfinite(ps)
+            self.clock = {
+                "tick": int(msg["tick"]),
+                "stamp": float(msg["stamp"]),
+                "pose_stamp": float(ps) if ok else None,
+            }
             self.clock_recv = now
 
     def _on_human(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
@@ -337,7 +381,12 @@ class AgentNode:
         tick, rnd = int(msg["tick"]), int(msg["round"])
         if rnd < 0:
             raise ProtocolError("bad field", "round")
-        self._tick_window(tick, closed=(tick == self.k and self.phase == IDLE))
+        if self.pipelined:  # messages of earlier ticks are what a pipelined step consumes
+            if tick < self.k - PIPE_KEEP:
+                raise ProtocolError("late")
+            self._tick_window(max(tick, self.k), closed=False)
+        else:
+            self._tick_window(tick, closed=(tick == self.k and self.phase == IDLE))
         if msg["kind"] == SKIP:  # the sender is out of this tick's rounds: do not wait for it
             self.progress[j] = max(self.progress.get(j, (-1, -1)), (tick, SKIP_ROUND))
             return
@@ -420,10 +469,14 @@ class AgentNode:
         self.late_senders: set[int] = set()
         self.missing = []
         self.obs = None
-        for store in (self.states, self.msgs):
+        for store in (self.states,) if self.pipelined else (self.states, self.msgs):
             for t in [t for t in store if t < k]:
                 del store[t]
+        for t in [t for t in self.msgs if t < k - PIPE_KEEP]:
+            del self.msgs[t]
         pose = self.pose
+        if self.pipelined and c.get("pose_stamp") in self.own_poses:
+            pose = self.own_poses[c["pose_stamp"]]  # the tick's frame, as every neighbour
         if pose is None or self.stamp - pose["stamp"] > self.pose_timeout:
             return self._finish(now, Status.STALE, None, why="own pose stale")
         self.extra_p = None
@@ -435,9 +488,12 @@ class AgentNode:
         self.p = np.array([pose["x"], pose["y"]])
         self.pose_used = pose
         self.phase = STATES
-        self._state_sent = True
         self._deadline = now + self.state_timeout
         self._wait_from = now
+        if self.pipelined:
+            self._state_sent = False
+            return self._after_states(now) if self._states_complete() else []
+        self._state_sent = True
         return [
             (
                 self._k_state,
@@ -454,12 +510,21 @@ class AgentNode:
         ]
 
     def _states_complete(self) -> bool:
+        if self.pipelined:
+            return all(j in self._frame() for j in self.peers)
         got = self.states.get(self.k)
         return len(self.peers) == 0 or (got is not None and len(got) == len(self.peers))
 
+    def _frame(self) -> dict[int, tuple[float, float]]:
+        """Pipelined: the neighbours' positions of the own pose's frame (the same stamp)."""
+        if self.pose_used is None:
+            return {}
+        t = self.pose_used["stamp"]
+        return {j: hist[t] for j, hist in self.nb_pose.items() if t in hist}
+
     def _after_states(self, now: float) -> OUTPUT:
         self.waits.append(now - self._wait_from)
-        got = self.states.get(self.k, {})
+        got = self._frame() if self.pipelined else self.states.get(self.k, {})
         self.missing = [j for j in self.peers if j not in got]
         u_h = None
         if self.view.is_human:
@@ -476,6 +541,8 @@ class AgentNode:
         )
         if any(j in self.coupling for j in self.missing) and not self.partial_ok:
             return self._sit_out(now)
+        if self.pipelined:
+            return self._pipelined_step(now)
         self.step_no = 0
         self._rounds_t0 = now
         out = self._solver_call(now, lambda: self.solver.begin(self.obs))
@@ -484,6 +551,18 @@ class AgentNode:
         self.phase = STEPS
         self._enter_step(now)
         return self._messages(out)
+
+    def _pipelined_step(self, now: float) -> OUTPUT:
+        """One solver call on the messages of earlier ticks; the command first, then one
+        message per neighbour for its next tick."""
+        inbox: list[Message] = []
+        for t in sorted(t for t in self.msgs if t < self.k):
+            inbox += self.msgs.pop(t)
+        got = self._solver_call(now, lambda: self.solver.step(self.obs, inbox))
+        if got is None:
+            return self._finish(now, Status.STOPPED, None, why=self._error)
+        res, out = got
+        return self._finish(now, int(res.status), res) + self._messages(out)
 
     def _enter_step(self, now: float) -> None:
         exp = None
@@ -718,6 +797,7 @@ class AgentNode:
             skipped=self.skipped,
             errors=self.errors,
             method=self.method,
+            schedule=self.schedule,
         )
         if self.on_telemetry is not None:
             self.on_telemetry(fields)  # e.g. the agent's Rerun logger (it only takes the dict)

@@ -61,6 +61,7 @@ class Out:
     y: float = 0.0
     yaw: float = 0.0
     frame: int = 0  # mocap sample number (gaps = dropouts); for clock messages the tick
+    pose_stamp: float | None = None  # clock: stamp of the newest frame published before it
 
 
 def _index(t: float, rate: float) -> int:
@@ -89,6 +90,7 @@ class PoseBridge:
         self._last_capture_wall = -math.inf
         self._last_tick = -1
         self._held: deque[tuple[float, list[Out]]] = deque()  # (release stamp, messages)
+        self._pose_stamp: float | None = None  # stamp of the newest frame published
 
     @property
     def last_tick(self) -> int:
@@ -140,10 +142,16 @@ class PoseBridge:
             out.extend(self._capture(f, idx))
         while self._held and self._held[0][0] <= t + EPS:
             out.extend(self._held.popleft()[1])
+        for o in out:
+            self._pose_stamp = o.stamp
         tick = _index(t, self.control_rate)
         if tick > self._last_tick:
             if self._last_tick >= 0:
                 self.skipped_ticks += tick - self._last_tick - 1
             self._last_tick = tick
-            out.append(Out("clock", tick, tick / self.control_rate, frame=tick))
+            out.append(
+                Out(
+                    "clock", tick, tick / self.control_rate, frame=tick, pose_stamp=self._pose_stamp
+                )
+            )
         return out

@@ -98,6 +98,9 @@ def run(args: argparse.Namespace) -> int:
                             stamp=o.stamp,
                             tick=o.index,
                             wall=time.time(),
+                            # the frame this tick's poses come from: agents on the pipelined
+                            # schedule evaluate shared rows at it, both ends alike
+                            **({} if o.pose_stamp is None else {"pose_stamp": o.pose_stamp}),
                         )
                     elif o.kind == "pose":
                         key = ("pose", o.index)

@@ -147,6 +147,52 @@ def of(out, kind_suffix: str) -> list[dict]:
 
 
 @pytest.mark.parametrize("method", METHODS)
+def test_pipelined_nodes_over_a_fake_network_equal_the_in_process_controller(k5, method):
+    """The pipelined schedule: neighbours' positions from the mocap frame (no state messages),
+    one solver call and one message per neighbour per tick, used at the next tick; the agents
+    compute exactly what the in-memory team computes, bit for bit."""
+    nodes = [AgentNode(k5, i + 1, method=method, schedule="pipelined") for i in range(k5.n)]
+    assert all(n.schedule == "pipelined" for n in nodes)
+    assert not any("/state" in e for n in nodes for e in n.subscriptions() + n.publications())
+    net = FakeNet(nodes)
+    ctl = DistributedController(k5, method, schedule="pipelined")
+    now = 0.0
+    for k in range(12):
+        p = team_positions(k5, k)
+        for n in nodes:
+            net.send(*pose_msg(n.rid, k, *p[n.i]), now)
+        net.send(*human_msg(5, k, U_HUMAN(k)), now)
+        net.send(*clock_msg(k), now)
+        now = net.run(now, lambda k=k: len(net.cmds(k)) == k5.n)
+        cmds = net.cmds(k)
+        ref = ctl.tick(k, k / RATE, p, None, U_HUMAN(k), None)
+        u = np.array([[cmds[i]["vx"], cmds[i]["vy"]] for i in range(1, k5.n + 1)])
+        np.testing.assert_array_equal(u, ref.u)
+        assert [cmds[i]["status"] for i in range(1, k5.n + 1)] == ref.status.tolist()
+    solver_msgs = [m for key, m in net.seen if key.endswith("/solver")]
+    ticks = {m["tick"] for m in solver_msgs}
+    assert all(m["round"] == 0 for m in solver_msgs), "no rounds inside a tick"
+    if method != "half":
+        assert ticks == set(range(12))
+
+
+def test_a_pipelined_node_uses_the_frame_the_clock_names(k5):
+    """With poses of two frames in, the clock's pose_stamp picks the frame both ends of an
+    edge evaluate (the mocap bridge sends it); a neighbour without that frame is missing."""
+    node = AgentNode(k5, 2, method="admm", schedule="pipelined", state_timeout=0.0)
+    p = team_positions(k5, 0)
+    for t, dx in ((0.0, 0.0), (0.01, 0.5)):
+        for rid in range(1, 6):
+            node.ingest(*pose_msg(rid, 0, p[rid - 1, 0] + dx, p[rid - 1, 1], stamp=t), 0.0)
+    key, payload = KEYS.clock(), encode("clock", id=0, seq=0, stamp=0.0, tick=0, pose_stamp=0.0)
+    node.ingest(key, payload, 0.0)
+    out = drain(node, 0.0)
+    assert node.obs is not None and node.obs.p[0] == p[1, 0], "the named frame, not the newest"
+    assert all(node.obs.neighbours[j][0] == p[j, 0] for j in node.obs.neighbours)
+    assert of(out, "/cmd")[0]["status"] not in (Status.STALE, Status.DEGRADED), "all found"
+
+
+@pytest.mark.parametrize("method", METHODS)
 def test_node_team_over_a_fake_network_equals_the_in_process_controller(k5, method):
     nodes = [AgentNode(k5, i + 1, method=method, iterations=ITER) for i in range(k5.n)]
     net = FakeNet(nodes)
@@ -168,7 +214,7 @@ def test_node_team_over_a_fake_network_equals_the_in_process_controller(k5, meth
 
 
 def test_node_with_scripted_neighbours_equals_the_in_process_half_split(k5):
-    node = AgentNode(k5, 2, method="half")
+    node = AgentNode(k5, 2, method="half", schedule="lockstep")
     ctl = DistributedController(k5, "half")
     assert node.peers == (0, 2, 3, 4) and node.coupling == {0, 2, 3, 4}
     for k in range(5):
@@ -209,7 +255,7 @@ def test_node_with_scripted_neighbours_equals_the_in_process_half_split(k5):
 
 
 def test_node_human_robot_uses_the_fresh_human_command_and_zero_once_it_is_old(k5):
-    node = AgentNode(k5, 5, method="half", human_timeout=0.5)
+    node = AgentNode(k5, 5, method="half", schedule="lockstep", human_timeout=0.5)
     ctl = DistributedController(k5, "half")
     p = team_positions(k5, 0)
     for k, (recv, expect_h) in enumerate([(0.0, U_HUMAN(0)), (None, np.zeros(2))]):
@@ -228,7 +274,7 @@ def test_node_human_robot_uses_the_fresh_human_command_and_zero_once_it_is_old(k
 
 
 def test_node_stale_or_missing_own_pose_commands_zero_with_status_stale(k5):
-    node = AgentNode(k5, 2, method="half", pose_timeout=0.2)
+    node = AgentNode(k5, 2, method="half", schedule="lockstep", pose_timeout=0.2)
     node.ingest(*clock_msg(0), 0.0)
     out = drain(node, 0.0)
     assert of(out, "/state") == [], "no state is published from no pose"
@@ -333,7 +379,7 @@ def test_node_formation_only_neighbour_missing_loses_its_term_but_keeps_moving()
             "sim": {"rate_hz": 100, "duration_s": 1},
         }
     )
-    node = AgentNode(scn, 2, method="half", state_timeout=0.004)
+    node = AgentNode(scn, 2, method="half", schedule="lockstep", state_timeout=0.004)
     assert node.coupling == frozenset() and node.peers == (0, 2)
     node.ingest(*pose_msg(2, 0, 2.0, 0.0), 0.0)
     node.ingest(*clock_msg(0), 0.0)
@@ -416,7 +462,7 @@ def test_node_round_waits_for_expected_senders_then_proceeds_at_the_deadline(k5,
 
 
 def test_node_jumps_to_the_newest_clock_and_ignores_older_ones(k5):
-    node = AgentNode(k5, 2, method="half", state_timeout=0.0)
+    node = AgentNode(k5, 2, method="half", schedule="lockstep", state_timeout=0.0)
     node.ingest(*pose_msg(2, 0, 0.0, 0.0, stamp=0.1), 0.0)
     for k in (3, 4, 5):
         node.ingest(*clock_msg(k, stamp=0.1), 0.0)
@@ -442,7 +488,7 @@ def test_node_stops_the_robot_when_the_clock_stops_and_on_shutdown(k5):
             "sim": {"rate_hz": 100, "duration_s": 1},
         }
     )
-    node = AgentNode(scn, 1, method="half", pose_timeout=0.2)
+    node = AgentNode(scn, 1, method="half", schedule="lockstep", pose_timeout=0.2)
     node.ingest(*pose_msg(1, 0, 0.0, 0.0), 0.0)
     node.ingest(*clock_msg(0), 0.0)
     node.ingest(*state_msg(2, 0, 5.0, 0.0), 0.0)
@@ -578,8 +624,8 @@ def malformed(k: int) -> list[tuple[str, bytes, str]]:
 
 
 def test_node_drops_and_counts_malformed_payloads_and_its_command_does_not_change(k5):
-    clean = AgentNode(k5, 2, method="half")
-    dirty = AgentNode(k5, 2, method="half")
+    clean = AgentNode(k5, 2, method="half", schedule="lockstep")
+    dirty = AgentNode(k5, 2, method="half", schedule="lockstep")
     expected: dict[str, int] = {}
     for k in range(3):
         p = team_positions(k5, k)
@@ -676,6 +722,7 @@ class Agents:
         self.items: list[tuple[ZenohAgent, threading.Thread]] = []
 
     def start(self, scn, rid: int, **kw) -> ZenohAgent:
+        kw.setdefault("schedule", "lockstep")  # these tests check the lockstep protocol
         agent = ZenohAgent(AgentNode(scn, rid, **kw), connect_cfg(self.hub.endpoint))
         t = threading.Thread(target=agent.serve, name=f"agent-{rid}", daemon=True)
         t.start()
@@ -858,6 +905,8 @@ def test_agent_process_fails_safe_and_exits_0_within_2_s_of_sigterm(
             "2",
             "--method",
             "half",
+            "--schedule",
+            "lockstep",
             "--state-timeout",
             "2",
             "--connect",
