@@ -3,7 +3,8 @@
     python benchmarks/bench_distributed.py            # the thesis scenarios + the 21-robot tree
     python benchmarks/bench_distributed.py --quick    # SML K5 HuIL only, 10 s
 
-For every scenario and method x K: the gap |u - u_central| (max and p50 over ticks of the
+For every scenario and method x schedule (pipelined: one exchange per tick; lockstep: K
+rounds per tick): the gap |u - u_central| (max and p50 over ticks of the
 largest per-robot gap; the centralized QP is solved at the same state on the side, never
 applied), iterations per tick, messages and bytes each robot sends per tick, violations,
 fallback robot-ticks, and compute time per robot per tick (the solver's own calls, timed per
@@ -35,14 +36,19 @@ SCENARIOS = {
     "s9_k3_huil": "K3 HuIL (S9)",
     "s13b_k21_tree": "21-robot tree (S13b)",
 }
-RUNS = [("half", None), ("consensus", None)] + [
-    (m, k) for m in ("dual", "admm") for k in (1, 3, 10)
-]
+# (method, schedule, K): the pipelined schedule (one exchange per tick) next to lockstep K rounds
+RUNS = [("half", "lockstep", None)] + [
+    (m, "pipelined", None) for m in ("consensus", "dual", "admm")
+] + [("consensus", "lockstep", None)] + [
+    (m, "lockstep", k) for m in ("dual", "admm") for k in (1, 3, 10)
+]  # fmt: skip
 
 
-def run_one(path: Path, method: str, k: int | None, duration: float, drop: float) -> dict:
+def run_one(
+    path: Path, method: str, schedule: str, k: int | None, duration: float, drop: float
+) -> dict:
     scn = load_scenario(path)
-    opts = {"compare_centralized": True, "drop": drop}
+    opts = {"compare_centralized": True, "drop": drop, "schedule": schedule}
     if k is not None:
         opts["iterations"] = k
     t0 = time.perf_counter()
@@ -53,6 +59,7 @@ def run_one(path: Path, method: str, k: int | None, duration: float, drop: float
     return {
         "gap_max": float(gap.max()),
         "gap_p50": float(np.median(gap)),
+        "gap_p90": float(np.percentile(gap, 90)),
         "iters": s["iterations"]["p50"],
         "msgs": s["messages_per_tick"],
         "bytes": s["bytes_per_tick"],
@@ -92,19 +99,19 @@ def main(argv: list[str] | None = None) -> int:
     )
     print()
     print(
-        "| scenario | method | K | gap max | gap p50 | iters p50 | msgs/robot/tick p50 (max) "
-        "| bytes/robot/tick p50 (max) | violations | fallbacks "
+        "| scenario | method | schedule | K | gap max | gap p50 | gap p90 | iters p50 "
+        "| msgs/robot/tick p50 (max) | bytes/robot/tick p50 (max) | violations | fallbacks "
         "| compute/robot/tick p50 (p99) [us] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in names:
         path = ROOT / "config" / "scenarios" / f"{name}.yaml"
         label = SCENARIOS.get(name, name)
-        for method, k in RUNS:
-            r = run_one(path, method, k, duration, args.drop)
+        for method, schedule, k in RUNS:
+            r = run_one(path, method, schedule, k, duration, args.drop)
             print(
-                f"| {label} | {method} | {k if k is not None else '-'} "
-                f"| {r['gap_max']:.2e} | {r['gap_p50']:.1e} "
+                f"| {label} | {method} | {schedule} | {k if k is not None else '-'} "
+                f"| {r['gap_max']:.2e} | {r['gap_p50']:.1e} | {r['gap_p90']:.1e} "
                 f"| {r['iters']:.0f} | {r['msgs']['p50']:.0f} ({r['msgs']['max']:.0f}) "
                 f"| {r['bytes']['p50']:.0f} ({r['bytes']['max']:.0f}) "
                 f"| {r['violations']} | {r['fallbacks']} "
