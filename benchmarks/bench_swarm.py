@@ -4,6 +4,7 @@
     python benchmarks/bench_swarm.py --quick       # N = 5 only, shorter runs
     python benchmarks/bench_swarm.py --cases k5 tree21 --methods admm --duration 10
     python benchmarks/bench_swarm.py --json out.json   # also keep the raw summaries
+    python benchmarks/bench_swarm.py --zenoh-mode peer # the processes' Zenoh topology
 
 Each row is one ``cbfmix swarm SCENARIO --method M [--iterations 5] --duration D --record
 TMP`` run as a subprocess (router, simulator, mocap bridge, operator, N agents, all separate
@@ -129,9 +130,15 @@ def machine() -> str:
 
 
 def run_case(
-    scen: Path, method: str, duration: float, tmp: Path, env: dict, timeout: float
+    scen: Path,
+    method: str,
+    duration: float,
+    tmp: Path,
+    env: dict,
+    timeout: float,
+    zenoh_mode: str = "auto",
 ) -> dict:
-    rec = tmp / f"{scen.stem}-{method}"
+    rec = tmp / f"{scen.stem}-{method}-{zenoh_mode}"
     cmd = [
         sys.executable,
         "-m",
@@ -146,6 +153,8 @@ def run_case(
         "--quiet",
         "--startup-timeout",
         str(timeout),
+        "--zenoh-mode",
+        zenoh_mode,
     ]
     t0 = time.monotonic()
     load0 = os.getloadavg()[0]
@@ -217,6 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--startup-timeout", type=float, default=300.0)
     ap.add_argument("--json", type=Path, default=None, help="also write the raw summaries here")
+    ap.add_argument(
+        "--zenoh-mode",
+        choices=("auto", "neighbours", "client", "peer"),
+        default="auto",
+        help="passed to cbfmix swarm (default auto: agents linked to their graph neighbours)",
+    )
     args = ap.parse_args(argv)
     cases = args.cases or (["k5"] if args.quick else list(CASES))
     duration = args.duration or (5.0 if args.quick else 10.0)
@@ -246,7 +261,9 @@ def main(argv: list[str] | None = None) -> int:
         print("|---|---|---|---|---|---|---|---|---|---|")
         for case in cases:
             for method in args.methods:
-                s = run_case(paths[case], method, duration, tmp, env, args.startup_timeout)
+                s = run_case(
+                    paths[case], method, duration, tmp, env, args.startup_timeout, args.zenoh_mode
+                )
                 print(row(case, method, s), flush=True)
                 if s.get("_error"):
                     print(f"<!-- {case} {method} failed: {s['_error'][-400:]!r} -->")

@@ -254,7 +254,7 @@ def _free_ports(n: int) -> list[int]:
     return ports
 
 
-def run_case(name: str, edges, variant: str, exchanges: int, seconds: float) -> dict:
+def run_case(name: str, edges, exchanges: int, seconds: float, variant: str = "new-nbrs") -> dict:
     import numpy as np
 
     n = max(max(e) for e in edges)
@@ -355,7 +355,7 @@ def main(argv=None) -> int:
     for name in cases:
         for e in (int(x) for x in args.exchanges.split(",")):
             for v in variants:
-                r = run_case(name, g[name], v, e, seconds)
+                r = run_case(name, g[name], e, seconds, variant=v)
                 rows.append(r)
                 print(
                     f"| {name} | {r['n']} | {e} | {v} | {r['tick_p50']:.2f} / {r['tick_p99']:.1f}"

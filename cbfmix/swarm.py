@@ -4,10 +4,12 @@ Starts, each with :mod:`subprocess` (``python -m cbfmix ...``, its own process g
 and stderr into a log file, never a pipe), a router on ``tcp/127.0.0.1:P``, the simulator,
 the operator (if the scenario has a human), one agent per robot and last the mocap bridge,
 all connecting to the router. By default (``--zenoh-mode neighbours``) each agent is a peer
-that links directly to its graph neighbours (gossip off) and every other process is a client
-of the router; ``client`` puts the agents behind the router too, ``peer`` meshes everything
-through gossip (a generated JSON5 config for clients: the processes have no mode flag). Every
-child gets the single-worker Zenoh runtime (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`).
+linked directly to its graph neighbours and the simulator, the mocap bridge (started last)
+links to the simulator and every agent, gossip is off everywhere, and the operator and the
+launcher are clients of the router (which routes client to peer, not peer to peer);
+``client`` puts every process behind the router, ``peer`` meshes everything through gossip
+(clients get a generated JSON5 config: the processes have no mode flag). Every child gets
+the single-worker Zenoh runtime (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`).
 It opens its own Zenoh session (a client of the router unless ``peer``), waits on
 liveliness tokens until every process has come up (the startup timeout names who is
 missing), waits for tick 0's commands (the mocap bridge is started last so that every agent
@@ -158,11 +160,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--zenoh-mode",
         choices=("auto", "neighbours", "client", "peer"),
         default="auto",
-        help="neighbours (auto, the default): each agent is a peer linked directly to its"
-        " graph neighbours and to the router, gossip off, every other process a client of the"
-        " router (low-latency transport everywhere); client: every process talks through the"
-        " router only; peer: the processes mesh through gossip (N^2 links, Zenoh's default"
-        " transport)",
+        help="neighbours (auto, the default): agents, simulator and mocap bridge are peers"
+        " linked where messages flow (agent-agent along the graph, agent-sim, mocap-sim,"
+        " mocap-agent), gossip off, operator and launcher clients of the router (low-latency"
+        " transport everywhere); client: every process talks through the router only; peer:"
+        " the processes mesh through gossip (N^2 links, Zenoh's default transport)",
     )
     p.add_argument(
         "--startup-timeout",
@@ -780,8 +782,10 @@ class Launcher:
             self.zenoh_mode = "neighbours"
         self.zenoh_file = self._zenoh_config()
         self.agent_ports: dict[int, int] = {}  # neighbours mode: agent id -> listen port
+        self.hub_ports: dict[str, int] = {}  # neighbours mode: sim, mocap -> listen port
         if self.zenoh_mode == "neighbours":
             self.agent_ports = {i: _free_port() for i in range(1, self.scn.n + 1)}
+            self.hub_ports = {"sim": _free_port(), "mocap": _free_port()}
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -796,6 +800,13 @@ class Launcher:
         out = [*self._parent(), "--connect", self.endpoint]
         if agent is not None and self.zenoh_mode == "neighbours":
             out += self._agent_links(agent)
+        elif name in self.hub_ports:  # sim, mocap: a peer every agent links to
+            out += ["--listen", f"tcp/127.0.0.1:{self.hub_ports[name]}", "--no-gossip"]
+            if name == "mocap":  # started last: it links to the simulator (its truth source;
+                # the router does not forward peer to peer) and to every agent, all listening
+                out += ["--connect", f"tcp/127.0.0.1:{self.hub_ports['sim']}"]
+                for _, port in sorted(self.agent_ports.items()):
+                    out += ["--connect", f"tcp/127.0.0.1:{port}"]
         elif self.zenoh_file is not None:
             out += ["--zenoh-config", str(self.zenoh_file)]
         out += [
@@ -810,12 +821,18 @@ class Launcher:
 
     def _agent_links(self, i: int) -> list[str]:
         """Neighbours mode: agent i listens on its port and links to each graph neighbour with
-        a smaller id (one link per edge); gossip off. Agents that are not linked still reach
-        each other through the router (it forwards between the peers connected to it)."""
+        a smaller id (one link per edge) and to the simulator; gossip off (the mocap bridge
+        links to every agent).
+        The router does not forward between two peers (measured: a peer mocap bridge got no
+        truth from a peer simulator through it), so every pair of peers that exchanges
+        messages is linked directly; clients (operator, launcher) reach peers through it."""
         out = ["--listen", f"tcp/127.0.0.1:{self.agent_ports[i]}", "--no-gossip"]
         for j in sorted(self._graph_neighbours(i)):
             if j < i:
                 out += ["--connect", f"tcp/127.0.0.1:{self.agent_ports[j]}"]
+        # the commands go to the simulator (started before the agents) over a direct link;
+        # the mocap bridge (started last) links to every agent itself
+        out += ["--connect", f"tcp/127.0.0.1:{self.hub_ports['sim']}"]
         return out
 
     def _graph_neighbours(self, i: int) -> set[int]:
@@ -827,12 +844,9 @@ class Launcher:
             opts.pop("iterations", None)
             opts.pop("tol", None)
             self._nbrs = {}
-            for r in range(self.scn.n):
-                try:
-                    v = robot_view(self.scn, r, **opts)
-                    ids = set(v.neighbours) | set(v.formation_neighbours)
-                except Exception:  # noqa: BLE001 - the formation graph is enough for links
-                    ids = set(self.scn.neighbours(r))
+            for r in range(self.scn.n):  # the agent's own peers (AgentNode.peers)
+                v = robot_view(self.scn, r, **opts)
+                ids = set(v.neighbours) | set(v.formation_neighbours)
                 self._nbrs[r + 1] = {j + 1 for j in ids}
         return self._nbrs[i]
 

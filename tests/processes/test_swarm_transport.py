@@ -45,12 +45,20 @@ def test_default_links_each_agent_to_its_graph_neighbours_and_the_rest_through_t
         want = [la.endpoint] + ([f"tcp/127.0.0.1:{ports[2]}"] if i > 2 else [])
         if i == 2:
             want.append(f"tcp/127.0.0.1:{ports[1]}")
+        want.append(f"tcp/127.0.0.1:{la.hub_ports['sim']}")
         assert _values(argv, "--connect") == want
-    for name in ("sim", "mocap", "operator"):
+    for name in ("sim", "mocap"):  # peers every agent links to, also on the router
         argv = kids[name].argv
-        (conf,) = _values(argv, "--zenoh-config")
-        text = Path(conf).read_text()
-        assert 'mode: "client"' in text and "lowlatency: true" in text
+        assert "--no-gossip" in argv and "--zenoh-config" not in argv
+        assert _values(argv, "--listen") == [f"tcp/127.0.0.1:{la.hub_ports[name]}"]
+    assert _values(kids["sim"].argv, "--connect") == [la.endpoint]
+    # the mocap bridge (started last) links to the simulator (its truth) and to every agent
+    sim = f"tcp/127.0.0.1:{la.hub_ports['sim']}"
+    mocap = _values(kids["mocap"].argv, "--connect")
+    assert mocap == [la.endpoint, sim] + [f"tcp/127.0.0.1:{ports[i]}" for i in range(1, 6)]
+    (conf,) = _values(kids["operator"].argv, "--zenoh-config")
+    text = Path(conf).read_text()
+    assert 'mode: "client"' in text and "lowlatency: true" in text
     env = la._env()
     assert env[RUNTIME_ENV] == SINGLE_WORKER
 
