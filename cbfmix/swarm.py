@@ -5,12 +5,13 @@ and stderr into a log file, never a pipe), a router on ``tcp/127.0.0.1:P``, the 
 the operator (if the scenario has a human), one agent per robot and last the mocap bridge,
 all connecting to the router. By default (``--zenoh-mode neighbours``) each agent is a peer
 linked directly to its graph neighbours and the simulator, the mocap bridge (started last)
-links to the simulator and every agent, gossip is off everywhere, and the operator and the
-launcher are clients of the router (which routes client to peer, not peer to peer);
+links to the simulator and every agent, the launcher is a peer they all link to, gossip is
+off everywhere, and the operator is a client of the router (which routes client to peer,
+not peer to peer);
 ``client`` puts every process behind the router, ``peer`` meshes everything through gossip
 (clients get a generated JSON5 config: the processes have no mode flag). Every child gets
 the single-worker Zenoh runtime (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`).
-It opens its own Zenoh session (a client of the router unless ``peer``), waits on
+It opens its own Zenoh session first (as described), waits on
 liveliness tokens until every process has come up (the startup timeout names who is
 missing), waits for tick 0's commands (the mocap bridge is started last so that every agent
 hears clock 0), sends ``start`` on ``Keys.control()`` and runs until sim time reaches the
@@ -160,10 +161,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--zenoh-mode",
         choices=("auto", "neighbours", "client", "peer"),
         default="auto",
-        help="neighbours (auto, the default): agents, simulator and mocap bridge are peers"
-        " linked where messages flow (agent-agent along the graph, agent-sim, mocap-sim,"
-        " mocap-agent), gossip off, operator and launcher clients of the router (low-latency"
-        " transport everywhere); client: every process talks through the router only; peer:"
+        help="neighbours (auto, the default): agents, simulator, mocap bridge and launcher are"
+        " peers linked where messages flow (agent-agent along the graph, agent-sim, mocap-sim,"
+        " mocap-agent, launcher-all), gossip off, the operator a client of the router"
+        " (low-latency transport everywhere); client: every process talks through the router"
+        " only; peer:"
         " the processes mesh through gossip (N^2 links, Zenoh's default transport)",
     )
     p.add_argument(
@@ -785,7 +787,8 @@ class Launcher:
         self.hub_ports: dict[str, int] = {}  # neighbours mode: sim, mocap -> listen port
         if self.zenoh_mode == "neighbours":
             self.agent_ports = {i: _free_port() for i in range(1, self.scn.n + 1)}
-            self.hub_ports = {"sim": _free_port(), "mocap": _free_port()}
+            # the launcher too: it receives the truth, every command and all telemetry
+            self.hub_ports = {"sim": _free_port(), "mocap": _free_port(), "launcher": _free_port()}
 
     def say(self, msg: str) -> None:
         if not self.quiet:
@@ -798,6 +801,8 @@ class Launcher:
 
         url = self.server.grpc_url if self.server is not None else None
         out = [*self._parent(), "--connect", self.endpoint]
+        if self.hub_ports and name != "operator":  # the launcher listens before any child
+            out += ["--connect", f"tcp/127.0.0.1:{self.hub_ports['launcher']}"]
         if agent is not None and self.zenoh_mode == "neighbours":
             out += self._agent_links(agent)
         elif name in self.hub_ports:  # sim, mocap: a peer every agent links to
@@ -1055,7 +1060,13 @@ class Launcher:
         data = col.data
         try:
             self._start_router(env)
-            if self.zenoh_mode in ("client", "neighbours"):
+            if self.zenoh_mode == "neighbours":  # a peer the simulator, mocap, agents link to
+                conf = transport.make_config(
+                    listen=[f"tcp/127.0.0.1:{self.hub_ports['launcher']}"],
+                    connect=[self.endpoint],
+                    gossip=False,
+                )
+            elif self.zenoh_mode == "client":
                 conf = transport.make_config(mode="client", connect=[self.endpoint])
             else:
                 conf = transport.make_config(listen=["tcp/127.0.0.1:0"], connect=[self.endpoint])

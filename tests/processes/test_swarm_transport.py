@@ -15,7 +15,7 @@ from cbfmix.transport import RUNTIME_ENV, SINGLE_WORKER  # noqa: E402
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def launcher(tmp_path, *extra: str) -> swarm.Launcher:
+def make_launcher(tmp_path, *extra: str) -> swarm.Launcher:
     p = argparse.ArgumentParser()
     swarm.add_arguments(p)
     args = p.parse_args(
@@ -28,11 +28,9 @@ def _values(argv: list[str], flag: str) -> list[str]:
     return [argv[i + 1] for i, a in enumerate(argv) if a == flag]
 
 
-def test_default_links_each_agent_to_its_graph_neighbours_and_the_rest_through_the_router(
-    tmp_path, monkeypatch
-):
+def test_default_links_agents_along_the_graph_and_to_sim_mocap_and_launcher(tmp_path, monkeypatch):
     monkeypatch.delenv(RUNTIME_ENV, raising=False)
-    la = launcher(tmp_path)
+    la = make_launcher(tmp_path)
     assert la.zenoh_mode == "neighbours"
     kids = {c.name: c for c in la._plan()}
     ports = la.agent_ports
@@ -42,7 +40,8 @@ def test_default_links_each_agent_to_its_graph_neighbours_and_the_rest_through_t
         argv = kids[f"agent-{i}"].argv
         assert "--no-gossip" in argv and "--zenoh-config" not in argv
         assert _values(argv, "--listen") == [f"tcp/127.0.0.1:{ports[i]}"]
-        want = [la.endpoint] + ([f"tcp/127.0.0.1:{ports[2]}"] if i > 2 else [])
+        launcher = f"tcp/127.0.0.1:{la.hub_ports['launcher']}"
+        want = [la.endpoint, launcher] + ([f"tcp/127.0.0.1:{ports[2]}"] if i > 2 else [])
         if i == 2:
             want.append(f"tcp/127.0.0.1:{ports[1]}")
         want.append(f"tcp/127.0.0.1:{la.hub_ports['sim']}")
@@ -51,11 +50,14 @@ def test_default_links_each_agent_to_its_graph_neighbours_and_the_rest_through_t
         argv = kids[name].argv
         assert "--no-gossip" in argv and "--zenoh-config" not in argv
         assert _values(argv, "--listen") == [f"tcp/127.0.0.1:{la.hub_ports[name]}"]
-    assert _values(kids["sim"].argv, "--connect") == [la.endpoint]
+    launcher = f"tcp/127.0.0.1:{la.hub_ports['launcher']}"
+    assert _values(kids["sim"].argv, "--connect") == [la.endpoint, launcher]
     # the mocap bridge (started last) links to the simulator (its truth) and to every agent
     sim = f"tcp/127.0.0.1:{la.hub_ports['sim']}"
     mocap = _values(kids["mocap"].argv, "--connect")
-    assert mocap == [la.endpoint, sim] + [f"tcp/127.0.0.1:{ports[i]}" for i in range(1, 6)]
+    agents = [f"tcp/127.0.0.1:{ports[i]}" for i in range(1, 6)]
+    assert mocap == [la.endpoint, launcher, sim, *agents]
+    assert _values(kids["operator"].argv, "--connect") == [la.endpoint]
     (conf,) = _values(kids["operator"].argv, "--zenoh-config")
     text = Path(conf).read_text()
     assert 'mode: "client"' in text and "lowlatency: true" in text
@@ -65,7 +67,7 @@ def test_default_links_each_agent_to_its_graph_neighbours_and_the_rest_through_t
 
 def test_peer_mode_keeps_the_gossip_mesh_and_an_explicit_runtime_wins(tmp_path, monkeypatch):
     monkeypatch.setenv(RUNTIME_ENV, "(app: (worker_threads: 2))")
-    la = launcher(tmp_path, "--zenoh-mode", "peer")
+    la = make_launcher(tmp_path, "--zenoh-mode", "peer")
     kids = {c.name: c for c in la._plan()}
     argv = kids["agent-3"].argv
     assert "--no-gossip" not in argv and "--zenoh-config" not in argv
