@@ -49,8 +49,12 @@ from cbfmix.scenario import load_scenario
 
 IDLE_WAIT = 0.1  # [s] the timer thread re-checks the stop flag at least this often
 QUEUE_MAX = 100_000  # inbox capacity; when full, Zenoh's receive thread waits (nothing is lost)
+# The timer thread fires this long before a deadline, and the loop spins out what is left: on
+# this VM a timed wait wakes 60-120 us late (timer slack 50 us) and the wake put -> recv() hop
+# costs about 80 us more (measured: the loop woke 210 us p50 after its deadline without this)
+WAKE_EARLY = 0.00015  # [s]
+PR_SET_TIMERSLACK = 29
 METHOD_CHOICES = ("half", "consensus", "dual", "admm")
-WAKE_EARLY = 0.0  # [s] the timer fires this long before a deadline (measured: not needed)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -171,6 +175,7 @@ class _Waker:
         self._thread.join(1.0)
 
     def _run(self) -> None:
+        _fine_timer_slack()
         while True:
             with self._cond:
                 while True:
@@ -203,6 +208,7 @@ class ZenohAgent:
         self.session: zenoh.Session | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._waker: _Waker | None = None
+        self._local: set[str] = set()  # session-local publishers (wake, forward)
         self.put_errors = 0
         keys = node.keys
         self.inbox_key = keys.inbox(node.rid)
@@ -239,7 +245,6 @@ class ZenohAgent:
 
     def serve(self) -> int:
         """Open the session, run until stopped, fail safe and close on every path."""
-        self._local: set[str] = set()
         with transport.open_session(self.config) as s:
             self.session = s
             token = None
@@ -326,6 +331,9 @@ class ZenohAgent:
                 self._take(smp, batch)
             if self._stop:
                 break
+            if not batch and dl is not None:  # the timer's wake, a little early: spin it out
+                while 0.0 < dl - time.monotonic() <= 2 * WAKE_EARLY:
+                    pass
             now = time.monotonic()
             for key, payload in batch:
                 node.ingest(key, payload, now)
@@ -343,6 +351,16 @@ class ZenohAgent:
                 self._put(key, payload)
         except Exception:  # noqa: BLE001
             traceback.print_exc()
+
+
+def _fine_timer_slack() -> None:
+    """This thread's timed waits end within microseconds of their timeout (Linux; else no-op)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(PR_SET_TIMERSLACK, 1000, 0, 0, 0)  # 1 us instead of 50 us
+    except Exception:  # noqa: BLE001 - not Linux: the default slack
+        pass
 
 
 def _inline(fn):
