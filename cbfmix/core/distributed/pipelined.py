@@ -34,8 +34,15 @@ At tick k robot i
 is split into budgets ``g_i.u_i + c_i >= 0`` and ``g_j.u_j + c_j >= 0``. The split is a
 deterministic function of data both endpoints hold at tick k: the row evaluated at frame k
 (bit-identical at both ends: canonical orientation, the same frame), and a *proposal*
-``P^t = (u_owner^t, u_partner)`` that the owner sent at tick t, ``budgets.repair`` then
-``budgets.split`` exactly as in the lockstep closing. The proposal is numbered by its tick.
+``P^t`` that the owner sent at tick t: the two iterates of tick t - 1 (the owner's own, and
+the partner's from its up message of tick t - 1; so a robot's half is the same point on all
+its edges), with both endpoints' stiffness per row (the partner's from its up message, ``k``),
+then ``budgets.repair`` (stiffness-weighted) and ``budgets.split`` exactly as in the lockstep
+closing. The proposal is numbered by its tick. Measured on the shipped scenarios (admm, 30 s):
+pairing the owner's *current* iterate with the partner's older one left the 21-robot tree's
+line robots budgets they could meet only at the far apex of two nearly antiparallel rows
+(command jumps of metres per second a tick); the stiffness repair took S4 from 5 violating
+ticks to 0.
 
 The applied command solves ``min w_i |u - u_ref|^2`` over the robot's individual rows, the
 box and its budget rows (the lockstep closing's certified QP): at a split around the optimum
@@ -57,10 +64,13 @@ In steady state the two newest proposals agree to within one tick's change of th
 the hedge costs little. At tick 0 there is no proposal: both endpoints take the half split, so
 the first tick is as safe as :class:`~.half.HalfSolver` (rows that start at h = 0 included).
 
-A robot whose certified u-step is infeasible applies the L1-priced relaxation of its budget
+A robot whose certified command is infeasible applies the L1-priced relaxation of its budget
 rows (its individual rows kept whenever they can be) and reports UNCERTIFIED: never silent.
-There is no settle step (it would be a round trip); its partner learns of the shortfall only
-through the next proposals. ``certify=False`` projects onto the individual rows and the box
+There is no settle step inside the tick (it would be a round trip); instead it reports its
+shortfall per row (``d``) in its message, and its partner takes that much less of the row at
+the next tick (unilateral, so always sound). S11, where a moving extra agent boxes robots in
+for several ticks in a row: 5 violating ticks (min h -0.0146) without it, 0 (-0.0033) with it.
+``certify=False`` projects onto the individual rows and the box
 only (the raw iterate, for study).
 
 **Staleness and loss.** The owner projects with the newest up value it has, even one several
@@ -81,7 +91,14 @@ import numpy as np
 
 from cbfmix.core.distributed import budgets
 from cbfmix.core.distributed.admm import AdmmSolver
-from cbfmix.core.distributed.edge import HANDOVER_PRICE, _floats, _pair, project_small
+from cbfmix.core.distributed.edge import (
+    HANDOVER_PRICE,
+    STIFF_CAP,
+    STIFF_TOL,
+    _floats,
+    _pair,
+    project_small,
+)
 from cbfmix.core.distributed.view import LocalResult, Message, Observation, RobotView
 from cbfmix.core.status import Status
 
@@ -89,6 +106,24 @@ KIND = "pl"  # the one message kind of the pipelined schedule
 HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
+
+
+def _stiff_pair(v: object) -> tuple[list[float], list[float]] | None:
+    """A proposal's stiffness ``[[owner per row], [partner per row]]``, or None if malformed."""
+    if not (isinstance(v, list) and len(v) == 2):
+        return None
+    out = []
+    for side in v:
+        if not isinstance(side, list):
+            return None
+        try:
+            vals = [float(x) for x in side]
+        except (TypeError, ValueError):
+            return None
+        if not all(math.isfinite(x) and x >= 0.0 for x in vals):
+            return None
+        out.append(vals)
+    return out[0], out[1]
 
 
 class PipelinedEdge:
@@ -113,6 +148,7 @@ class PipelinedEdge:
         self._heard_at: dict[int, int] = {}  # last tick a message of the neighbour arrived
         self._last_cs: dict[int, list[float]] = {}  # this tick's budgets (tests, telemetry)
         self._last_halves: list[int] = []
+        self._short: dict[int, list[float]] = {}  # this tick's shortfall per edge row
 
     def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
         """Tick ``obs.tick``: the command and the messages for the neighbours' next tick."""
@@ -120,12 +156,25 @@ class PipelinedEdge:
         k = self.tick
         self._forget_gone_edges()
         self._take(inbox, k)
+        self._started_prev = self._started
+        self._u_prev = self.u  # the iterate of the previous tick (proposals: see _messages)
         payload, raw_status = self._iterate(k)
         self.iters = 1
         slack = self.max_slack
         if self.certify:
             cs, halves = self._certified_budgets(k)
+            self._absorb_shortfalls(cs, k)
             u, status, slack = self._certified_command(cs)
+            self._short = (
+                {
+                    j: [
+                        max(0.0, -float(r.g_self @ u + c)) for r, c in zip(rows, cs[j], strict=True)
+                    ]
+                    for j, rows in self.edges.items()
+                }
+                if status != Status.OK
+                else {}
+            )
         else:
             cs, halves = {}, []
             u, status = np.array(self.u), raw_status
@@ -177,7 +226,7 @@ class PipelinedEdge:
                     self._dn_in[j] = (t, data)
                 p = _floats(data, "p", 4)
                 if p is not None:
-                    self._props.setdefault(j, {})[t] = tuple(p)
+                    self._props.setdefault(j, {})[t] = (tuple(p), _stiff_pair(data.get("ks")))
         for props in self._props.values():
             for t in [t for t in props if t < k - HISTORY]:
                 del props[t]
@@ -186,6 +235,46 @@ class PipelinedEdge:
         """Owner: the partner's newest iterate (its up message's ``u``)."""
         got = self._up_in.get(j)
         return None if got is None else _pair(got[1], "u")
+
+    def _estimate(self, j: int) -> tuple[float, float] | None:
+        """The newest iterate this robot knows of neighbour j (owner: the up message's ``u``;
+        partner: the owner's half of the newest proposal held)."""
+        if self.view.owns(j):
+            return self._partner_u(j)
+        held = self._props.get(j)
+        if not held:
+            return None
+        p = held[max(held)][0]
+        return p[0], p[1]
+
+    def _stiffness_of(self, j: int) -> list[float]:
+        """Per row of edge j: how far this robot must move per unit of the row while its other
+        binding rows hold (:func:`budgets.stiffness`), at its iterate: individual rows and box
+        sides within STIFF_TOL of their bound, and the rows of its other edges at the newest
+        partner iterates. A robot in a line of neighbours, whose two edges' rows are nearly
+        antiparallel, is stiff and takes little of a repaired deficit."""
+        ux, uy = self.u
+        act = [(gx, gy) for gx, gy, b in self._ind if gx * ux + gy * uy + b <= STIFF_TOL]
+        if self.vmax is not None:
+            v = float(self.vmax)
+            act += [(-1.0, 0.0)] if ux >= v - STIFF_TOL else []
+            act += [(1.0, 0.0)] if ux <= -v + STIFF_TOL else []
+            act += [(0.0, -1.0)] if uy >= v - STIFF_TOL else []
+            act += [(0.0, 1.0)] if uy <= -v + STIFF_TOL else []
+        for e, rows in self.edges.items():
+            if e == j:
+                continue
+            ue = self._estimate(e)
+            if ue is None:
+                continue
+            for r in rows:
+                gs, go = r.g_self, r.g_other
+                if gs[0] * ux + gs[1] * uy + go[0] * ue[0] + go[1] * ue[1] + r.b <= STIFF_TOL:
+                    act.append((float(gs[0]), float(gs[1])))
+        return [
+            min(budgets.stiffness((float(r.g_self[0]), float(r.g_self[1])), act), STIFF_CAP)
+            for r in self.edges[j]
+        ]
 
     # ------------------------------------------------------------------ certification
 
@@ -228,8 +317,26 @@ class PipelinedEdge:
         rows = [
             (r.b, *((r.g_self, r.g_other) if own else (r.g_other, r.g_self))) for r in self.edges[j]
         ]
-        po, pt = budgets.repair(rows, np.array(p[:2]), np.array(p[2:]))
+        p, stiff = p
+        if stiff is not None and not (len(stiff[0]) == len(stiff[1]) == len(rows)):
+            stiff = None  # the edge's rows changed since the proposal (both ends see it alike)
+        po, pt = budgets.repair(rows, np.array(p[:2]), np.array(p[2:]), stiff)
         return [budgets.split(b, go, gt, po, pt, self.vmax) for b, go, gt in rows]
+
+    def _absorb_shortfalls(self, cs: dict[int, list[float]], k: int) -> None:
+        """A partner that fell short of its budget at tick k - 1 says so (``d``, per row); this
+        robot takes that much less of the row now. Unilateral and always sound (the two shares
+        only shrink): the lockstep settle step, one tick late, so that a shortfall that persists
+        (a robot boxed in by a moving extra agent) is made up by its partner from the next tick
+        on instead of eroding the row tick after tick."""
+        for j, rows in self.edges.items():
+            got = (self._up_in if self.view.owns(j) else self._dn_in).get(j)
+            if got is None or got[0] != k - 1:
+                continue
+            d = _floats(got[1], "d", len(rows))
+            if d is None:
+                continue
+            cs[j] = [c - max(0.0, x) for c, x in zip(cs[j], d, strict=True)]
 
     def _certified_command(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, int, float]:
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
@@ -273,12 +380,26 @@ class PipelinedEdge:
         ux, uy = self.u
         for j in self.edges:
             data = dict(payload.get(j, {}))
+            short = self._short.get(j)
+            if short is not None and any(x > 0.0 for x in short):
+                data["d"] = list(short)
             if self.view.owns(j):
                 if self.certify:
                     uj = self._partner_u(j) or self._partner_fallback(j)
-                    p = (ux, uy, float(uj[0]), float(uj[1]))
+                    # the owner's iterate of the previous tick, like the partner's it pairs with:
+                    # a robot's half is then the same point on all its edges, as owner and as
+                    # partner (a newer own half next to an older one made a robot in a line
+                    # of neighbours get budgets it could meet only metres away; S13b)
+                    ox, oy = self._u_prev if self._started_prev else (ux, uy)
+                    p = (ox, oy, float(uj[0]), float(uj[1]))
+                    up = self._up_in.get(j)
+                    k_other = None if up is None else _floats(up[1], "k", len(self.edges[j]))
+                    stiff = None
+                    if k_other is not None and min(k_other) >= 0.0:
+                        stiff = (self._stiffness_of(j), k_other)
+                        data["ks"] = [list(stiff[0]), list(stiff[1])]
                     props = self._props.setdefault(j, {})
-                    props[k] = p
+                    props[k] = (p, stiff)
                     for t in [t for t in props if t < k - HISTORY]:
                         del props[t]
                     data["p"] = list(p)
@@ -287,6 +408,8 @@ class PipelinedEdge:
                 held = self._props.get(j)
                 if self.certify and held:
                     data["a"] = max(held)
+                if self.certify:
+                    data["k"] = self._stiffness_of(j)
             out.append(Message(KIND, k, 0, self.id, j, data))
         return out
 
