@@ -127,7 +127,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="distributed method of the agents (default: the scenario's if distributed, else admm)",
     )
-    p.add_argument("--iterations", type=int, default=None, help="dual/admm: rounds per tick (K)")
+    p.add_argument(
+        "--schedule",
+        choices=("pipelined", "lockstep"),
+        default=None,
+        help="agents' schedule: pipelined (one solver exchange per tick) or lockstep (K rounds"
+        " per tick); default: the scenario's, else lockstep with --iterations, else pipelined",
+    )
+    p.add_argument(
+        "--iterations", type=int, default=None, help="dual/admm, lockstep: rounds per tick (K)"
+    )
     p.add_argument(
         "--duration", type=float, default=None, help="[s] sim time (default sim.duration_s)"
     )
@@ -666,11 +675,14 @@ def format_swarm(s: dict) -> str:
         f"  pose-to-command latency: p50 {_fmt(lat.get('p50'), 'ms', 2)},"
         f" p99 {_fmt(lat.get('p99'), 'ms', 2)} ({lat.get('samples', 0)} commands)"
     )
-    if s.get("missing_commands"):
-        lines.append(
-            f"  missing commands: {s['missing_commands']} robot-ticks (counted as STOPPED)"
-        )
     st, steps, n = s.get("statuses") or {}, s.get("steps") or 0, len(agents)
+    if steps and n:
+        total = steps * n
+        miss = s.get("missing_commands") or 0
+        lines.append(
+            f"  robot-ticks OK: {100 * st.get('OK', 0) / total:.1f} %,"
+            f" missing commands: {miss} ({100 * miss / total:.1f} %, counted as STOPPED)"
+        )
     degraded = st.get("DEGRADED", 0) / (steps * n) if steps and n else 0.0
     if degraded > DEGRADED_HINT:
         lines.append(
@@ -749,13 +761,15 @@ class Launcher:
         self.ticks = int(round(duration * self.scn.control.rate_hz))
         self.end_step = self.ticks * self.scn.substeps  # the run ends once truth reaches it
         self.duration = duration
-        self.iterations = None  # K as the agents use it (dual/admm only)
-        if self.method in ("dual", "admm"):
-            self.iterations = int(
-                args.iterations
-                if args.iterations is not None
-                else self.scn.control.options.get("iterations", 10)
-            )
+        from cbfmix.team import resolve_schedule
+
+        asked = args.iterations if args.iterations is not None else None
+        asked = asked if asked is not None else self.scn.control.options.get("iterations")
+        # the agents resolve it the same way; it is passed explicitly all the same
+        self.schedule = resolve_schedule(self.scn, self.method, args.schedule, iterations=asked)
+        self.iterations = None  # K as the agents use it (dual/admm, lockstep only)
+        if self.method in ("dual", "admm") and self.schedule == "lockstep":
+            self.iterations = int(asked if asked is not None else 10)
         period = 1.0 / self.scn.control.rate_hz
         self.cmd_timeout = float(
             args.cmd_timeout if args.cmd_timeout is not None else CMD_TIMEOUT_PERIODS * period
@@ -902,6 +916,7 @@ class Launcher:
             )
         for i in range(1, scn.n + 1):
             argv = ["agent", s, "--id", str(i), "--method", self.method]
+            argv += ["--schedule", self.schedule]
             if self.args.iterations is not None:
                 argv += ["--iterations", str(self.args.iterations)]
             if self.args.round_timeout is not None:
@@ -1175,8 +1190,8 @@ class Launcher:
                 self.res0 = _resources(self.children)
                 k = self.iterations
                 self.say(
-                    f"running {self.duration:g} s of sim time ({self.method}"
-                    f"{'' if k is None else f' K = {k}'})"
+                    f"running {self.duration:g} s of sim time ({self.method}, {self.schedule}"
+                    f"{'' if k is None else f', K = {k}'})"
                 )
             if not started and now - t_start_sent > 0.25:  # resend until sim time moves
                 if now - t_sent0 > STALL_TIMEOUT:
@@ -1327,6 +1342,7 @@ class Launcher:
                     "liveliness_losses": self.token_losses,
                 },
                 "iterations_k": self.iterations,
+                "schedule": self.schedule,
                 "cmd_timeout_s": self.cmd_timeout,
                 "logs": str(self.log_dir),
             }

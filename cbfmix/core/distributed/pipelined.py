@@ -164,6 +164,7 @@ class PipelinedEdge:
         if self.certify:
             cs, halves = self._certified_budgets(k)
             self._absorb_shortfalls(cs, k)
+            self._hold_robust(cs, k)
             u, status, slack = self._certified_command(cs)
             self._short = (
                 {
@@ -338,6 +339,27 @@ class PipelinedEdge:
                 continue
             cs[j] = [c - max(0.0, x) for c, x in zip(cs[j], d, strict=True)]
 
+    def _hold_robust(self, cs: dict[int, list[float]], k: int) -> None:
+        """Robust to a partner that does not apply its command of this tick.
+
+        The contract behind the split is that both robots apply their certified command of tick
+        k. A robot that is late (an overloaded agent) leaves its robot on its previous command:
+        the simulator (and a robot driver) keeps applying a command for at most two periods
+        after its stamp, then zero. So each robot also keeps its share within the room the
+        partner's previous command leaves, ``c <= b + g_other . x_other`` (``x``: the command the
+        partner applied at tick k - 1, in its message), and within ``b`` (the partner at rest)
+        when that message is missing. Both only shrink a share, so the split stays sound; in
+        steady state the partner's last command meets its budget and the bound does not bind.
+        """
+        if k == 0:
+            return
+        for j, rows in self.edges.items():
+            got = (self._up_in if self.view.owns(j) else self._dn_in).get(j)
+            x = None if got is None or got[0] != k - 1 else _pair(got[1], "x")
+            for n, r in enumerate(rows):
+                room = r.b if x is None else r.b + float(r.g_other[0] * x[0] + r.g_other[1] * x[1])
+                cs[j][n] = min(cs[j][n], room)
+
     def _certified_command(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, int, float]:
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
         the budget rows (as the lockstep closing's certified QP). Budget rows that hold for
@@ -380,6 +402,8 @@ class PipelinedEdge:
         ux, uy = self.u
         for j in self.edges:
             data = dict(payload.get(j, {}))
+            if self.certify:
+                data["x"] = [self.cmd[0], self.cmd[1]]  # the command applied this tick
             short = self._short.get(j)
             if short is not None and any(x > 0.0 for x in short):
                 data["d"] = list(short)
