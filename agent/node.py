@@ -86,6 +86,8 @@ class TickReport:
     step_us: float = 0.0  # clock received -> command ready [us]
     compute_us: float = 0.0  # time inside the solver's calls [us]
     error: str | None = None
+    pose_age_us: float | None = None  # the pose's mocap publication -> this command [us] (wall)
+    pose_lag_us: float | None = None  # the pose's mocap publication -> its receipt here [us]
 
 
 def _plain(v):
@@ -259,12 +261,15 @@ class AgentNode:
     def subscriptions(self, *, wildcard_states: bool | None = None) -> list[str]:
         """Key expressions to subscribe to (states per neighbour, or one wildcard for many)."""
         k = self.keys
+        if self.pipelined:  # one message a tick: every pose of the frame, extras, the tick
+            subs = [k.frame(), k.solver("*", self.rid)]
+            if self.view.is_human:
+                subs.append(k.human(self.rid))
+            return subs
         subs = [k.clock(), k.pose(self.rid), k.solver("*", self.rid)]
         if wildcard_states is None:
             wildcard_states = len(self.peers) > max(8, self.scenario.n // 2)
-        if self.pipelined:  # the neighbours' positions come from the same mocap frame
-            subs += [k.pose("*")] if wildcard_states else [k.pose(j + 1) for j in self.peers]
-        elif wildcard_states:
+        if wildcard_states:
             subs.append(k.state("*"))
         else:
             subs += [k.state(j + 1) for j in self.peers]
@@ -285,7 +290,7 @@ class AgentNode:
         """Validate and store one received sample; anything refused is counted, never raised."""
         try:
             kind, ids = self.keys.parse(key)
-            if kind not in ("pose", "clock", "state", "solver", "human", "extra"):
+            if kind not in ("pose", "clock", "state", "solver", "human", "extra", "frame"):
                 raise ProtocolError("unexpected key", key)
             msg = decode(kind, payload, key_ids=ids, valid_ids=self.valid_ids)
             getattr(self, "_on_" + kind)(msg, ids, now)
@@ -320,11 +325,47 @@ class AgentNode:
             "yaw": float(msg["yaw"]),
             "stamp": float(msg["stamp"]),
             "wall": float(wall) if ok_wall else None,
+            "lag_us": 1e6 * (time.time() - float(wall)) if ok_wall else None,
         }
         if self.pipelined:
             self.own_poses[self.pose["stamp"]] = self.pose
             while len(self.own_poses) > FRAMES_KEPT:
                 del self.own_poses[min(self.own_poses)]
+
+    def _on_frame(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
+        """Pipelined: a mocap frame (every pose of it, the extras) and the tick that uses it."""
+        if not self.pipelined:
+            raise ProtocolError("unexpected key", "frame")
+        ps = float(msg["pose_stamp"])
+        wall = msg.get("wall")
+        ok_wall = (
+            isinstance(wall, (int, float)) and not isinstance(wall, bool) and math.isfinite(wall)
+        )
+        for r, x, y, yaw in zip(msg["robots"], msg["x"], msg["y"], msg["yaw"], strict=True):
+            r = int(r)
+            if r == self.rid:
+                self.pose = {
+                    "x": float(x), "y": float(y), "yaw": float(yaw), "stamp": ps,
+                    "wall": float(wall) if ok_wall else None,
+                }  # fmt: skip
+                self.own_poses[ps] = self.pose
+                while len(self.own_poses) > FRAMES_KEPT:
+                    del self.own_poses[min(self.own_poses)]
+            elif r - 1 in self._peer_set:
+                j = r - 1
+                old = self.last_state.get(j)
+                if old is None or ps > old[3]:
+                    self.last_state[j] = (-1, float(x), float(y), ps)
+                hist = self.nb_pose.setdefault(j, {})
+                hist[ps] = (float(x), float(y))
+                while len(hist) > FRAMES_KEPT:
+                    del hist[min(hist)]
+        ex = msg["extra"]
+        for n in range(0, len(ex), 3):
+            k = int(ex[n]) - 1
+            if 0 <= k < self.n_extra and float(ex[n]) == k + 1:
+                self.extra[k] = (float(ex[n + 1]), float(ex[n + 2]), ps)
+        self._on_clock(msg, ids, now)
 
     def _on_clock(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
         if msg["tick"] < 0:
@@ -475,8 +516,10 @@ class AgentNode:
         for t in [t for t in self.msgs if t < k - PIPE_KEEP]:
             del self.msgs[t]
         pose = self.pose
-        if self.pipelined and c.get("pose_stamp") in self.own_poses:
-            pose = self.own_poses[c["pose_stamp"]]  # the tick's frame, as every neighbour
+        if self.pipelined and c.get("pose_stamp") is not None:
+            # the tick's frame, as every neighbour; the own pose missing from it is a stale pose
+            # (an older frame would give rows the neighbours do not evaluate)
+            pose = self.own_poses.get(c["pose_stamp"])
         if pose is None or self.stamp - pose["stamp"] > self.pose_timeout:
             return self._finish(now, Status.STALE, None, why="own pose stale")
         self.extra_p = None
@@ -722,6 +765,8 @@ class AgentNode:
             step_us=1e6 * (now - self.t0),
             compute_us=1e6 * self.compute,
             error=why,
+            pose_age_us=None if wall is None else 1e6 * (time.time() - wall),
+            pose_lag_us=self.pose_used.get("lag_us") if self.obs is not None else None,
         )
         self.late_steps += self.timeouts
         self.reports.append(rep)
@@ -785,6 +830,8 @@ class AgentNode:
             status=rep.status,
             iterations=rep.iterations,
             step_us=float(rep.step_us),
+            **({} if rep.pose_age_us is None else {"pose_age_us": float(rep.pose_age_us)}),
+            **({} if rep.pose_lag_us is None else {"pose_lag_us": float(rep.pose_lag_us)}),
             u=[float(x) for x in rep.u],
             u_ref=[float(x) for x in rep.u_ref],
             h=h,

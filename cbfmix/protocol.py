@@ -39,7 +39,7 @@ class Keys:
     """Key expressions under one namespace. Robot ids on the wire are 1-based, as in files."""
 
     KINDS = ("pose", "cmd", "human", "extra", "state", "solver", "telemetry", "truth", "clock",
-             "control", "alive")  # fmt: skip
+             "frame", "control", "alive")  # fmt: skip
 
     def __init__(self, namespace: str = DEFAULT_NAMESPACE):
         if not namespace or any(c in namespace for c in "*$?#") or namespace.endswith("/"):
@@ -92,6 +92,12 @@ class Keys:
         """Control-tick clock published by the mocap bridge: every agent starts tick k on it."""
         return f"{self.ns}/clock"
 
+    def frame(self) -> str:
+        """Mocap bridge -> agents on the pipelined schedule: one message per control tick with
+        every pose of the frame the tick uses (and the extra agents): one delivery per agent
+        and tick instead of one per neighbour plus the clock."""
+        return f"{self.ns}/mocap/frame"
+
     def control(self) -> str:
         """Launcher -> processes: run control (start, stop)."""
         return f"{self.ns}/control"
@@ -125,6 +131,8 @@ class Keys:
                     return "truth", ()
                 case ["clock"]:
                     return "clock", ()
+                case ["mocap", "frame"]:
+                    return "frame", ()
                 case ["control"]:
                     return "control", ()
         except ValueError:
@@ -166,6 +174,12 @@ SCHEMAS: dict[str, dict[str, str]] = {
     },  # fmt: skip
     "truth": {"id": "i", "seq": "i", "stamp": "f", "p": "F", "yaw": "F", "extra": "F"},
     "clock": {"id": "i", "seq": "i", "stamp": "f", "tick": "i"},
+    # robots: the 1-based ids present (untracked bodies are absent), x/y/yaw in that order;
+    # extra: flat [k, x, y] per extra agent present; pose_stamp: the frame's source time
+    "frame": {
+        "id": "i", "seq": "i", "stamp": "f", "tick": "i", "pose_stamp": "f",
+        "robots": "F", "x": "F", "y": "F", "yaw": "F", "extra": "F",
+    },  # fmt: skip
     "control": {"id": "i", "seq": "i", "stamp": "f", "command": "s"},
 }
 # the field that must match the key's id (a sender may only publish for itself)
@@ -250,6 +264,17 @@ def decode(
             raise ProtocolError("sender mismatch", f"{idf}={sender} on key for {key_ids[0]}")
         if valid_ids is not None and kind != "extra" and sender not in valid_ids:
             raise ProtocolError("unknown robot", str(sender))
+    if kind == "frame":
+        n = len(msg["robots"])
+        if not (len(msg["x"]) == len(msg["y"]) == len(msg["yaw"]) == n) or len(msg["extra"]) % 3:
+            raise ProtocolError("bad field", "frame lengths")
+        ids = msg["robots"]
+        if any(float(r) != int(r) for r in ids) or len(set(ids)) != n:
+            raise ProtocolError("bad field", "robots")
+        if valid_ids is not None and any(int(r) not in valid_ids for r in ids):
+            raise ProtocolError("unknown robot", "frame")
+        if msg["tick"] < 0:
+            raise ProtocolError("bad field", "tick")
     if kind == "solver" and valid_ids is not None and msg["dst"] not in valid_ids:
         raise ProtocolError("unknown robot", str(msg["dst"]))
     if kind == "solver" and len(key_ids) == 2 and msg["dst"] != key_ids[1]:

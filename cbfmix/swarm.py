@@ -461,6 +461,7 @@ class Collector:
                             "u_ref": m["u_ref"],
                             "compute_us": m.get("compute_us"),
                             "missing": m.get("missing"),
+                            "pose_age_us": m.get("pose_age_us"),
                             "recv": recv,
                         }
                     d.dropped[m["id"]] = m["dropped"]
@@ -605,7 +606,7 @@ def timing_summary(
 ) -> dict:
     """Achieved control rate, tick time and pose-to-command latency from the received traffic."""
     N = scn.n
-    rates, tick_ms, lat_all, per_agent = [], [], [], []
+    rates, tick_ms, lat_all, per_agent, at_agent = [], [], [], [], []
     span = (wall1 - wall0) if (wall0 is not None and wall1 is not None) else None
     for i in range(1, N + 1):
         recv = [c[3] for (rid, k), c in data.cmd.items() if rid == i and k < ticks]
@@ -615,6 +616,11 @@ def timing_summary(
             if rid == i and k < ticks and c[4] is not None
         ]
         st = [v["step_us"] / 1e3 for (rid, k), v in data.tel.items() if rid == i and k < ticks]
+        at_agent += [
+            v["pose_age_us"] / 1e3
+            for (rid, k), v in data.tel.items()
+            if rid == i and k < ticks and isinstance(v.get("pose_age_us"), (int, float))
+        ]
         if span and span > 0:
             inside = sum(1 for r in recv if wall0 <= r <= wall1)
             rates.append(inside / span)
@@ -642,7 +648,13 @@ def timing_summary(
                 "p99": _pct(lat_all, 99),
                 "max": _pct(lat_all, 100),
                 "samples": len(lat_all),
-            }
+            },
+            # at the agent: the pose's publication -> the command's (no observer in the path)
+            "pose_to_cmd_at_agent": {
+                "p50": _pct(at_agent, 50),
+                "p99": _pct(at_agent, 99),
+                "samples": len(at_agent),
+            },
         },
         "per_agent": per_agent,
     }
@@ -673,8 +685,14 @@ def format_swarm(s: dict) -> str:
     lat = s.get("latency_ms", {}).get("pose_to_cmd", {})
     lines.append(
         f"  pose-to-command latency: p50 {_fmt(lat.get('p50'), 'ms', 2)},"
-        f" p99 {_fmt(lat.get('p99'), 'ms', 2)} ({lat.get('samples', 0)} commands)"
+        f" p99 {_fmt(lat.get('p99'), 'ms', 2)} ({lat.get('samples', 0)} commands, at the launcher)"
     )
+    ag = s.get("latency_ms", {}).get("pose_to_cmd_at_agent", {})
+    if ag.get("samples"):
+        lines.append(
+            f"    at the agents (pose published -> command published): p50"
+            f" {_fmt(ag.get('p50'), 'ms', 2)}, p99 {_fmt(ag.get('p99'), 'ms', 2)}"
+        )
     st, steps, n = s.get("statuses") or {}, s.get("steps") or 0, len(agents)
     if steps and n:
         total = steps * n

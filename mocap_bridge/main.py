@@ -81,6 +81,8 @@ def run(args: argparse.Namespace) -> int:
             }
         )
         pubs[("clock", 0)] = session.declare_publisher(keys.clock())
+        pubs[("frame", 0)] = session.declare_publisher(keys.frame())
+        newest: dict[tuple[str, int], tuple[float, float, float, float]] = {}
         seqs = dict.fromkeys(pubs, 0)
         token = session.liveliness().declare_token(keys.alive("mocap", 0))
         try:
@@ -89,6 +91,39 @@ def run(args: argparse.Namespace) -> int:
                 if frame is None:
                     continue
                 for o in bridge.process(frame, time.monotonic()):
+                    if o.kind in ("pose", "extra"):
+                        newest[(o.kind, o.index)] = (o.stamp, o.x, o.y, o.yaw)
+                    if o.kind == "clock" and o.pose_stamp is not None:
+                        # the frame message first (agents on the pipelined schedule start
+                        # their tick on it), then the clock (everyone else)
+                        fk = ("frame", 0)
+                        ps = o.pose_stamp
+                        rob = sorted(
+                            i for (kd, i), v in newest.items() if kd == "pose" and v[0] == ps
+                        )
+                        ext = sorted(
+                            i for (kd, i), v in newest.items() if kd == "extra" and v[0] == ps
+                        )
+                        pubs[fk].put(
+                            encode(
+                                "frame",
+                                id=0,
+                                seq=seqs[fk],
+                                stamp=o.stamp,
+                                tick=o.index,
+                                pose_stamp=ps,
+                                robots=rob,
+                                x=[newest[("pose", i)][1] for i in rob],
+                                y=[newest[("pose", i)][2] for i in rob],
+                                yaw=[newest[("pose", i)][3] for i in rob],
+                                extra=[
+                                    v for k in ext for v in (float(k), *newest[("extra", k)][1:3])
+                                ],
+                                wall=time.time(),
+                            )
+                        )
+                        seqs[fk] += 1
+                        published += 1
                     if o.kind == "clock":
                         key = ("clock", 0)
                         payload = encode(

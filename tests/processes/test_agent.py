@@ -75,6 +75,17 @@ def clock_msg(k: int, stamp: float | None = None):
     )
 
 
+def frame_msg(k: int, p, *, yaw: float = 0.1, ids=None, pose_stamp: float | None = None):
+    """The mocap bridge's per-tick frame (pipelined agents): every pose, then the tick."""
+    ids = list(range(1, len(p) + 1)) if ids is None else list(ids)
+    ps = k / RATE if pose_stamp is None else pose_stamp
+    return KEYS.frame(), encode(
+        "frame", id=0, seq=k, stamp=k / RATE, tick=k, pose_stamp=ps, robots=ids,
+        x=[float(p[i - 1][0]) for i in ids], y=[float(p[i - 1][1]) for i in ids],
+        yaw=[yaw] * len(ids), extra=[],
+    )  # fmt: skip
+
+
 def state_msg(rid: int, k: int, x: float, y: float):
     return KEYS.state(rid), encode(
         "state", id=rid, seq=k, stamp=k / RATE, tick=k, x=float(x), y=float(y)
@@ -148,7 +159,7 @@ def of(out, kind_suffix: str) -> list[dict]:
 
 @pytest.mark.parametrize("method", METHODS)
 def test_pipelined_nodes_over_a_fake_network_equal_the_in_process_controller(k5, method):
-    """The pipelined schedule: neighbours' positions from the mocap frame (no state messages),
+    """The pipelined schedule: every position from the mocap frame message (no state messages),
     one solver call and one message per neighbour per tick, used at the next tick; the agents
     compute exactly what the in-memory team computes, bit for bit."""
     nodes = [AgentNode(k5, i + 1, method=method, schedule="pipelined") for i in range(k5.n)]
@@ -159,10 +170,8 @@ def test_pipelined_nodes_over_a_fake_network_equal_the_in_process_controller(k5,
     now = 0.0
     for k in range(12):
         p = team_positions(k5, k)
-        for n in nodes:
-            net.send(*pose_msg(n.rid, k, *p[n.i]), now)
         net.send(*human_msg(5, k, U_HUMAN(k)), now)
-        net.send(*clock_msg(k), now)
+        net.send(*frame_msg(k, p), now)
         now = net.run(now, lambda k=k: len(net.cmds(k)) == k5.n)
         cmds = net.cmds(k)
         ref = ctl.tick(k, k / RATE, p, None, U_HUMAN(k), None)
@@ -176,20 +185,26 @@ def test_pipelined_nodes_over_a_fake_network_equal_the_in_process_controller(k5,
         assert ticks == set(range(12))
 
 
-def test_a_pipelined_node_uses_the_frame_the_clock_names(k5):
-    """With poses of two frames in, the clock's pose_stamp picks the frame both ends of an
-    edge evaluate (the mocap bridge sends it); a neighbour without that frame is missing."""
+def test_a_pipelined_node_reads_one_frame_and_refuses_a_frame_without_its_own_pose(k5):
+    """The frame carries every pose of the tick: no waiting for neighbour poses; a frame
+    without the robot's own pose is a stale pose (an older frame would give rows its
+    neighbours do not evaluate), and a malformed frame is dropped and counted."""
     node = AgentNode(k5, 2, method="admm", schedule="pipelined", state_timeout=0.0)
     p = team_positions(k5, 0)
-    for t, dx in ((0.0, 0.0), (0.01, 0.5)):
-        for rid in range(1, 6):
-            node.ingest(*pose_msg(rid, 0, p[rid - 1, 0] + dx, p[rid - 1, 1], stamp=t), 0.0)
-    key, payload = KEYS.clock(), encode("clock", id=0, seq=0, stamp=0.0, tick=0, pose_stamp=0.0)
-    node.ingest(key, payload, 0.0)
+    node.ingest(*frame_msg(0, p), 0.0)
     out = drain(node, 0.0)
-    assert node.obs is not None and node.obs.p[0] == p[1, 0], "the named frame, not the newest"
-    assert all(node.obs.neighbours[j][0] == p[j, 0] for j in node.obs.neighbours)
+    assert node.obs is not None and np.array_equal(node.obs.p, p[1])
+    assert all(np.array_equal(node.obs.neighbours[j], p[j]) for j in node.peers)
     assert of(out, "/cmd")[0]["status"] not in (Status.STALE, Status.DEGRADED), "all found"
+    node.ingest(*frame_msg(1, team_positions(k5, 1), ids=[1, 3, 4, 5]), 0.02)
+    out = drain(node, 0.02)
+    assert of(out, "/cmd")[0]["status"] == Status.STALE
+    key, bad = KEYS.frame(), encode(
+        "frame", id=0, seq=2, stamp=0.04, tick=2, pose_stamp=0.04, robots=[1, 2],
+        x=[0.0], y=[0.0, 1.0], yaw=[0.0, 0.0], extra=[],
+    )  # fmt: skip
+    node.ingest(key, bad, 0.04)
+    assert node.drops.as_dict().get("bad field") == 1 and drain(node, 0.04) == []
 
 
 @pytest.mark.parametrize("method", METHODS)
