@@ -1,6 +1,7 @@
 """Benchmark of the swarm on this machine: N agent processes at 50 Hz over Zenoh.
 
-    python benchmarks/bench_swarm.py               # N = 5, 21, 50 x (admm K = 5, consensus)
+    python benchmarks/bench_swarm.py               # N = 5, 21, 50 x (admm, consensus pipelined;
+                                                   #   admm lockstep K = 5)
     python benchmarks/bench_swarm.py --quick       # N = 5 only, shorter runs
     python benchmarks/bench_swarm.py --cases k5 tree21 --methods admm --duration 10
     python benchmarks/bench_swarm.py --json out.json   # also keep the raw summaries
@@ -14,9 +15,13 @@ processes on tcp/127.0.0.1), read back from its ``summary.json``:
   50 Hz nominal. An agent that falls behind jumps to the newest clock, so its rate drops.
 - ``tick``: the agent's own tick time (clock received -> command ready, telemetry
   ``step_us``): median over agents of the per-agent p50, and the largest per-agent p99.
-- ``pose->cmd``: command receipt by the launcher minus the pose's publication time (the
-  mocap bridge's ``wall`` stamp the agent returns as ``pose_wall``), p50 / p99 over all
-  commands. It includes the mocap -> agent hop, the tick, and the agent -> launcher hop.
+- ``pose->cmd at agents``: the command's publication minus the pose's publication (the mocap
+  bridge's ``wall`` stamp; telemetry ``pose_age_us``), p50 / p99 over all commands: the mocap
+  -> agent hop and the tick. ``at the launcher``: the command's receipt by the launcher, which
+  adds the agent -> launcher hop and the launcher's own receive lag.
+- ``OK``: robot-ticks with status OK; ``CPU/agent/tick``: mean CPU share / commanded ticks
+  per second, next to the solver's own time (telemetry ``compute_us``, p50): the rest is
+  transport, decoding and the agent's loop.
 - ``CPU/agent``: mean (max) over agents of CPU time / wall time during the run phase;
   ``RSS / PSS``: mean per agent at the end of the run (PSS shares the libraries' pages).
 - ``DEGRADED``, ``missing``: fraction of robot-ticks whose command was DEGRADED (a
@@ -48,10 +53,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 SCEN = ROOT / "config" / "scenarios"
 CASES = {"k5": SCEN / "k5_huil.yaml", "tree21": SCEN / "s13b_k21_tree.yaml", "comb50": None}
+# one row per run configuration: the pipelined schedule (the default) next to lockstep K = 5
 METHODS = {
-    "admm": ["--method", "admm", "--iterations", "5"],
-    "consensus": ["--method", "consensus"],
+    "admm": ["--method", "admm", "--schedule", "pipelined"],
+    "consensus": ["--method", "consensus", "--schedule", "pipelined"],
+    "admm-lockstep": ["--method", "admm", "--schedule", "lockstep", "--iterations", "5"],
 }
+LABELS = {"admm": "admm pipelined", "consensus": "consensus pipelined",
+          "admm-lockstep": "admm lockstep K=5"}  # fmt: skip
 
 
 def comb50_yaml(seed: int = 50) -> str:
@@ -201,18 +210,28 @@ def row(case: str, method: str, s: dict) -> str:
     pss = [a["pss_mb"] for a in pa if a.get("pss_mb") is not None]
     r = s["control_rate_hz"]
     lat = s["latency_ms"]["pose_to_cmd"]
+    ag = s["latency_ms"].get("pose_to_cmd_at_agent", {})
     st = s.get("statuses", {})
     robot_ticks = max(1, s["steps"] * n)
+    ok = 100.0 * st.get("OK", 0) / robot_ticks
     deg = 100.0 * st.get("DEGRADED", 0) / robot_ticks
     miss = 100.0 * s.get("missing_commands", 0) / robot_ticks
-    method_s = "admm K=5" if method == "admm" else method
+    # CPU per agent per tick: CPU share x wall time / commanded ticks; the solver's own part
+    # (telemetry compute_us); the rest is transport, decoding and the loop
+    per_tick = None
+    if cpu and r.get("median"):
+        per_tick = np.mean(cpu) / 100.0 / r["median"] * 1e3
+    solver = (s.get("compute_us_per_robot") or {}).get("p50")
     return (
-        f"| {n} ({case}) | {method_s} | {_f(r['min'])} / {_f(r['median'])} |"
-        f" {_f(np.median(p50s) if p50s else None)} / {_f(max(p99s) if p99s else None)} |"
+        f"| {n} ({case}) | {LABELS.get(method, method)} | {_f(r['min'])} / {_f(r['median'])} |"
+        f" {_f(ok, 1)} % | {_f(miss, 1)} % / {_f(deg, 0)} % |"
+        f" {_f(ag.get('p50'), 2)} / {_f(ag.get('p99'))} |"
         f" {_f(lat['p50'], 2)} / {_f(lat['p99'])} |"
+        f" {_f(np.median(p50s) if p50s else None, 2)} / {_f(max(p99s) if p99s else None)} |"
+        f" {_f(per_tick, 2)} ({_f(None if solver is None else solver / 1e3, 2)}) |"
         f" {_f(np.mean(cpu) if cpu else None, 0)} ({_f(max(cpu) if cpu else None, 0)}) |"
         f" {_f(np.mean(rss) if rss else None, 0)} / {_f(np.mean(pss) if pss else None, 0)} |"
-        f" {_f(deg, 0)} % / {_f(miss, 0)} % | {s['violations']} | {_f(s['_load_before'])} |"
+        f" {s['violations']} | {_f(s['_load_before'])} |"
     )
 
 
@@ -254,11 +273,12 @@ def main(argv: list[str] | None = None) -> int:
             " this machine\n"
         )
         print(
-            "| N agents | method | rate min / median [Hz] | tick p50 / p99 [ms] |"
-            " pose->cmd p50 / p99 [ms] | CPU/agent mean (max) [%] | RSS / PSS per agent [MB] |"
-            " DEGRADED / missing | viol | load |"
+            "| N agents | run | rate min / median [Hz] | OK | missing / DEGRADED |"
+            " pose->cmd at agents p50 / p99 [ms] | at the launcher p50 / p99 [ms] |"
+            " tick p50 / p99 [ms] | CPU/agent/tick [ms] (solver p50) | CPU/agent mean (max) [%] |"
+            " RSS / PSS per agent [MB] | viol | load |"
         )
-        print("|---|---|---|---|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for case in cases:
             for method in args.methods:
                 s = run_case(

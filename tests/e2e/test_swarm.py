@@ -553,3 +553,88 @@ def test_the_swarm_summary_explains_a_mostly_degraded_run():
     busy = format_swarm({**base, "statuses": {"OK": 40, "DEGRADED": 160}})
     assert "DEGRADED" not in calm
     assert "note: 80 % of robot-ticks DEGRADED" in busy and "--iterations" in busy
+
+
+# ------------------------------------------------------------------ the pipelined schedule
+
+
+class CpuHog:
+    """Busy-loop processes that keep both cores loaded (stopped on exit, whatever happens)."""
+
+    def __init__(self, n: int = 2):
+        code = "import time\nend = time.time() + 120\nwhile time.time() < end:\n    pass\n"
+        self.procs = [
+            subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL)
+            for _ in range(n)
+        ]
+
+    def __enter__(self) -> CpuHog:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for p in self.procs:
+            p.kill()
+        for p in self.procs:
+            p.wait()
+
+
+def _run(tmp: Path, env: dict, *args: str) -> tuple[int, dict, Launch]:
+    rec = tmp / "rec"
+    la = Launch(tmp, str(K5), "--duration", "4", "--record", str(rec), *args, env=env)
+    try:
+        rc = la.wait()
+    finally:
+        la.kill_all()
+    return rc, json.loads((rec / "summary.json").read_text()), la
+
+
+def test_pipelined_swarm_is_the_default_and_safe_from_its_first_tick(tmp_path, scratch_env):
+    """No start-up allowance: cm:2-3 starts at h = 0, and tick 0 (no solver message yet) is the
+    half split at both ends of every edge."""
+    rc, s, la = _run(tmp_path, scratch_env, "--method", "admm")
+    assert s["violations"] == 0, violation_report(s)
+    assert rc == 0, la.stderr()
+    assert s["schedule"] == "pipelined" and s["iterations_k"] is None
+    out = la.stdout()
+    assert "pipelined" in la.stderr() and "robot-ticks OK:" in out, out
+    assert s["latency_ms"]["pose_to_cmd_at_agent"]["samples"] > 0
+    assert survivors(la) == []
+
+
+@pytest.mark.parametrize("schedule", ["pipelined", "lockstep"])
+def test_a_swarm_that_cannot_keep_up_degrades_but_never_violates(tmp_path, scratch_env, schedule):
+    """Two busy loops on this 2-core machine next to the nine processes: late states, late
+    solver messages, late and missing commands. Whatever is late, no row may be violated."""
+    extra = ("--iterations", "5") if schedule == "lockstep" else ()
+    with CpuHog(2):
+        rc, s, la = _run(tmp_path, scratch_env, "--method", "admm", "--schedule", schedule, *extra)
+    assert s["schedule"] == schedule
+    assert s["violations"] == 0, violation_report(s)
+    assert rc == 0, la.stderr()
+    assert survivors(la) == []
+
+
+def test_killing_an_agent_of_a_pipelined_swarm_leaves_the_others_safe(
+    tmp_path, scratch_env, launches
+):
+    rec = tmp_path / "rec"
+    la = Launch(
+        tmp_path, str(K5), "--method", "admm", "--duration", "8", "--record", str(rec),
+        "--after-failure", "1.5", env=scratch_env,
+    )  # fmt: skip
+    launches.append(la)
+    la.wait_for("running")
+    time.sleep(1.5)
+    victim = la.pids()["agent"][3]  # robot 4, a leaf of the star
+    os.kill(victim, signal.SIGKILL)
+    rc = la.wait()
+    assert rc == 3, la.stderr()
+    s = json.loads((rec / "summary.json").read_text())
+    assert s["violations"] == 0, violation_report(s)
+    tr = np.load(rec / "trace.npz")
+    got = tr["cmd_received"]
+    k_kill = int(np.flatnonzero(got[:, 3])[-1]) + 1
+    assert got[k_kill:, [0, 1, 2, 4]].mean() > 0.5, "the other agents kept commanding"
+    p4 = tr["p"][k_kill + 15 :, 3]
+    assert np.abs(p4 - p4[0]).max() < 1e-9, "robot 4 kept moving without its agent"
+    assert survivors(la) == []
