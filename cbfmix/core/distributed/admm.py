@@ -115,7 +115,8 @@ class AdmmSolver(EdgeSolver):
 
     # ------------------------------------------------------------------ local pieces
 
-    def _ustep(self) -> tuple[float, float]:
+    def _target(self) -> tuple[float, float, float]:
+        """The u-step's unconstrained minimiser m and its weight W (module docstring, step 1)."""
         h = 0.5 * self.rho
         W = self.w
         ax, ay = self.w * self.ur[0], self.w * self.ur[1]
@@ -126,7 +127,10 @@ class AdmmSolver(EdgeSolver):
             W += h
             ax += h * (wx - sx)
             ay += h * (wy - sy)
-        return self.project(ax / W, ay / W, W)
+        return ax / W, ay / W, W
+
+    def _ustep(self) -> tuple[float, float]:
+        return self.project(*self._target())
 
     def _uhat(self, j: int) -> tuple[float, float]:
         """The (over-relaxed) primal this robot contributes to edge j's w-step and dual step."""

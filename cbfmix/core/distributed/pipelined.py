@@ -544,17 +544,3 @@ class PipelinedAdmm(PipelinedEdge, AdmmSolver):
         self.sv[j] = (v[0] - wj[0], v[1] - wj[1])
         self.wv[j] = wj
         return True
-
-    def _target(self) -> tuple[float, float, float]:
-        """The u-step's unconstrained minimiser m and its weight W."""
-        h = 0.5 * self.rho
-        W = self.w
-        ax, ay = self.w * self.ur[0], self.w * self.ur[1]
-        for j in self.edges:
-            (wx, wy), (sx, sy) = self.wv[j], self.sv[j]
-            if self.lazy and sx == 0.0 and sy == 0.0:
-                continue
-            W += h
-            ax += h * (wx - sx)
-            ay += h * (wy - sy)
-        return ax / W, ay / W, W
