@@ -113,6 +113,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--no-certify", action="store_true", help="dual/admm: apply the raw iterate (for study)"
     )
     p.add_argument(
+        "--telemetry-h",
+        action="store_true",
+        help="send this robot's barrier values in every telemetry message (default: only when"
+        " logging to Rerun; the launcher computes them from the simulator's truth)",
+    )
+    p.add_argument(
         "--rerun-hz", type=float, default=10.0, metavar="HZ",
         help="with --rerun: at most this many tick reports per second (default 10)",
     )  # fmt: skip
@@ -398,6 +404,7 @@ def run(args: argparse.Namespace) -> int:
         rid = args.recording_id or f"cbfmix-agent-{args.robot}"
         logger = viz.AgentLogger(sink, rid, args.robot, hz=args.rerun_hz)
         node.on_telemetry = logger.submit
+    node.telemetry_h = logger is not None or bool(getattr(args, "telemetry_h", False))
     sys.setswitchinterval(0.0005)  # stack-notes gotcha 8: callbacks wait less for the GIL
     agent = ZenohAgent(node, transport.session_config(args))
     old: dict[int, object] = {}

@@ -219,6 +219,10 @@ class AgentNode:
         self.pos_allowance = 8.0 * float(scenario.mocap.get("noise_std", 0.0) or 0.0)
         self._half_qp = LocalQP(self.view.max_speed)
         self.on_telemetry: Callable[[dict], None] | None = None
+        # this robot's barrier values in telemetry (``h``): a tenth of an agent's CPU per tick
+        # on K5; the launcher computes every barrier from the simulator's truth, so the agent
+        # process sends them only when it logs to Rerun itself (or with --telemetry-h)
+        self.telemetry_h = True
         self.msgs: dict[int, list[Message]] = {}
         self.progress: dict[int, tuple[int, int]] = {}  # sender -> newest (tick, round) seen
         self.msg_cap = 16 * (len(self.peers) + 1) * (len(self.plan) + 1)
@@ -821,7 +825,7 @@ class AgentNode:
         )
 
     def _telemetry_out(self, rep: TickReport) -> tuple:
-        h = self.h_values() if rep.p is not None else {}
+        h = self.h_values() if rep.p is not None and self.telemetry_h else {}
         fields = dict(
             id=self.rid,
             seq=self._next(self._k_tel),

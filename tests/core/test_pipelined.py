@@ -191,3 +191,33 @@ def test_the_schedule_rule():
         resolve_schedule(scn, "admm", "pipelined", iterations=5)
     with pytest.raises(UsageError, match="schedule"):
         resolve_schedule(scn, "admm", "sideways")
+
+
+def _shipped():
+    from pathlib import Path
+
+    return sorted(Path(SCENARIOS).glob("*.yaml"))
+
+
+@pytest.mark.parametrize("method", ["admm", "dual"])
+@pytest.mark.parametrize(
+    "path",
+    [
+        pytest.param(
+            p,
+            marks=pytest.mark.xfail(
+                strict=True,
+                reason="known: the 21-robot tree, pulled in from far outside its safe set, dips"
+                " below -tolerance under the zero-order hold on the pipelined schedule"
+                " (docs/distributed.md, 'Schedules')",
+            ),
+        )
+        if p.stem == "s13b_k21_tree"
+        else p
+        for p in _shipped()
+    ],
+    ids=lambda p: p.stem,
+)
+def test_every_shipped_scenario_runs_violation_free_on_the_pipelined_schedule(path, method):
+    rec = simulate(load_scenario(path), method=method, schedule="pipelined", progress=False)
+    assert rec.verdict().violations == 0
