@@ -340,25 +340,30 @@ class PipelinedEdge:
             cs[j] = [c - max(0.0, x) for c, x in zip(cs[j], d, strict=True)]
 
     def _hold_robust(self, cs: dict[int, list[float]], k: int) -> None:
-        """Robust to a partner that does not apply its command of this tick.
+        """Robust to a partner that is late and does not apply its command of this tick.
 
         The contract behind the split is that both robots apply their certified command of tick
         k. A robot that is late (an overloaded agent) leaves its robot on its previous command:
         the simulator (and a robot driver) keeps applying a command for at most two periods
-        after its stamp, then zero. So each robot also keeps its share within the room the
-        partner's previous command leaves, ``c <= b + g_other . x_other`` (``x``: the command the
-        partner applied at tick k - 1, in its message), and within ``b`` (the partner at rest)
-        when that message is missing. Both only shrink a share, so the split stays sound; in
-        steady state the partner's last command meets its budget and the bound does not bind.
+        after its stamp, then zero. A partner whose message of tick k - 1 has not arrived when
+        this robot starts tick k is taken to be late: this robot then keeps its share within
+        the room the partner's newest known command leaves and within ``b`` (the partner at
+        rest), ``c <= b + min(0, g_other . x_other)`` (``x``: the command the partner reported
+        applying). Both only shrink a share, so the split stays sound. A partner that is on
+        time is trusted to apply its own share (bounding every share by the partner's previous
+        command, always, ratcheted the 21-robot tree's pull-in: 90 violating ticks and a gap of
+        6.7 m/s at p50 instead of 61 and 0.4).
         """
         if k == 0:
             return
         for j, rows in self.edges.items():
             got = (self._up_in if self.view.owns(j) else self._dn_in).get(j)
-            x = None if got is None or got[0] != k - 1 else _pair(got[1], "x")
+            if got is not None and got[0] == k - 1:
+                continue  # on time
+            x = None if got is None else _pair(got[1], "x")
             for n, r in enumerate(rows):
-                room = r.b if x is None else r.b + float(r.g_other[0] * x[0] + r.g_other[1] * x[1])
-                cs[j][n] = min(cs[j][n], room)
+                used = 0.0 if x is None else float(r.g_other[0] * x[0] + r.g_other[1] * x[1])
+                cs[j][n] = min(cs[j][n], r.b + min(0.0, used))
 
     def _certified_command(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, int, float]:
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
