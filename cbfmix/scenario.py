@@ -158,7 +158,7 @@ class Control:
     rate_hz: float
     method: str = "centralized"
     options: dict = field(default_factory=dict)  # method-specific parameters, validated later
-    schedule: str | None = None  # None: pipelined where the method has it (cbfmix.team)
+    schedule: str | None = None  # None: cbfmix.team.resolve_schedule decides
 
 
 @dataclass(frozen=True)

@@ -177,6 +177,10 @@ class DistributedController:
 
 
 PIPELINED: dict[str, Callable[..., object]] = {}
+# methods whose pipelined form is the default: dual ascent's is not yet (one step per tick is
+# too slow to follow S4's human: 4 violating ticks, min h -0.022; lockstep has none), so it
+# runs pipelined only when asked (tests/core/test_pipelined.py keeps the list honest)
+PIPELINED_BY_DEFAULT = ("half", "consensus", "admm")
 
 
 def resolve_schedule(
@@ -184,13 +188,15 @@ def resolve_schedule(
 ) -> str:
     """The one rule for a distributed method's schedule: the request (``--schedule``), else
     the scenario's ``control.schedule``, else lockstep when K iterations were asked for (they
-    are the lockstep schedule's rounds per tick), else pipelined where the method has it."""
+    are the lockstep schedule's rounds per tick), else pipelined for the methods in
+    ``PIPELINED_BY_DEFAULT``, else lockstep."""
     _load_methods()
     schedule = requested or scenario.control.schedule
     if schedule is not None and schedule not in SCHEDULES:
         raise UsageError(f"unknown schedule {schedule!r} (available: {', '.join(SCHEDULES)})")
     if schedule is None:
-        schedule = "lockstep" if iterations is not None or method not in PIPELINED else "pipelined"
+        by_default = method in PIPELINED_BY_DEFAULT and iterations is None
+        schedule = "pipelined" if by_default else "lockstep"
     if schedule == "pipelined":
         if method not in PIPELINED:
             raise UsageError(

@@ -185,6 +185,8 @@ def test_the_schedule_rule():
     scn = load_scenario(f"{SCENARIOS}/k5_huil.yaml")
     assert resolve_schedule(scn, "admm") == "pipelined"
     assert resolve_schedule(scn, "consensus") == "pipelined"
+    assert resolve_schedule(scn, "dual") == "lockstep", "pipelined dual only when asked"
+    assert resolve_schedule(scn, "dual", "pipelined") == "pipelined"
     assert resolve_schedule(scn, "admm", iterations=5) == "lockstep", "K rounds mean lockstep"
     assert resolve_schedule(scn, "admm", "lockstep") == "lockstep"
     with pytest.raises(UsageError, match="lockstep"):
@@ -199,25 +201,27 @@ def _shipped():
     return sorted(Path(SCENARIOS).glob("*.yaml"))
 
 
-@pytest.mark.parametrize("method", ["admm", "dual"])
+KNOWN = {
+    ("s13b_k21_tree", "admm"): "the 21-robot tree, pulled in from far outside its safe set, dips"
+    " below -tolerance under the zero-order hold (docs/distributed.md, 'Schedules')",
+    ("s13b_k21_tree", "dual"): "as for admm, more often",
+    ("s4_k_constrained_huil", "dual"): "one projected-gradient step per tick follows the human"
+    " too slowly: 4 violating ticks at t = 22 s (why dual is not pipelined by default)",
+}
+
+
 @pytest.mark.parametrize(
-    "path",
+    "path, method",
     [
-        pytest.param(
-            p,
-            marks=pytest.mark.xfail(
-                strict=True,
-                reason="known: the 21-robot tree, pulled in from far outside its safe set, dips"
-                " below -tolerance under the zero-order hold on the pipelined schedule"
-                " (docs/distributed.md, 'Schedules')",
-            ),
-        )
-        if p.stem == "s13b_k21_tree"
-        else p
+        pytest.param(p, m, marks=pytest.mark.xfail(strict=True, reason=KNOWN[(p.stem, m)]))
+        if (p.stem, m) in KNOWN
+        else (p, m)
         for p in _shipped()
+        for m in ("admm", "dual")
     ],
-    ids=lambda p: p.stem,
+    ids=lambda v: getattr(v, "stem", v),
 )
 def test_every_shipped_scenario_runs_violation_free_on_the_pipelined_schedule(path, method):
+    """Every failure that is known is listed (strict: the test fails the day it passes)."""
     rec = simulate(load_scenario(path), method=method, schedule="pipelined", progress=False)
     assert rec.verdict().violations == 0
