@@ -177,8 +177,16 @@ SCHEMAS: dict[str, dict[str, str]] = {
     # robots: the 1-based ids present (untracked bodies are absent), x/y/yaw in that order;
     # extra: flat [k, x, y] per extra agent present; pose_stamp: the frame's source time
     "frame": {
-        "id": "i", "seq": "i", "stamp": "f", "tick": "i", "pose_stamp": "f",
-        "robots": "F", "x": "F", "y": "F", "yaw": "F", "extra": "F",
+        "id": "i",
+        "seq": "i",
+        "stamp": "f",
+        "tick": "i",
+        "pose_stamp": "f",
+        "robots": "F",
+        "x": "F",
+        "y": "F",
+        "yaw": "F",
+        "extra": "F",
     },  # fmt: skip
     "control": {"id": "i", "seq": "i", "stamp": "f", "command": "s"},
 }
