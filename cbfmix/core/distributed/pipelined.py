@@ -105,6 +105,7 @@ from cbfmix.core.status import Status
 KIND = "pl"  # the one message kind of the pipelined schedule
 HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
+H_PRICE_FLOOR = 1e-2  # a budget row's relaxation costs HANDOVER_PRICE / max(h, this) per |g|
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
 
 
@@ -372,12 +373,14 @@ class PipelinedEdge:
         the budget rows, individual rows kept where they can be (UNCERTIFIED)."""
         rows = list(self._ind)
         fams = list(self.f_ind)
+        hs: list[float] = []  # the budget rows' barrier values (their relaxation's price)
         for j, edge_rows in self.edges.items():
             for r, c in zip(edge_rows, cs[j], strict=True):
                 if c >= budgets.contribution_bound(r.g_self, self.vmax):
                     continue  # vacuous in the box
                 rows.append((float(r.g_self[0]), float(r.g_self[1]), float(c)))
                 fams.append(int(r.family))
+                hs.append(float(r.h))
         n_ind = len(self._ind)
         q = np.array(self.ur)
         if len(rows) <= SMALL:
@@ -392,8 +395,13 @@ class PipelinedEdge:
             return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
         if np.isfinite(q).all() and len(b) > n_ind:
             gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
-            soft = np.arange(len(b)) >= n_ind
-            sol = self.qp.relaxed(q, G, b, np.where(soft, HANDOVER_PRICE, 1e8) / gn, self.w)
+            # a shortfall of d on a row lowers its h by about d dt: a row with room (large h)
+            # absorbs it for a while, one at h = 0 goes negative at once (K5 HuIL starts with
+            # cm:2-3 exactly at h = 0 and the hub's first certified QP infeasible), so the
+            # relaxation is priced by 1 / h
+            price = np.full(len(b), 1e8)
+            price[n_ind:] = HANDOVER_PRICE / np.maximum(np.asarray(hs), H_PRICE_FLOOR)
+            sol = self.qp.relaxed(q, G, b, price / gn, self.w)
             if sol.status != Status.STOPPED and self._individual_ok(np.asarray(sol.u)):
                 slack = float(np.max(np.maximum(0.0, -(G @ sol.u + b)), initial=0.0))
                 return np.asarray(sol.u, dtype=float), int(Status.UNCERTIFIED), slack
