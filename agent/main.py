@@ -74,7 +74,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="pipelined: one solver exchange per tick, never waiting for a message of this tick;"
         " lockstep: K rounds per tick (default: the scenario's control.schedule, else lockstep"
-        " with --iterations, else pipelined for half, consensus and admm)",
+        " with --iterations, else pipelined)",
     )
     p.add_argument(
         "--iterations", type=int, default=None, help="dual/admm, lockstep: rounds per tick (K)"

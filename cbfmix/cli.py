@@ -112,7 +112,7 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         default=None,
         help="distributed methods: pipelined (one exchange per tick, no round trip inside a"
         " tick) or lockstep (K rounds per tick); default: the scenario's control.schedule, else"
-        " lockstep with --iterations/--tol, else pipelined for half, consensus and admm",
+        " lockstep with --iterations/--tol, else pipelined",
     )
     p.add_argument(
         "--iterations",

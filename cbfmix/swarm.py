@@ -132,8 +132,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=("pipelined", "lockstep"),
         default=None,
         help="agents' schedule: pipelined (one solver exchange per tick) or lockstep (K rounds"
-        " per tick); default: the scenario's, else lockstep with --iterations, else pipelined"
-        " (dual: lockstep)",
+        " per tick); default: the scenario's, else lockstep with --iterations, else pipelined",
     )
     p.add_argument(
         "--iterations", type=int, default=None, help="dual/admm, lockstep: rounds per tick (K)"

@@ -177,10 +177,9 @@ class DistributedController:
 
 
 PIPELINED: dict[str, Callable[..., object]] = {}
-# methods whose pipelined form is the default: dual ascent's is not yet (one step per tick is
-# too slow to follow S4's human: 4 violating ticks, min h -0.022; lockstep has none), so it
-# runs pipelined only when asked (tests/core/test_pipelined.py keeps the list honest)
-PIPELINED_BY_DEFAULT = ("half", "consensus", "admm")
+# methods whose pipelined form is the default (all of them; tests/core/test_pipelined.py runs
+# each certified one on every shipped scenario and lists the known failures)
+PIPELINED_BY_DEFAULT = ("half", "consensus", "dual", "admm")
 
 
 def resolve_schedule(

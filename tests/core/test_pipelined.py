@@ -185,8 +185,8 @@ def test_the_schedule_rule():
     scn = load_scenario(f"{SCENARIOS}/k5_huil.yaml")
     assert resolve_schedule(scn, "admm") == "pipelined"
     assert resolve_schedule(scn, "consensus") == "pipelined"
-    assert resolve_schedule(scn, "dual") == "lockstep", "pipelined dual only when asked"
-    assert resolve_schedule(scn, "dual", "pipelined") == "pipelined"
+    assert resolve_schedule(scn, "dual") == "pipelined"
+    assert resolve_schedule(scn, "dual", "lockstep") == "lockstep"
     assert resolve_schedule(scn, "admm", iterations=5) == "lockstep", "K rounds mean lockstep"
     assert resolve_schedule(scn, "admm", "lockstep") == "lockstep"
     with pytest.raises(UsageError, match="lockstep"):
@@ -205,8 +205,6 @@ KNOWN = {
     ("s13b_k21_tree", "admm"): "the 21-robot tree, pulled in from far outside its safe set, dips"
     " below -tolerance under the zero-order hold (docs/distributed.md, 'Schedules')",
     ("s13b_k21_tree", "dual"): "as for admm, more often",
-    ("s4_k_constrained_huil", "dual"): "one projected-gradient step per tick follows the human"
-    " too slowly: 4 violating ticks at t = 22 s (why dual is not pipelined by default)",
 }
 
 
