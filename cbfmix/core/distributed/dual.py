@@ -161,8 +161,9 @@ class DualSolver(EdgeSolver):
 
     # ------------------------------------------------------------------ protocol
 
-    def begin(self, obs: Observation) -> list[Message]:
-        self._start(obs)
+    def _edge_rows(self) -> set:
+        """This frame's edge rows per partner (key, g_self, g_other, b and their norms) and the
+        Gershgorin weight T_i this robot reports (``S``); returns the rows' keys."""
         self._rows = {
             j: [
                 ((j, r.family), float(r.g_self[0]), float(r.g_self[1]), float(r.g_other[0]),
@@ -173,13 +174,6 @@ class DualSolver(EdgeSolver):
             for j, rows in self.edges.items()
         }  # fmt: skip
         self._own_set = set(self._owned)
-        keys = {row[0] for rows in self._rows.values() for row in rows}
-        # warm start: keep the multipliers of rows that still exist (a topology change resets)
-        self.lam = {k: v for k, v in self.lam.items() if k in keys}
-        self.y = {k: v for k, v in self.lam.items() if k[0] in self._own_set}
-        self._prev_up = {j: d for j, d in self._prev_up.items() if j in self.edges}
-        self._res = {k: 0.0 for k in keys if k[0] in self._own_set}
-        self._te = {}
         if self.normalise:
             self.tw = (
                 sum(row[6] / row[8] for rows in self._rows.values() for row in rows if row[8] > 0)
@@ -187,6 +181,17 @@ class DualSolver(EdgeSolver):
             )
         else:
             self.tw = sum(row[6] for rows in self._rows.values() for row in rows) / self.w
+        return {row[0] for rows in self._rows.values() for row in rows}
+
+    def begin(self, obs: Observation) -> list[Message]:
+        self._start(obs)
+        keys = self._edge_rows()
+        # warm start: keep the multipliers of rows that still exist (a topology change resets)
+        self.lam = {k: v for k, v in self.lam.items() if k in keys}
+        self.y = {k: v for k, v in self.lam.items() if k[0] in self._own_set}
+        self._prev_up = {j: d for j, d in self._prev_up.items() if j in self.edges}
+        self._res = {k: 0.0 for k in keys if k[0] in self._own_set}
+        self._te = {}
         self.u = self._primal()
         return self._up()
 

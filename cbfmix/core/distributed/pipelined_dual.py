@@ -100,27 +100,11 @@ class PipelinedDual(PipelinedEdge, DualSolver):
     # ------------------------------------------------------------------ one step
 
     def _frame_rows(self) -> None:
-        """This frame's edge rows (as :meth:`DualSolver.begin`), T_i, and the topology change."""
-        self._rows = {
-            j: [
-                ((j, int(r.family)), float(r.g_self[0]), float(r.g_self[1]), float(r.g_other[0]),
-                 float(r.g_other[1]), float(r.b), math.hypot(*r.g_self), math.hypot(*r.g_other),
-                 math.hypot(math.hypot(*r.g_self), math.hypot(*r.g_other)))
-                for r in rows
-            ]
-            for j, rows in self.edges.items()
-        }  # fmt: skip
-        self._own_set = set(self._owned)
-        keys = {row[0] for rows in self._rows.values() for row in rows}
+        """This frame's edge rows and T_i (:meth:`DualSolver._edge_rows`); a row that is gone
+        takes its multiplier and momentum point with it (the momentum is kept across ticks)."""
+        keys = self._edge_rows()
         self.lam = {key: v for key, v in self.lam.items() if key in keys}
         self.y = {key: v for key, v in self.y.items() if key in keys and key[0] in self._own_set}
-        if self.normalise:
-            self.tw = (
-                sum(row[6] / row[8] for rows in self._rows.values() for row in rows if row[8] > 0)
-                / self.w
-            )
-        else:
-            self.tw = sum(row[6] for rows in self._rows.values() for row in rows) / self.w
 
     def _iterate(self, k: int) -> tuple[dict[int, dict], int]:
         self._frame_rows()
