@@ -51,6 +51,18 @@ from cbfmix.core.distributed.view import Message, Observation, RobotView
 LAMBDA_MAX = 1e9  # multipliers are capped: an infeasible QP makes them diverge
 
 
+def up_fields(data: dict) -> tuple[float, float, float] | None:
+    """(u_jx, u_jy, T_j) of an up message, or None when malformed (T_j finite and >= 0)."""
+    u = _pair(data, "u")
+    try:
+        tw = float(data["S"])
+    except (KeyError, TypeError, ValueError):
+        return None
+    if u is None or not (math.isfinite(tw) and tw >= 0.0):
+        return None
+    return u[0], u[1], tw
+
+
 class DualSolver(EdgeSolver):
     """Edge-local dual ascent on one robot (see the module docstring)."""
 
@@ -96,16 +108,8 @@ class DualSolver(EdgeSolver):
         data, fresh = self._latest(self.UP, j)
         if data is None:
             data, fresh = self._prev_up.get(j), False
-        if data is None:
-            return None
-        u = _pair(data, "u")
-        try:
-            tw = float(data["S"])
-        except (KeyError, TypeError, ValueError):
-            return None
-        if u is None or not (math.isfinite(tw) and tw >= 0.0):
-            return None
-        return u[0], u[1], tw, fresh
+        got = None if data is None else up_fields(data)
+        return None if got is None else (*got, fresh)
 
     def _ascend(self, j: int, t: float | None) -> tuple[list[float], tuple[float, float]] | None:
         """One projected-gradient step on edge j's multipliers: (values to send, u_j used).

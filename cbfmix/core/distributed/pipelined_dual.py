@@ -37,8 +37,8 @@ from __future__ import annotations
 
 import math
 
-from cbfmix.core.distributed.dual import LAMBDA_MAX, DualSolver
-from cbfmix.core.distributed.edge import INF, _floats, _pair
+from cbfmix.core.distributed.dual import LAMBDA_MAX, DualSolver, up_fields
+from cbfmix.core.distributed.edge import INF, _floats
 from cbfmix.core.distributed.pipelined import RESET_TICKS, PipelinedEdge
 from cbfmix.core.distributed.view import Message, RobotView
 
@@ -132,14 +132,8 @@ class PipelinedDual(PipelinedEdge, DualSolver):
         if got is None:
             return None
         t, data = got
-        u = _pair(data, "u")
-        try:
-            tw = float(data["S"])
-        except (KeyError, TypeError, ValueError):
-            return None
-        if u is None or not (math.isfinite(tw) and tw >= 0.0):
-            return None
-        return u[0], u[1], tw, t == self.tick - 1
+        fields = up_fields(data)
+        return None if fields is None else (*fields, t == self.tick - 1)
 
     def _owner_step(self, j: int) -> list[float] | None:
         """Owner: one projected-gradient step on edge j's rows; the values the partner uses."""
