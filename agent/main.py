@@ -376,7 +376,8 @@ def _inline(fn):
     right after the poses of the same instant overtook its own pose in about a quarter of the
     ticks on a busy 2-core machine (measured); inline, the mocap bridge's pose-then-clock order
     holds (the forwarded put lands in the inbox before the callback returns). Inline callbacks
-    also do not keep the process alive at exit (stack-notes gotcha 1).
+    also do not keep the process alive at exit (an open session with a Python callback
+    subscriber hangs interpreter exit).
     """
     try:
         return zenoh.handlers.Callback(fn, indirect=False)
@@ -405,7 +406,7 @@ def run(args: argparse.Namespace) -> int:
         logger = viz.AgentLogger(sink, rid, args.robot, hz=args.rerun_hz)
         node.on_telemetry = logger.submit
     node.telemetry_h = logger is not None or bool(getattr(args, "telemetry_h", False))
-    sys.setswitchinterval(0.0005)  # stack-notes gotcha 8: callbacks wait less for the GIL
+    sys.setswitchinterval(0.0005)  # callbacks wait less for the GIL (5 ms by default)
     agent = ZenohAgent(node, transport.session_config(args))
     old: dict[int, object] = {}
     if threading.current_thread() is threading.main_thread():

@@ -6,7 +6,7 @@
 Cases (every state set is seeded, so runs are comparable):
 
 - ``k5``: config/scenarios/k5_huil.yaml, states sampled along a closed-loop run of it;
-- ``tree21``: the 21-robot tree (K21 formation, E21 edges, algorithms.md section 4, S13b) with
+- ``tree21``: the 21-robot tree (K21 formation, E21 edges, as s13b_k21_tree.yaml) with
   CM 2, OA 1.1, arena +-15, max_speed 2, a human on robot 21 driving a rectangle; states
   along a closed-loop run from a shrunken, jittered formation;
 - ``grid100`` / ``grid1000``: a 4-neighbour grid (degree <= 4), CM + OA on the edges, arena,
@@ -53,7 +53,7 @@ K5_FILE = ROOT / "config" / "scenarios" / "k5_huil.yaml"
 
 
 def k21_shape() -> np.ndarray:
-    """K21 (algorithms.md section 4): x = 0 for y = 10..-10, then two diagonal arms."""
+    """K21 (config/scenarios/s13b_k21_tree.yaml): x = 0 for y = 10..-10, then two diagonal arms."""
     path = [(0.0, float(y)) for y in range(10, -11, -2)]  # robots 1-11
     up = [(float(v), float(v)) for v in (10, 8, 6, 4, 2)]  # robots 12-16
     down = [(float(v), -float(v)) for v in (2, 4, 6, 8, 10)]  # robots 17-21

@@ -12,7 +12,8 @@ Sinks (``--rerun``):
 - ``serve``: start the ``rerun`` CLI as a child process serving the web viewer and its gRPC
   proxy bound to 127.0.0.1 (``--serve-web --bind 127.0.0.1``), connect to it, print the
   address. The Python ``rr.serve_grpc`` / ``rr.serve_web_viewer`` bind 0.0.0.0 and take no
-  host argument (stack-notes 3.3), so they are not used. The server is the real binary in the
+  host argument (checked with rerun-sdk 0.41), so they are not used. The server is the real
+  binary in the
   ``rerun_cli`` package, not the ``rerun`` wrapper script (killing the wrapper would orphan the
   server); it runs in its own process group, which :meth:`RerunServer.stop` ends.
 - ``connect:URL``: connect to a running viewer or server over gRPC

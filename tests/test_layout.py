@@ -76,3 +76,26 @@ def test_every_package_folder_is_listed_for_the_wheel():
     assert found, "no package folders found"
     assert found <= listed, f"missing from pyproject's packages: {sorted(found - listed)}"
     assert listed <= found, f"listed but not a package folder: {sorted(listed - found)}"
+
+
+def test_no_file_cites_a_team_document_the_repository_lacks():
+    """Docs, comments and scenario files cite only what is in the repository."""
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run(
+        ["git", "ls-files"], cwd=root, capture_output=True, text=True, timeout=60
+    ).stdout.split()
+    if not out:  # not a git checkout (an sdist): scan the usual folders
+        out = [str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()]
+    bad = re.compile(r"algorithms\.md|docs/algorithms|stack-notes|\.\./shared")
+    hits = []
+    for rel in out:
+        if not rel.endswith((".py", ".md", ".yaml", ".yml", ".json5", ".toml")):
+            continue
+        if rel == "tests/test_layout.py":
+            continue
+        text = (root / rel).read_text(errors="replace")
+        hits += [f"{rel}: {m.group(0)}" for m in bad.finditer(text)]
+    assert not hits, hits

@@ -1,5 +1,5 @@
 # The thesis's K formation (five robots, star graph E*) with a human steering robot 5.
-# Reproduces: thesis Sec. 5.1.1 (S3 in docs/algorithms table): Gazebo K with CM 3 m and OA 0.9 m,
+# Reproduces: thesis Sec. 5.1.1 (S3 in the shipped-scenario table of docs/scenarios.md): Gazebo K with CM 3 m and OA 0.9 m,
 # the human drives robot 5 around a rectangle (the simulated-human legs of the thesis code).
 # What you should see: the K forms; while the human pushes, robot 5 drags the team and the
 # CM/OA barriers spike towards zero but never cross it; after t = 25 s the formation settles.

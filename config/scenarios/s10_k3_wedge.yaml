@@ -1,7 +1,7 @@
 # S10, K3 with a human on robot 3, kept inside the 2021 wedge.
 # Reproduces: draft Fig. 2.10; source launch/SML/k3_cbf_huil_wedge.launch: S9 plus the
 #   wedge of draft eq. 2.11, slope k = 2.25/6 = 0.375 and offset c = 1.125 (apex at (3, 0),
-#   beyond the arena's x_max = 2). docs/algorithms row S10.
+#   beyond the arena's x_max = 2). docs/scenarios.md, shipped-scenario S10.
 # What you should see: as S9 (CM always active), and robot 2, which spawns 0.39 m above the
 #   upper wedge line, is brought inside by t = 0.7 s. From then on every robot stays in the
 #   wedge. The human drives robot 3 towards the apex for 10 s and then down for 6 s. The

@@ -2,7 +2,7 @@
 # Reproduces: draft Fig. 2.11 (no plots in the draft); source launch/SML/k3_cbf_extra_huil.launch:
 #   S9's team, constraints and spawn, plus robot 4 as an extra agent with r_e = 1.0 m, driven
 #   from the keyboard at 0.5 m/s by the node itself. No robot of the team is human-driven.
-#   docs/algorithms row S11.
+#   docs/scenarios.md, shipped-scenario S11.
 # What you should see: the triangle gathers as in S9 (CM always active). From t = 5 s the
 #   human walks up the right side of the arena, then left across the top towards the team,
 #   stops, and walks back. The team yields down and to the left. Robot 1 ends against the

@@ -3,7 +3,7 @@
 #   @cab3f03 with the K21 comment: K21 formation, the complete graph K_21 as formation graph
 #   (so OA covers every pair), OA 1.1 m only (no CM), alpha 1, the simulated human (rectangle
 #   at 2 m/s, legs of 5 s from t = 5 s to 25 s) on robot 21, uniform random starts in
-#   [-7.5, 7.5]^2. docs/algorithms row S13.
+#   [-7.5, 7.5]^2. docs/scenarios.md, shipped-scenario S13.
 # What you should see: the complete-graph nominal is strong (degree 20: |u_nom| up to 370 m/s
 #   at t = 0), so the robots run at the 10 m/s bound for about 2 s and the team is in K21 by
 #   about t = 5 s. OA rows go active where paths cross during this transient (min h oa 0.023

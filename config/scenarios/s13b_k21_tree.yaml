@@ -3,7 +3,7 @@
 #   (thesis code, not a thesis figure). K21 formation, tree E21 (path 1-...-11; arm
 #   12-13-14-15-16-6; arm 6-17-18-19-20-21), CM 2 m, OA 1.1 m on the edges, alpha 1, the
 #   simulated human (rectangle at 2 m/s, legs of 5 s from t = 5 s to 25 s) on robot 21,
-#   uniform random starts in [-7.5, 7.5]^2, 50 Hz, 30 s. docs/algorithms row S13b.
+#   uniform random starts in [-7.5, 7.5]^2, 50 Hz, 30 s. docs/scenarios.md, shipped-scenario S13b.
 # What you should see: from the random starts every CM row is far outside its safe set (h down
 #   to -193). The CBFs pull the tree together at rate alpha, and each CM row is counted from
 #   the tick it first reaches h >= 0 (all by t = 6.1 s). The diagonal arm edges (desired 2.83

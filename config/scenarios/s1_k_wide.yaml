@@ -1,7 +1,7 @@
 # S1, the wide K: five robots on the star graph E* (edges 12, 23, 24, 25), no human.
 # Reproduces: thesis Fig. 5.1 (Gazebo run "K_cm_oa"); source
 #   launch/Simulated/cbf_formation_centralized.launch (CM 3 m, OA 0.9 m, alpha 1, 50 Hz,
-#   Gazebo spawn points as below). See docs/algorithms table row S1.
+#   Gazebo spawn points as below). See docs/scenarios.md, shipped-scenario S1.
 # What you should see: the K5a formation forms from the spawn points within about 5 s. Three
 #   edges (12, 24, 25) start longer than the 3 m communication radius, so their CM rows start
 #   negative and are only counted once they have entered the safe set (CBFs pull them back at

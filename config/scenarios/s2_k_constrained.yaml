@@ -1,6 +1,6 @@
 # S2, the constrained K: as S1, but the communication radius is 1.3 m.
 # Reproduces: thesis Fig. 5.2; source launch/Simulated/cbf_formation_centralized.launch
-#   @4aa63b6 and the Nov 2021 progress note (CM 1.3 m, OA 0.9 m). docs/algorithms table row S2.
+#   @4aa63b6 and the Nov 2021 progress note (CM 1.3 m, OA 0.9 m). docs/scenarios.md, shipped-scenario S2.
 # What you should see: the desired K5a edges (2 m and 2.83 m) are longer than 1.3 m, so the K
 #   cannot form. CM holds all four edges at the radius and the team settles into a shrunken K
 #   (every edge about 1.3 m long). The CM rows stay active to the end: |u - u_nom| stays at

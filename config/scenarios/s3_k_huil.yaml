@@ -1,6 +1,6 @@
 # S3, the wide K with a human on robot 5 (keyboard teleop at 0.5 m/s).
 # Reproduces: thesis Sec. 5.1.1, Fig. 5.3 (Gazebo, CM 3 m, OA 0.9 m, robot 5 driven from
-#   first_task_formation_cbf/src/key_teleop.py with all rates 0.5 m/s). docs/algorithms row S3.
+#   first_task_formation_cbf/src/key_teleop.py with all rates 0.5 m/s). docs/scenarios.md, shipped-scenario S3.
 #   k5_huil.yaml is the quick-start variant of the same run: it uses the thesis simulators'
 #   rectangle at 1 m/s and adds an arena.
 # What you should see: the K forms as in S1 (|u - u_nom| = 0 by t = 1 s). From t = 5 s the

@@ -1,6 +1,6 @@
 # S4, the constrained K with a human on robot 5 (keyboard teleop at 0.5 m/s).
 # Reproduces: thesis Sec. 5.1.1, Fig. 5.4 (Gazebo, CM 1.3 m, OA 0.9 m, robot 5 on the
-#   keyboard). docs/algorithms row S4.
+#   keyboard). docs/scenarios.md, shipped-scenario S4.
 # What you should see: the shrunken K of S2 forms in the first 10 s. Then the human's keys
 #   slide robot 5 around robot 2. The nominal pull outwards (about 1.5 m/s on robot 5)
 #   outweighs the 0.5 m/s keys, so edge 25 stays on its CM circle. All four CM rows stay

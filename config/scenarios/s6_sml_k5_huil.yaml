@@ -3,7 +3,7 @@
 #   launch/SML/k5_cbf_huil.launch and src/SML/k_cbf_huil.py @3a2f4a6: CM 1.0 m, OA 0.7 m,
 #   arena x [-1.9, 1.9], y [-3.1, 2.0] (the node's numbers; the thesis text prints
 #   [-2, 2] x [-3, 2]), teleop rates forward = backward = 1 m/s, lateral 0.5 m/s, 50 Hz.
-#   docs/algorithms row S6.
+#   docs/scenarios.md, shipped-scenario S6.
 # What you should see: K5b wants edges 24 and 25 at 1.25 m, beyond the 1.0 m communication
 #   radius. CM holds edge 24 at 1.0 m for the whole run, and edge 25 whenever the human is not
 #   pushing robot 5 inwards (62 % of the ticks after t = 5 s). The squeeze pushes edge 12 or

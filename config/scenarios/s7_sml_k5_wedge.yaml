@@ -2,7 +2,7 @@
 # Reproduces: thesis experiment 2 in the SML lab; source launch/SML/k5_cbf_huil_wedge.launch and
 #   src/SML/k_cbf_huil_wedge.py (Jul 2022 -> HEAD): CM 1.0 m, OA 0.5 m, arena x [-1.9, 1.8],
 #   y [-2.9, 2.0], wedge slope k = 2.5/4 = 0.625 and offset c = 1.25 (apex at (2, 0)), robot 5
-#   on the keyboard at 0.5 m/s. docs/algorithms row S7.
+#   on the keyboard at 0.5 m/s. docs/scenarios.md, shipped-scenario S7.
 # What you should see: the human drives robot 5 towards the apex, then diagonally down, then
 #   back. Robots 4 and 5 slide along the upper and lower wedge lines (a wedge row is active on
 #   69 % of the ticks after t = 5 s) and every robot stays inside the wedge (min h wedge

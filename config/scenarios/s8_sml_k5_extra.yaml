@@ -2,7 +2,7 @@
 # Reproduces: thesis experiment 3 in the SML lab; source launch/SML/k5_cbf_extra_huil.launch and
 #   src/SML/k_cbf_extra_huil.py @3a2f4a6: CM 1.0 m, OA 0.7 m, arena as S6, extra agent =
 #   mocap body nexus5 (human_robot = 6) with r_e = 1.0 m and speed bound v = 0.8 m/s per
-#   axis, 50 Hz. No robot of the team is human-driven. docs/algorithms row S8.
+#   axis, 50 Hz. No robot of the team is human-driven. docs/scenarios.md, shipped-scenario S8.
 # What you should see: the team first steps away from the standing human: the robust row
 #   keeps a still human about 2.1 m away along an axis and 2.6 m on a diagonal (see below).
 #   It then holds its squeezed K5b (CM on edges 24/25 and OA active on every tick, as in

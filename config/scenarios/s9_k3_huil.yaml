@@ -2,7 +2,7 @@
 # Reproduces: draft Sec. 2 tests; source launch/SML/k3_cbf_huil.launch: three robots in the K3
 #   formation on the triangle E (12, 13, 23), CM 1.0 m, OA 0.5 m, arena x [-1.4, 2.0],
 #   y [-3.0, 1.8], robot 3 on the keyboard at 0.5 m/s, spawn (-2, 0.5), (-0.5, 1.7), (0, -1).
-#   docs/algorithms row S9.
+#   docs/scenarios.md, shipped-scenario S9.
 # What you should see: K3 wants edges of 1.06 m (12, 13) and 1.5 m (23), all beyond the 1.0 m
 #   communication radius, so CM is always active. From t = 5 s to the end some CM row is
 #   binding on every tick. Edge 23 (desired 1.5 m) is held at the radius; edges 12 and 13

@@ -44,7 +44,8 @@ def wait_until(pred, timeout: float = WAIT, interval: float = 0.005) -> bool:
 
 
 def wait_matching(pub, timeout: float = WAIT) -> bool:
-    """Wait until a publisher has a matching subscriber (stack-notes gotcha 3: lost first puts)."""
+    """Wait until a publisher has a matching subscriber (a put right after a remote subscriber
+    appears can be lost)."""
     ev = threading.Event()
     listener = pub.declare_matching_listener(lambda st: ev.set() if st.matching else None)
     try:

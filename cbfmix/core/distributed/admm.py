@@ -1,4 +1,4 @@
-"""Edge-consensus ADMM (algorithms.md 2.3), warm-started across ticks, with certification.
+"""Edge-consensus ADMM (docs/distributed.md, `admm`), warm-started across ticks, with certification.
 
 Robot i owns u_i; every active edge e = (i, j), i < j, has copies w_e = (w_e^i, w_e^j) and scaled
 duals s_e^i, s_e^j. Each endpoint keeps *its own* half (w_e^self, s_e^self); nothing is

@@ -6,7 +6,8 @@ obstacle and extra agent per robot: M rows in all) is folded into one composite 
     H = sum_k (1/M - phi(hn_k)),   phi(z) = e^{-p z},   hn_k = (h_k - margin) / scale_k,
 
 and the single coupled CBF condition  dH/dt + alpha H >= 0  is split between the robots with an
-auxiliary variable y (algorithms.md 2.4-2.5). H >= 0 is an inner approximation of the safe set:
+auxiliary variable y (docs/distributed.md, `consensus`). H >= 0 is an inner approximation of
+the safe set:
 it means sum_k phi(hn_k) <= 1, so every phi(hn_k) <= 1, every hn_k >= 0 and every h_k >= margin.
 It is conservative by up to (log M)/p in hn units.
 

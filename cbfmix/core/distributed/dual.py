@@ -1,4 +1,4 @@
-"""Edge-local dual ascent (algorithms.md 2.1, "edge-local specialisation"), with certification.
+"""Edge-local dual ascent (docs/distributed.md, `dual`), with certification.
 
 Only the edge rows (CM, OA) are dualised. Row r of the edge (i, j), i < j, in >= form
 ``g_i.u_i + g_j.u_j + b >= 0`` has one multiplier ``lambda_r >= 0`` that lives at the owner i.
@@ -16,7 +16,7 @@ weighted Gershgorin bound of the dual Hessian ``H = A (2W)^-1 A^T``:
 
     L_r = |g_r| (|g_r,i| T_i + |g_r,j| T_j) / 2,   T_k = sum_{s touching k} (|g_s,k| / |g_s|) / w_k
 
-(Gershgorin on the row-normalised rows, algorithms.md 2.1: "normalising each row by |G_r| first
+(Gershgorin on the row-normalised rows: "normalising each row by |G_r| first
 improves conditioning a lot"; ``diag(L)`` dominates ``H``, so the step is safe.
 ``normalise=False`` gives the plain bound with ``S_k = sum |g_s,k|``.) Multipliers are
 warm-started across ticks, kept per edge row (partner, family); a row that appears starts at 0,
