@@ -2,13 +2,16 @@
 
 Routes peers and clients (pub/sub and liveliness) between its listen endpoints (default
 ``tcp/127.0.0.1:7447``; multicast scouting off). It declares ``Keys.alive("router", 0)``, prints
-``cbfmix router: listening on ...`` once the session is open, runs until SIGINT or SIGTERM
+``cbfmix router: listening on ...`` once the session is open (the locators it actually listens
+on, read from its own admin space, so a ``--zenoh-config`` file's endpoints and a port 0 show
+as they are), runs until SIGINT or SIGTERM
 (or, with ``--parent-pid PID``, until that process is gone), closes its session and exits 0.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 
 from cbfmix.protocol import Keys
@@ -44,6 +47,31 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_parent_pid_argument(p)
 
 
+def configured_endpoints(conf) -> list[str]:
+    """The listen endpoints a config asks for (``[]`` if it names none)."""
+    try:
+        value = json.loads(conf.get_json("listen/endpoints"))
+    except Exception:  # noqa: BLE001 - an absent or odd field: nothing configured
+        return []
+    if isinstance(value, dict):  # per-mode form: {router: [...], peer: [...], client: [...]}
+        value = value.get("router", [])
+    return [str(e) for e in value] if isinstance(value, list) else []
+
+
+def listening_on(session, timeout: float = 2.0) -> list[str]:
+    """The locators the router session actually listens on, from its own admin space
+    (``@/<zid>/router``; a port 0 in the config shows as the port it got); ``[]`` if the
+    admin space does not answer."""
+    try:
+        for reply in session.get(f"@/{session.zid()}/router", timeout=timeout):
+            if reply.ok is not None:
+                info = json.loads(reply.ok.payload.to_bytes())
+                return [str(x) for x in info.get("locators", [])]
+    except Exception:  # noqa: BLE001 - no admin space: the caller falls back to the config
+        pass
+    return []
+
+
 def run(args: argparse.Namespace) -> int:
     import zenoh
 
@@ -51,16 +79,27 @@ def run(args: argparse.Namespace) -> int:
 
     listen = args.listen or [DEFAULT_LISTEN]
     transport.use_single_worker_runtime()  # before the session: the runtimes read it once
-    conf = transport.make_config(
-        mode="router", listen=listen, connect=args.connect or [], config_file=args.zenoh_config
-    )
+    try:
+        conf = transport.make_config(
+            mode="router", listen=listen, connect=args.connect or [], config_file=args.zenoh_config
+        )
+    except zenoh.ZError as exc:
+        detail = " ".join(str(exc).split())  # the JSON5 parser's message spans lines
+        print(f"cbfmix router: cannot read --zenoh-config {args.zenoh_config}: {detail}",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    if args.zenoh_config is not None:
+        listen = configured_endpoints(conf)
+    # the router reads its own admin space once, locally, to say where it listens
+    conf.insert_json5("adminspace/enabled", "true")
     try:
         with (
             stop_on_signals(args.parent_pid, name="cbfmix router") as stop,
             transport.open_session(conf) as session,
         ):
             token = session.liveliness().declare_token(Keys(args.namespace).alive("router", 0))
-            print(f"cbfmix router: listening on {', '.join(listen)}", file=sys.stderr, flush=True)
+            actual = listening_on(session) or listen
+            print(f"cbfmix router: listening on {', '.join(actual)}", file=sys.stderr, flush=True)
             try:
                 while not stop.wait(0.5):
                     pass
