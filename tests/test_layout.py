@@ -89,7 +89,9 @@ def test_no_file_cites_a_team_document_the_repository_lacks():
     ).stdout.split()
     if not out:  # not a git checkout (an sdist): scan the usual folders
         out = [str(p.relative_to(root)) for p in root.rglob("*") if p.is_file()]
-    bad = re.compile(r"algorithms\.md|docs/algorithms|stack-notes|\.\./shared")
+    # the repository's own docs/algorithms.md may be cited (tests/test_docs_links.py checks
+    # that every docs/... mention resolves); the team's documents may not
+    bad = re.compile(r"stack-notes|\.\./shared|shared/docs|/work/")
     hits = []
     for rel in out:
         if not rel.endswith((".py", ".md", ".yaml", ".yml", ".json5", ".toml")):
