@@ -109,3 +109,18 @@ def test_every_distributed_method_runs_on_every_shipped_scenario(path, method):
     assert np.isfinite(rec.u).all() and np.isfinite(rec.h).all()
     assert np.isfinite(s["max_gap_to_centralized"])
     assert set(s["min_h"]) and "violations" in s
+
+
+def test_the_obstacle_scenario_reaches_the_obstacle_and_never_enters_it():
+    """s6b: the human's legs push robots 1 and 4 onto the obstacle's rim, and no robot centre
+    gets inside it (independent of the row code: distances from the trace)."""
+    rec = run("s6b_sml_k5_obstacle")
+    scn = load_scenario(SCENARIOS / "s6b_sml_k5_obstacle.yaml")
+    (obstacle,) = scn.safety.obstacles
+    dist = np.linalg.norm(rec.p - np.asarray(obstacle.center), axis=2)  # (T, N)
+    r = obstacle.radius
+    assert dist.min() >= r - 1e-3
+    touching = (dist < r + 0.01).any(axis=0)
+    assert touching[0] and touching[3], "robots 1 and 4 slide along the rim"
+    h, names = rows(rec, "obstacle")
+    assert h.min() < 0.01 and names == [f"obstacle:1:{i}" for i in range(1, 6)]
