@@ -20,12 +20,27 @@ from typing import Any
 import numpy as np
 import yaml
 
+from cbfmix.core.distributed import registry
 from cbfmix.errors import CbfmixError
 
 SCHEMA_VERSION = 1
+SAMPLED_DATA = ("exact", "off")  # safety.sampled_data
 SAME_SPOT_M = 1e-6
-METHODS = ("centralized", "half", "consensus", "dual", "admm")
-SCHEDULES = ("pipelined", "lockstep")  # distributed methods: one exchange per tick, or K rounds
+METHODS = ("centralized", *registry.names())
+SCHEDULES = registry.SCHEDULES  # distributed methods: one exchange per tick, or K rounds
+
+# What the loader accepts at all (a scenario is a small hand-written file; these are far above
+# any real one and stop a file from costing minutes or a traceback before it is validated)
+MAX_FILE_BYTES = 1 << 20  # 1 MiB
+MAX_DEPTH = 32  # nesting of mappings and lists
+MAX_NODES = 200_000  # YAML nodes, aliases expanded
+# What is physically meaningful
+MAX_ROBOTS = 1000
+MAX_CONTROL_HZ = 1000.0
+MAX_SIM_HZ = 20_000.0
+MAX_DURATION_S = 24 * 3600.0
+MAX_SEED = 2**63 - 1
+TOLERANCE_SHARE = 0.1  # safety.tolerance <= this x the smallest barrier scale
 
 
 class ScenarioError(CbfmixError):
@@ -143,6 +158,7 @@ class Safety:
     max_speed: float | None = None
     tolerance: float = 0.01
     margin: float = 0.0
+    sampled_data: str = "exact"  # "exact": rows exact under the hold; "off": continuous
 
 
 @dataclass(frozen=True)
@@ -246,6 +262,7 @@ class _Checker:
         positive: bool = False,
         nonneg: bool = False,
         integer: bool = False,
+        at_most: float | None = None,
     ) -> float | None:
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
             self.err(path, f"must be a number, got {_kind(v)}{_number_hint(v)}")
@@ -266,6 +283,9 @@ class _Checker:
             return None
         if nonneg and x < 0:
             self.err(path, f"must be >= 0, got {v}")
+            return None
+        if at_most is not None and x > at_most:
+            self.err(path, f"must be at most {at_most:g}, got {v:g}")
             return None
         return x
 
@@ -369,6 +389,10 @@ def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; raise :class:`ScenarioError` naming every problem."""
     source = str(path)
     try:
+        size = Path(path).stat().st_size
+        if size > MAX_FILE_BYTES:
+            msg = f"file is {size} bytes; a scenario file may be at most {MAX_FILE_BYTES} bytes"
+            raise ScenarioError(source, [("", msg)])
         text = Path(path).read_text(encoding="utf-8")
     except OSError as exc:
         raise ScenarioError(source, [("", f"cannot read file: {exc.strerror or exc}")]) from None
@@ -382,6 +406,14 @@ def load_scenario(path: str | Path) -> Scenario:
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         problem = getattr(exc, "problem", None) or str(exc)
         raise ScenarioError(source, [("", f"YAML syntax error{where}: {problem}")]) from None
+    except _TooBig as exc:
+        raise ScenarioError(source, [("", str(exc))]) from None
+    except RecursionError:
+        msg = f"nested too deeply (a scenario nests at most {MAX_DEPTH} levels)"
+        raise ScenarioError(source, [("", msg)]) from None
+    except ValueError as exc:  # an integer of more digits than Python converts
+        msg = "a number has more digits than Python reads" if "digits" in str(exc) else str(exc)
+        raise ScenarioError(source, [("", f"unreadable value: {msg[:120]}")]) from None
     try:
         scn = parse_scenario(data, source)
     except ScenarioError as exc:
@@ -391,44 +423,58 @@ def load_scenario(path: str | Path) -> Scenario:
     return scn
 
 
+class _TooBig(ValueError):
+    """The YAML document nests too deeply or has too many nodes."""
+
+
 def _load_yaml(text: str) -> tuple[Any, list[tuple[str, str]]]:
     """``yaml.safe_load`` that also reports keys given twice in one mapping (PyYAML keeps the last
-    silently, so a second ``collision:`` would quietly replace the first)."""
+    silently, so a second ``collision:`` would quietly replace the first), and refuses documents
+    deeper than ``MAX_DEPTH`` or with more than ``MAX_NODES`` nodes before constructing them."""
     loader = yaml.SafeLoader(text)
     try:
         node = loader.get_single_node()
         dups: list[tuple[str, str]] = []
         if node is not None:
-            _find_duplicates(node, "", dups, set())
+            _walk(node, dups)
         data = loader.construct_document(node) if node is not None else None
     finally:
         loader.dispose()
     return data, dups
 
 
-def _find_duplicates(
-    node: yaml.Node, path: str, out: list[tuple[str, str]], seen: set[int]
-) -> None:
-    if id(node) in seen:  # aliases may repeat a node; visit each once
-        return
-    seen.add(id(node))
-    if isinstance(node, yaml.MappingNode):
-        first: dict[str, int] = {}
-        for knode, vnode in node.value:
-            if knode.tag == "tag:yaml.org,2002:merge":
-                continue
-            key = str(knode.value) if isinstance(knode, yaml.ScalarNode) else "?"
-            if isinstance(knode, yaml.ScalarNode):
-                line = knode.start_mark.line + 1
-                if key in first:
-                    msg = f"duplicate key (line {line}; first given on line {first[key]})"
-                    out.append((_join(path, key), msg))
-                else:
-                    first[key] = line
-            _find_duplicates(vnode, _join(path, key), out, seen)
-    elif isinstance(node, yaml.SequenceNode):
-        for k, item in enumerate(node.value):
-            _find_duplicates(item, f"{path}[{k}]", out, seen)
+def _walk(root: yaml.Node, dups: list[tuple[str, str]]) -> None:
+    """One iterative pass over the node graph: depth and size limits, and duplicate keys."""
+    stack: list[tuple[yaml.Node, str, int]] = [(root, "", 0)]
+    seen: set[int] = set()
+    count = 0
+    while stack:
+        node, path, depth = stack.pop()
+        count += 1
+        if count > MAX_NODES:
+            raise _TooBig(f"too large: more than {MAX_NODES} YAML nodes (aliases expanded)")
+        if depth > MAX_DEPTH:
+            raise _TooBig(f"nested too deeply at {path or 'the top'} (at most {MAX_DEPTH} levels)")
+        children: list[tuple[yaml.Node, str, int]] = []
+        if isinstance(node, yaml.MappingNode):
+            first: dict[str, int] = {}
+            for knode, vnode in node.value:
+                if knode.tag == "tag:yaml.org,2002:merge":
+                    children.append((vnode, path, depth + 1))
+                    continue
+                key = str(knode.value)[:40] if isinstance(knode, yaml.ScalarNode) else "?"
+                if isinstance(knode, yaml.ScalarNode) and id(node) not in seen:
+                    line = knode.start_mark.line + 1
+                    if key in first:
+                        msg = f"duplicate key (line {line}; first given on line {first[key]})"
+                        dups.append((_join(path, key), msg))
+                    else:
+                        first[key] = line
+                children.append((vnode, _join(path, key), depth + 1))
+        elif isinstance(node, yaml.SequenceNode):
+            children = [(item, f"{path}[{k}]", depth + 1) for k, item in enumerate(node.value)]
+        seen.add(id(node))
+        stack.extend(reversed(children))  # depth first, in file order
 
 
 def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
@@ -473,7 +519,11 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
     # a required section left empty (``robots:`` with nothing below) is reported, never skipped
     if "robots" in top and c.mapping(robots, "robots", {"start", "start_yaw"}, {"start"}):
         if "start" in robots:
-            start = c.points(robots["start"], "robots.start")
+            rs = robots["start"]
+            if isinstance(rs, (list, tuple)) and len(rs) > MAX_ROBOTS:
+                c.err("robots.start", f"has {len(rs)} robots; at most {MAX_ROBOTS} are supported")
+                rs = None
+            start = c.points(rs, "robots.start") if rs is not None else None
             if start is not None:
                 n = start.shape[0]
         if "start_yaw" in robots:
@@ -535,7 +585,7 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
         {"rate_hz"},
     ):  # fmt: skip
         rate = (
-            c.number(ctl.get("rate_hz"), "control.rate_hz", positive=True)
+            c.number(ctl.get("rate_hz"), "control.rate_hz", positive=True, at_most=MAX_CONTROL_HZ)
             if "rate_hz" in ctl
             else None
         )
@@ -550,29 +600,7 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
                 "control.schedule", f"must be one of {', '.join(SCHEDULES)}, got {_kind(schedule)}"
             )
             schedule = None
-        opts: dict = {}
-        if "iterations" in ctl:
-            it = c.number(ctl["iterations"], "control.iterations", positive=True, integer=True)
-            if it is not None:
-                opts["iterations"] = int(it)
-        if "tol" in ctl:
-            tol = c.number(ctl["tol"], "control.tol", positive=True)
-            if tol is not None:
-                opts["tol"] = tol
-        if "rho" in ctl:
-            rho = c.number(ctl["rho"], "control.rho", positive=True)
-            if rho is not None:
-                opts["rho"] = rho
-        if "certify" in ctl:
-            if not isinstance(ctl["certify"], bool):
-                c.err("control.certify", f"must be true or false, got {_kind(ctl['certify'])}")
-            else:
-                opts["certify"] = ctl["certify"]
-        if "options" in ctl:
-            if not isinstance(ctl["options"], dict):
-                c.err("control.options", f"must be a mapping, got {_kind(ctl['options'])}")
-            else:
-                opts.update(ctl["options"])
+        opts = _control_options(c, ctl, method)
         if rate is not None and method is not None:
             if schedule == "pipelined" and "iterations" in opts:
                 c.err(
@@ -587,18 +615,20 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
         simd, "sim", {"rate_hz", "duration_s", "seed", "actuator"}, {"rate_hz", "duration_s"}
     ):
         srate = (
-            c.number(simd.get("rate_hz"), "sim.rate_hz", positive=True)
+            c.number(simd.get("rate_hz"), "sim.rate_hz", positive=True, at_most=MAX_SIM_HZ)
             if "rate_hz" in simd
             else None
         )
         dur = (
-            c.number(simd.get("duration_s"), "sim.duration_s", positive=True)
+            c.number(
+                simd.get("duration_s"), "sim.duration_s", positive=True, at_most=MAX_DURATION_S
+            )
             if "duration_s" in simd
             else None
         )
         seed = 0
         if "seed" in simd:
-            s = c.number(simd["seed"], "sim.seed", nonneg=True, integer=True)
+            s = c.number(simd["seed"], "sim.seed", nonneg=True, integer=True, at_most=MAX_SEED)
             seed = int(s) if s is not None else 0
         act = Actuator()
         if "actuator" in simd:
@@ -627,7 +657,7 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
         c.err("mocap", f"must be a mapping, got {_kind(mocap)}")
         mocap = {}
     else:
-        _check_mocap(c, mocap)
+        _check_mocap(c, mocap, n, len(extras))
 
     # cross-field checks --------------------------------------------------------
     if start is not None and safety is not None:
@@ -712,10 +742,39 @@ def _radius_section(c: _Checker, v: Any, path: str, extra_keys: set[str]) -> dic
     return {**d, "radius": r}
 
 
+def _control_options(c: _Checker, ctl: dict, method: str | None) -> dict:
+    """``control``'s method parameters (``iterations``, ``tol``, ``rho``, ``certify`` and the
+    ``options`` mapping), typed and bounded by the method registry: for a distributed
+    ``control.method`` its own options, for ``centralized`` any distributed method's (they
+    apply to whichever method a run selects)."""
+    opts: dict = {}
+    given: list[tuple[str, str, Any]] = [
+        (k, f"control.{k}", ctl[k]) for k in ("iterations", "tol", "rho", "certify") if k in ctl
+    ]
+    if "options" in ctl:
+        if not isinstance(ctl["options"], dict):
+            c.err("control.options", f"must be a mapping, got {_kind(ctl['options'])}")
+        else:
+            given += [(k, f"control.options.{k}", v) for k, v in ctl["options"].items()]
+    target = method if method in registry.METHODS else None
+    for key, path, value in given:
+        try:
+            if key in ("iterations", "tol"):
+                k_, t_ = registry.lockstep_rounds(
+                    value if key == "iterations" else None, value if key == "tol" else None
+                )
+                opts[key] = k_ if key == "iterations" else t_
+            else:
+                opts.update(registry.check_options(target, {key: value}))
+        except registry.OptionError as exc:
+            c.err(path if exc.name == key else f"control.options.{exc.name}", exc.message)
+    return opts
+
+
 def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
     allowed = {
         "alpha", "communication", "collision", "arena", "wedge", "obstacles", "max_speed",
-        "tolerance", "margin",
+        "tolerance", "margin", "sampled_data",
     }  # fmt: skip
     d = c.mapping(v, "safety", allowed, {"alpha"})
     if d is None:
@@ -791,6 +850,33 @@ def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
     if "margin" in d:
         m = c.number(d["margin"], "safety.margin", nonneg=True)
         margin = m if m is not None else margin
+    sampled = "exact"
+    if "sampled_data" in d:
+        sd = d["sampled_data"]
+        if sd is False:  # YAML 1.1 reads a bare `off` as the boolean false
+            sd = "off"
+        if isinstance(sd, str) and sd in SAMPLED_DATA:
+            sampled = sd
+        else:
+            c.err("safety.sampled_data", f"must be 'exact' or 'off', got {_kind(sd)}")
+    scales = [(r * r, f"{name} radius^2") for r, name in ((oa, "collision"), (cm, "communication"))
+              if r is not None]  # fmt: skip
+    scales += [(o.radius * o.radius, "obstacle radius^2") for o in obstacles]
+    if arena is not None:
+        half = 0.5 * min(arena.x_max - arena.x_min, arena.y_max - arena.y_min)
+        scales.append((half, "arena half-width"))
+    if wedge is not None:
+        scales.append((wedge.offset, "wedge offset"))
+    if scales:
+        scale, what = min(scales)
+        if "tolerance" not in d:  # the default, never more than the bound allows
+            tol = min(tol, TOLERANCE_SHARE * scale)
+        elif tol is not None and tol > TOLERANCE_SHARE * scale:
+            c.err(
+                "safety.tolerance",
+                f"must be at most {TOLERANCE_SHARE:g} x the smallest barrier scale ({what} ="
+                f" {scale:g}), so that it cannot hide a violation; got {tol:g}",
+            )
     if alpha is None or len(c.problems) > n_before:
         return None
     return Safety(
@@ -804,6 +890,7 @@ def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
         max_speed=max_speed,
         tolerance=tol,
         margin=margin,
+        sampled_data=sampled,
     )
 
 
@@ -882,12 +969,23 @@ def _parse_actuator(c: _Checker, v: Any) -> Actuator | None:
     return Actuator(acc, noise or 0.0)
 
 
-def _check_mocap(c: _Checker, d: dict) -> None:
+MOCAP_SOURCES = ("sim", "qualisys", "ros2")
+QUALISYS_KEYS = {"host", "port", "version", "bodies", "extras", "timeout_s"}
+
+
+def _check_mocap(c: _Checker, d: dict, n: int | None, m: int) -> None:
     allowed: dict[str, Callable[[Any, str], Any]] = {
         "rate_hz": lambda x, p: c.number(x, p, positive=True),
         "noise_std": lambda x, p: c.number(x, p, nonneg=True),
         "latency_s": lambda x, p: c.number(x, p, nonneg=True),
         "dropout": lambda x, p: c.number(x, p, nonneg=True),
+        "source": lambda x, p: (
+            None
+            if isinstance(x, str) and x in MOCAP_SOURCES
+            else c.err(p, f"must be one of {', '.join(MOCAP_SOURCES)}, got {_kind(x)}")
+        ),
+        "qualisys": lambda x, p: _check_qualisys(c, x, p, n, m),
+        "ros2": lambda x, p: _check_ros2_poses(c, x, p, n, m),
     }
     for k, val in d.items():
         if k not in allowed:
@@ -897,6 +995,81 @@ def _check_mocap(c: _Checker, d: dict) -> None:
     dropout = d.get("dropout")
     if isinstance(dropout, numbers.Real) and not isinstance(dropout, bool) and dropout >= 1:
         c.err("mocap.dropout", f"must be a probability below 1, got {d['dropout']}")
+    src = d.get("source")
+    if src in ("qualisys", "ros2") and src not in d:
+        c.err(f"mocap.{src}", f"is required when mocap.source is {src}")
+
+
+def _check_id_map(c: _Checker, v: Any, path: str, count: int | None, what: str, value: str) -> None:
+    """A mapping {id: non-empty string} with exactly the ids 1..count (robots or extras)."""
+    if not isinstance(v, dict):
+        c.err(path, f"must be a mapping {{{what} id: {value}}}, got {_kind(v)}")
+        return
+    seen: dict[str, Any] = {}
+    for k, name in v.items():
+        p = f"{path}.{k}"
+        if isinstance(k, bool) or not isinstance(k, int):
+            c.err(p, f"keys must be {what} ids (integers), got {_kind(k)}")
+            continue
+        if count is not None and not 1 <= k <= count:
+            c.err(p, f"{what} {k} does not exist ({what}s are 1..{count})")
+        if not isinstance(name, str) or not name.strip():
+            c.err(p, f"must be a non-empty string ({value}), got {_kind(name)}")
+            continue
+        if name in seen:
+            c.err(p, f"{value} {name!r} is already used by {what} {seen[name]}")
+        seen[name] = k
+    if count is not None:
+        missing = [i for i in range(1, count + 1) if i not in v]
+        if missing:
+            c.err(path, f"every {what} needs one; missing {', '.join(map(str, missing))}")
+
+
+def _check_qualisys(c: _Checker, v: Any, path: str, n: int | None, m: int) -> None:
+    d = c.mapping(v, path, QUALISYS_KEYS, {"host", "bodies"})
+    if d is None:
+        return
+    host = d.get("host")
+    if "host" in d and (not isinstance(host, str) or not host.strip()):
+        c.err(f"{path}.host", f"must be a host name or address, got {_kind(host)}")
+    if "port" in d:
+        port = c.number(d["port"], f"{path}.port", integer=True)
+        if port is not None and not 1 <= port <= 65535:
+            c.err(f"{path}.port", f"must be a TCP port (1..65535), got {d['port']}")
+    ver = d.get("version", "1.25")
+    if not isinstance(ver, str) or not all(p.isdigit() for p in ver.split(".")):
+        c.err(
+            f"{path}.version",
+            f'must be an RT protocol version string like "1.25", got {_kind(ver)}',
+        )
+    if "timeout_s" in d:
+        c.number(d["timeout_s"], f"{path}.timeout_s", positive=True)
+    if "bodies" in d:
+        _check_id_map(c, d["bodies"], f"{path}.bodies", n, "robot", "6DOF body name")
+    if m or "extras" in d:
+        _check_id_map(c, d.get("extras", {}), f"{path}.extras", m, "extra agent", "6DOF body name")
+
+
+def _check_ros2_poses(c: _Checker, v: Any, path: str, n: int | None, m: int) -> None:
+    d = c.mapping(v, path, {"poses", "extras"}, {"poses"})
+    if d is None:
+        return
+    bad = set("*$?#") | {" "}
+    for sec, count, what in (("poses", n, "robot"), ("extras", m, "extra agent")):
+        if sec not in d and not (sec == "extras" and m):
+            continue
+        sub = d.get(sec, {})
+        _check_id_map(c, sub, f"{path}.{sec}", count, what, "Zenoh key of a PoseStamped topic")
+        if isinstance(sub, dict):
+            for k, key in sub.items():
+                if isinstance(key, str) and (
+                    any(ch in bad for ch in key) or key.startswith("/") or key.endswith("/")
+                ):
+                    c.err(
+                        f"{path}.{sec}.{k}",
+                        f"must be a plain Zenoh key (no wildcards, no"
+                        f" leading or trailing /), got {key!r}",
+                    )
 
 
 def _check_start(

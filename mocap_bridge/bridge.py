@@ -62,6 +62,7 @@ class Out:
     yaw: float = 0.0
     frame: int = 0  # mocap sample number (gaps = dropouts); for clock messages the tick
     pose_stamp: float | None = None  # clock: stamp of the newest frame published before it
+    source_frame: int | None = None  # the source's frame number (QTM's); clock: of pose_stamp
 
 
 def _index(t: float, rate: float) -> int:
@@ -91,6 +92,7 @@ class PoseBridge:
         self._last_tick = -1
         self._held: deque[tuple[float, list[Out]]] = deque()  # (release stamp, messages)
         self._pose_stamp: float | None = None  # stamp of the newest frame published
+        self._pose_source_frame: int | None = None  # its source frame number
 
     @property
     def last_tick(self) -> int:
@@ -110,7 +112,10 @@ class PoseBridge:
             x, y = f.p[i]
             if noise is not None:
                 x, y = x + noise[i, 0], y + noise[i, 1]
-            out.append(Out("pose", i + 1, f.stamp, float(x), float(y), float(f.yaw[i]), index))
+            out.append(
+                Out("pose", i + 1, f.stamp, float(x), float(y), float(f.yaw[i]), index,
+                    source_frame=f.source_frame)
+            )  # fmt: skip
         for j in range(k):
             if not f.extra_valid[j] or drop[n + j]:
                 self.dropped_bodies += int(bool(drop[n + j]))
@@ -118,7 +123,10 @@ class PoseBridge:
             x, y = f.extra[j]
             if noise is not None:
                 x, y = x + noise[n + j, 0], y + noise[n + j, 1]
-            out.append(Out("extra", j + 1, f.stamp, float(x), float(y), 0.0, index))
+            out.append(
+                Out("extra", j + 1, f.stamp, float(x), float(y), 0.0, index,
+                    source_frame=f.source_frame)
+            )  # fmt: skip
         return out
 
     def process(self, f: PoseFrame, wall: float) -> list[Out]:
@@ -144,6 +152,7 @@ class PoseBridge:
             out.extend(self._held.popleft()[1])
         for o in out:
             self._pose_stamp = o.stamp
+            self._pose_source_frame = o.source_frame
         tick = _index(t, self.control_rate)
         if tick > self._last_tick:
             if self._last_tick >= 0:
@@ -151,7 +160,12 @@ class PoseBridge:
             self._last_tick = tick
             out.append(
                 Out(
-                    "clock", tick, tick / self.control_rate, frame=tick, pose_stamp=self._pose_stamp
+                    "clock",
+                    tick,
+                    tick / self.control_rate,
+                    frame=tick,
+                    pose_stamp=self._pose_stamp,
+                    source_frame=self._pose_source_frame,
                 )
             )
         return out

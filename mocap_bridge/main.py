@@ -24,14 +24,19 @@ from cbfmix.protocol import Keys, encode
 from cbfmix.scenario import load_scenario
 from cbfmix.signals import stop_on_signals
 
-SOURCES = ("sim",)  # "qualisys" later: a QueuedSource fed by qtm_rt in an asyncio thread
+SOURCES = ("sim", "qualisys", "ros2")  # see mocap_bridge/source.py and the source modules
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from cbfmix.transport import add_common_arguments
 
     p.add_argument("scenario", type=Path)
-    p.add_argument("--source", choices=SOURCES, default="sim", help="pose source (default sim)")
+    p.add_argument(
+        "--source",
+        choices=SOURCES,
+        default=None,
+        help="pose source (default: mocap.source of the scenario, else sim)",
+    )
     p.add_argument(
         "--rate",
         type=float,
@@ -49,13 +54,13 @@ def run(args: argparse.Namespace) -> int:
         print("cbfmix mocap: --rate must be > 0", file=sys.stderr)
         return 2
     from cbfmix.mocap_bridge.bridge import MocapModel, PoseBridge
-    from cbfmix.mocap_bridge.sim_source import SimSource
 
     from cbfmix import transport
 
     keys = Keys(args.namespace)
+    source_name = args.source or (scn.mocap or {}).get("source", "sim")
     model = MocapModel.from_scenario(scn, args.rate)
-    if model.rate_hz > scn.sim.rate_hz:
+    if source_name == "sim" and model.rate_hz > scn.sim.rate_hz:
         print(
             f"cbfmix mocap: rate {model.rate_hz:g} Hz is above sim.rate_hz {scn.sim.rate_hz:g}:"
             " poses come once per sim step",
@@ -69,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         stop_on_signals(args.parent_pid, name="cbfmix mocap") as stop,
         transport.open_session(transport.session_config(args)) as session,
     ):
-        source = SimSource(session, keys, scn)
+        source = _open_source(source_name, session, keys, scn)
         # not express: express sends every message as its own batch, and a burst of N poses then
         # overflows the 2-batch transmit queue (measured: 28 % lost at N = 50 on a loaded
         # machine, none with batching, and no worse latency)
@@ -88,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
         try:
             while not stop.is_set():
                 frame = source.next_frame(0.1)
+                if getattr(source, "fatal", None) is not None:
+                    print(f"cbfmix mocap: {args.scenario}: {source.fatal}", file=sys.stderr)
+                    return 2
                 if frame is None:
                     continue
                 for o in bridge.process(frame, time.monotonic()):
@@ -120,6 +128,7 @@ def run(args: argparse.Namespace) -> int:
                                     v for k in ext for v in (float(k), *newest[("extra", k)][1:3])
                                 ],
                                 wall=time.time(),
+                                **_source_frame(o),
                             )
                         )
                         seqs[fk] += 1
@@ -149,6 +158,7 @@ def run(args: argparse.Namespace) -> int:
                             yaw=o.yaw,
                             frame=o.frame,
                             wall=time.time(),
+                            **_source_frame(o),
                         )
                     else:
                         key = ("extra", o.index)
@@ -161,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
                             y=o.y,
                             frame=o.frame,
                             wall=time.time(),
+                            **_source_frame(o),
                         )
                     pubs[key].put(payload)
                     seqs[key] += 1
@@ -171,8 +182,28 @@ def run(args: argparse.Namespace) -> int:
             print(
                 f"cbfmix mocap: {bridge.samples} samples, {published} messages, last tick"
                 f" {bridge.last_tick}, skipped ticks {bridge.skipped_ticks}, dropout"
-                f" {bridge.dropped_bodies} body samples, resets {bridge.resets}, truth gaps"
-                f" {source.gaps}, source drops {source.drops.as_dict() or 0}",
+                f" {bridge.dropped_bodies} body samples, resets {bridge.resets},"
+                f" {source.summary()}, source drops {source.drops.as_dict() or 0}",
                 file=sys.stderr,
             )
     return 0
+
+
+def _source_frame(o) -> dict:
+    """The source's own frame number (QTM's) as ``source_frame``, when the source has one."""
+    return {} if o.source_frame is None else {"source_frame": int(o.source_frame)}
+
+
+def _open_source(name: str, session, keys: Keys, scn):
+    """The pose source ``name``, started (a configuration error raises a CbfmixError: exit 2)."""
+    if name == "qualisys":
+        from cbfmix.mocap_bridge.qualisys import QualisysConfig, QualisysSource
+
+        return QualisysSource(QualisysConfig.from_scenario(scn)).start()
+    if name == "ros2":
+        from cbfmix.mocap_bridge.ros2_source import Ros2PoseSource
+
+        return Ros2PoseSource(session, scn)
+    from cbfmix.mocap_bridge.sim_source import SimSource
+
+    return SimSource(session, keys, scn)

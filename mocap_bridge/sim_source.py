@@ -27,6 +27,9 @@ class SimSource(QueuedSource):
     def _on_sample(self, sample) -> None:
         self.push(sample.payload.to_bytes())
 
+    def summary(self) -> str:
+        return f"truth gaps {self.gaps}"
+
     def parse(self, item: object, received: float) -> PoseFrame:
         msg = decode("truth", item)  # type: ignore[arg-type]
         p, yaw, extra = msg["p"], msg["yaw"], msg["extra"]

@@ -3,10 +3,9 @@
 A source delivers :class:`PoseFrame` objects through ``next_frame(timeout)``; the bridge turns
 them into pose, extra-agent and clock messages (:mod:`cbfmix.mocap_bridge.bridge`). The
 simulator source (:mod:`cbfmix.mocap_bridge.sim_source`) decodes the sim's ground truth from
-Zenoh. A Qualisys source fits the same shape: run ``qtm_rt.connect`` / ``stream_frames`` in an
-asyncio loop on a thread, and let its ``on_packet`` callback build a frame from ``get_6d()``
-(mm -> m, rotation matrix -> yaw, NaN bodies -> ``valid`` False, QTM timestamp [us] -> stamp
-[s]) and call :meth:`QueuedSource.push`.
+Zenoh; the Qualisys source (:mod:`cbfmix.mocap_bridge.qualisys`) runs ``qtm_rt`` in an asyncio
+loop on a thread and queues QTM's 6D packets; the ROS 2 source
+(:mod:`cbfmix.mocap_bridge.ros2_source`) decodes ``geometry_msgs/msg/PoseStamped`` samples.
 """
 
 from __future__ import annotations
@@ -32,6 +31,7 @@ class PoseFrame:
     valid: np.ndarray  # (N,) bool: False = not tracked in this frame (published as a dropout)
     extra_valid: np.ndarray  # (M,) bool
     received: float  # time.monotonic() when the frame arrived
+    source_frame: int | None = None  # the source's own frame number (QTM's), if it has one
 
 
 class PoseSource(Protocol):
