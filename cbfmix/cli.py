@@ -28,7 +28,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from cbfmix.record import format_summary
+    from cbfmix.record import exit_code, format_summary
     from cbfmix.simulate import simulate
 
     scn = load_scenario(args.scenario)
@@ -61,11 +61,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         duration=args.duration,
         seed=args.seed,
         progress=None if not args.quiet else False,
+        record_dir=args.record,  # written as the run goes, finished at the end
         **options,
     )
     summary = rec.summary()
-    if args.record:
-        rec.write(args.record)
     if not args.quiet:
         print(format_summary(summary))
         if args.record:
@@ -75,7 +74,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             )
     elif args.json:
         print(json.dumps(summary))
-    return EXIT_OK if summary["violations"] == 0 else EXIT_FAIL
+    return exit_code(summary)  # 0 SAFE, 1 VIOLATED, 4 STALLED, 5 UNTRUSTED
 
 
 def _cmd_plot(args: argparse.Namespace) -> int:

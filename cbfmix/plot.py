@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,7 +20,6 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 DPI = 120
-RECORD_FILES = ("summary.json", "meta.json", "trace.npz")
 TRACE_NEEDED = ("t", "p", "u", "u_ref", "u_nom", "human", "extra_p", "h", "h_names")
 LABELLED_ROWS = 8  # a family with at most this many rows gets one labelled line per row
 LINE_ROWS = 200  # above this, a min-max band replaces the individual thin lines
@@ -104,17 +102,10 @@ def plot_record(record_dir: str | os.PathLike, out: str | os.PathLike | None = N
 
 
 def _load(path: Path) -> _Run:
-    if not path.is_dir():
-        what = "is not a directory" if path.exists() else "does not exist"
-        raise CbfmixError(
-            f"{path}: no record here (the path {what}); write one with "
-            f"`cbfmix simulate SCENARIO --record {path}`"
-        )
-    missing = [f for f in RECORD_FILES if not (path / f).is_file()]
-    if missing:
-        raise CbfmixError(f"{path}: incomplete record: missing {', '.join(missing)}")
-    summary = _read_json(path / "summary.json")
-    meta = _read_json(path / "meta.json")
+    from cbfmix.record import load_record  # a finished record, or a partial one (journal)
+
+    loaded = load_record(path)
+    summary, meta, trace = loaded.summary, loaded.meta, loaded.trace
     absent = [k for k in ("scenario", "tolerance") if k not in summary]
     if absent:
         raise CbfmixError(
@@ -123,11 +114,6 @@ def _load(path: Path) -> _Run:
     geometry = meta.get("geometry") or {}
     if not isinstance(geometry, dict):
         raise CbfmixError(f"{path / 'meta.json'}: 'geometry' must be a mapping")
-    try:
-        with np.load(path / "trace.npz", allow_pickle=False) as z:
-            trace = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
-        raise CbfmixError(f"{path / 'trace.npz'}: unreadable trace: {exc}") from None
     absent = [k for k in TRACE_NEEDED if k not in trace]
     if absent:
         raise CbfmixError(
@@ -152,16 +138,6 @@ def _load(path: Path) -> _Run:
     )
     _check_shapes(run)
     return run
-
-
-def _read_json(file: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(file.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise CbfmixError(f"{file}: unreadable JSON: {exc}") from None
-    if not isinstance(data, dict):
-        raise CbfmixError(f"{file}: must hold a JSON object")
-    return data
 
 
 def _check_shapes(run: _Run) -> None:

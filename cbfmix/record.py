@@ -6,24 +6,48 @@ array names and summary keys are a contract other tools read; see docs/records.m
 
 A *violation* is a tick where some row has h < -tolerance after that row was once >= 0 (robots
 may start outside the safe set; a CBF only pulls them back at rate alpha). ``min_h`` per
-family is taken over the same counted ticks.
+family is taken over the same counted ticks. A robot whose applied speed leaves the speed box
+(``safety.max_speed``) at a tick is a violation of that tick too.
+
+The verdict word (:func:`verdict_word`) is SAFE only when the team was controlled: VIOLATED
+(exit 1), STALLED (exit 4: agents stopped commanding beyond :data:`STALL_FRACTION` /
+:data:`STALL_MAX_S`), UNTRUSTED (exit 5: ground truth that failed the launcher's checks). A run
+is recorded as it goes (:class:`RecordWriter`: an append-only journal of CRC-framed msgpack
+chunks, flushed at least every :data:`FLUSH_INTERVAL_S`); after a crash :func:`load_record`
+reads everything up to the last flush and marks the verdict ``partial``. See docs/records.md.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import struct
+import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import msgpack
 import numpy as np
 
 from cbfmix.core.barriers import FAMILY_NAMES
+from cbfmix.core.status import Status
+from cbfmix.errors import CbfmixError
 
 TRACE_ARRAYS = (
     "t", "p", "yaw", "u", "u_ref", "u_nom", "human", "extra_p", "h", "h_names", "status",
 )  # fmt: skip
 ACTIVE_EPS = 1e-6  # |u - u_ref| above this counts as "the filter changed the command"
+SPEED_RTOL = 1e-9  # relative tolerance of the speed-box check (as the simulator's)
+# A run is STALLED when more than this share of its robot-ticks had no fresh command (no
+# command received for the tick, or the agent's own pose was STALE), or when one robot went
+# without a fresh command for longer than STALL_MAX_S of sim time in a row.
+STALL_FRACTION = 0.10
+STALL_MAX_S = 1.0  # [s] sim time
+VERDICTS = ("SAFE", "VIOLATED", "STALLED", "UNTRUSTED")
+EXIT_SAFE, EXIT_VIOLATED, EXIT_STALLED, EXIT_UNTRUSTED = 0, 1, 4, 5  # 2 is a usage error
+EXIT_CODES = {"SAFE": EXIT_SAFE, "VIOLATED": EXIT_VIOLATED, "STALLED": EXIT_STALLED,
+              "UNTRUSTED": EXIT_UNTRUSTED}  # fmt: skip
 
 
 def family_of(name: str) -> str:
@@ -69,6 +93,86 @@ def _pct(x: np.ndarray, q: float) -> float:
     return float(np.percentile(x, q)) if len(x) else 0.0
 
 
+def box_speed(u: np.ndarray) -> np.ndarray:
+    """(T, N) speed in the speed box's norm, max(|vx|, |vy|), of (T, N, 2) velocities."""
+    u = np.asarray(u, dtype=float)
+    return np.abs(u).max(axis=-1) if u.size else np.zeros(u.shape[:-1])
+
+
+def speed_check(speed: np.ndarray, max_speed: float | None) -> dict:
+    """Speed-box violations of (T, N) applied speeds: ticks, robots (1-based), largest speed.
+
+    A non-finite speed is a violation (nothing bounds it)."""
+    T = speed.shape[0]
+    if max_speed is None or speed.size == 0:
+        return {"ticks": np.zeros(T, dtype=bool), "robots": [], "max": _finite_max(speed)}
+    with np.errstate(invalid="ignore"):
+        over = ~(speed <= max_speed * (1.0 + SPEED_RTOL))
+    return {
+        "ticks": over.any(axis=1),
+        "robots": [int(i) + 1 for i in np.flatnonzero(over.any(axis=0))],
+        "max": _finite_max(speed),
+    }
+
+
+def _finite_max(x: np.ndarray) -> float | None:
+    x = np.asarray(x, dtype=float)
+    if not x.size:
+        return None
+    return float("inf") if not np.isfinite(x).all() else float(x.max())
+
+
+def stall_check(cmd_received: np.ndarray | None, status: np.ndarray, rate_hz: float) -> dict:
+    """Whether the team was controlled: robot-ticks without a fresh command (none received for
+    the tick, or the agent reported its own pose STALE), their share, and the longest run of
+    them per robot; ``stalled`` against :data:`STALL_FRACTION` and :data:`STALL_MAX_S`."""
+    T, N = status.shape
+    fresh = status != int(Status.STALE)
+    if cmd_received is not None:
+        fresh = fresh & np.asarray(cmd_received, dtype=bool)
+    missing = ~fresh
+    edges = np.diff(
+        np.vstack([np.zeros((1, N)), missing, np.zeros((1, N))]).astype(np.int8), axis=0
+    )
+    longest = np.zeros(N, dtype=np.int64)
+    for i in range(N):  # runs of missing ticks: from each rising edge to the next falling one
+        starts, ends = np.flatnonzero(edges[:, i] == 1), np.flatnonzero(edges[:, i] == -1)
+        longest[i] = int((ends - starts).max()) if starts.size else 0
+    frac = float(missing.mean()) if missing.size else 0.0
+    longest_s = longest / rate_hz
+    over = [int(i) + 1 for i in np.flatnonzero(longest_s > STALL_MAX_S)]
+    return {
+        "stalled": bool(frac > STALL_FRACTION or over),
+        "uncommanded_robot_ticks": int(missing.sum()),
+        "uncommanded_fraction": frac,
+        "longest_gap_s": float(longest_s.max()) if N else 0.0,
+        "robots_over_gap": over,
+        "bound": {"fraction": STALL_FRACTION, "gap_s": STALL_MAX_S},
+    }
+
+
+def verdict_word(s: dict) -> str:
+    """SAFE, VIOLATED, STALLED or UNTRUSTED from a summary (the first that applies of
+    UNTRUSTED, VIOLATED, STALLED: untrusted truth makes every other judgement void)."""
+    if any(int(v) for v in (s.get("untrusted_truth") or {}).values()):
+        return "UNTRUSTED"
+    if s.get("violations"):
+        return "VIOLATED"
+    if (s.get("stall") or {}).get("stalled"):
+        return "STALLED"
+    return "SAFE"
+
+
+def exit_code(s: dict) -> int:
+    """The process exit code of a summary's verdict (0 SAFE, 1 VIOLATED, 4 STALLED,
+    5 UNTRUSTED)."""
+    return EXIT_CODES[verdict_word(s)]
+
+
+CORE_ARRAYS = ("t", "p", "yaw", "u", "u_ref", "u_nom", "human", "extra_p", "h", "status",
+               "solve_time_us")  # fmt: skip
+
+
 @dataclass
 class Record:
     """Everything a run produced. Arrays are (T, ...) with T control ticks."""
@@ -94,6 +198,8 @@ class Record:
     geometry: dict = field(
         default_factory=dict
     )  # arena, wedge, obstacles, edges, radii (for plots)
+    max_speed: float | None = None  # safety.max_speed: the speed box of the applied commands
+    partial: bool = False  # the run did not end (a record read back from its journal)
 
     @property
     def steps(self) -> int:
@@ -102,51 +208,388 @@ class Record:
     def verdict(self) -> Verdict:
         return verdict(self.h, self.h_names, self.t, self.tolerance)
 
+    def applied_speed(self) -> np.ndarray:
+        """(T, N) box-norm speed actually applied: the ``speed`` array if the record has one
+        (swarm: the largest over the tick's sim steps, from the simulator's truth), else |u|."""
+        sp = self.extra_arrays.get("speed")
+        return np.asarray(sp, dtype=float) if sp is not None else box_speed(self.u)
+
+    def header(self) -> dict:
+        """What a journal needs besides the arrays (plain JSON types)."""
+        return {
+            "scenario": self.scenario, "method": self.method, "rate_hz": self.rate_hz,
+            "tolerance": self.tolerance, "h_names": list(self.h_names),
+            "max_speed": self.max_speed,
+        }  # fmt: skip
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The trace arrays under their trace.npz names (without ``h_names``)."""
+        out = {
+            "t": self.t, "p": self.p, "yaw": self.yaw, "u": self.u, "u_ref": self.u_ref,
+            "u_nom": self.u_nom, "human": self.human, "extra_p": self.extra_p, "h": self.h,
+            "status": self.status, "solve_time_us": self.solve_time_s * 1e6,
+        }  # fmt: skip
+        out.update(self.extra_arrays)
+        return out
+
+    @classmethod
+    def from_arrays(
+        cls, header: dict, arrays: dict[str, np.ndarray], geometry: dict | None = None
+    ) -> Record:
+        """A record from a journal header and trace arrays (as :meth:`arrays` names them)."""
+        missing = [k for k in CORE_ARRAYS if k not in arrays]
+        if missing:
+            raise CbfmixError(f"record arrays missing: {', '.join(missing)}")
+        a = arrays
+        return cls(
+            scenario=str(header["scenario"]), method=str(header["method"]),
+            rate_hz=float(header["rate_hz"]), tolerance=float(header["tolerance"]),
+            t=a["t"], p=a["p"], yaw=a["yaw"], u=a["u"], u_ref=a["u_ref"], u_nom=a["u_nom"],
+            human=a["human"], extra_p=a["extra_p"], h=a["h"],
+            h_names=[str(n) for n in header["h_names"]], status=a["status"],
+            solve_time_s=np.asarray(a["solve_time_us"], dtype=float) * 1e-6,
+            extra_arrays={k: v for k, v in a.items() if k not in CORE_ARRAYS},
+            geometry=geometry or {}, max_speed=header.get("max_speed"),
+        )  # fmt: skip
+
     def summary(self) -> dict:
         v = self.verdict()
         dev = np.linalg.norm(self.u - self.u_ref, axis=2)
         us = self.solve_time_s * 1e6
+        sp = speed_check(self.applied_speed(), self.max_speed)
+        row_bad = np.zeros(self.steps, dtype=bool)
+        if v.violations:
+            row_bad = (counted(self.h) & (self.h < -self.tolerance)).any(axis=1)
+        bad = row_bad | sp["ticks"]
+        first = float(self.t[np.argmax(bad)]) if bad.any() else None
+        cmd = self.extra_arrays.get("cmd_received")
         out = {
             "scenario": self.scenario,
             "method": self.method,
             "steps": self.steps,
             "duration_s": self.steps / self.rate_hz,
             "min_h": v.min_h,
-            "violations": v.violations,
+            "violations": int(bad.sum()),
             "filter_active_fraction": float((dev > ACTIVE_EPS).mean()) if dev.size else 0.0,
             "solve_time_us": {"p50": _pct(us, 50), "p99": _pct(us, 99)},
             "fallbacks": int((self.status != 0).sum()),
             "violated_rows": v.violated_rows,
             "rows_never_safe": v.never_safe,
-            "first_violation_t": v.first_violation_t,
+            "first_violation_t": first,
             "tolerance": self.tolerance,
+            "max_speed": self.max_speed,
+            "speed_violations": int(sp["ticks"].sum()),
+            "speed_violated_robots": sp["robots"],
+            "max_applied_speed": sp["max"],
+            "stall": stall_check(cmd, self.status, self.rate_hz),
+            "untrusted_truth": {},
         }
         out.update(self.extra_summary)
+        out["partial"] = bool(self.partial)
+        out["verdict"] = verdict_word(out)
         return out
 
     def write(self, directory: str | os.PathLike) -> Path:
         """Write summary.json and trace.npz into ``directory`` (created; files replaced)."""
         d = Path(directory)
         d.mkdir(parents=True, exist_ok=True)
-        arrays = {
-            "t": self.t, "p": self.p, "yaw": self.yaw, "u": self.u, "u_ref": self.u_ref,
-            "u_nom": self.u_nom, "human": self.human, "extra_p": self.extra_p, "h": self.h,
-            "h_names": np.array(self.h_names, dtype=str), "status": self.status,
-            "solve_time_us": self.solve_time_s * 1e6,
-        }  # fmt: skip
-        arrays.update(self.extra_arrays)
+        arrays = self.arrays()
+        arrays["h_names"] = np.array(self.h_names, dtype=str)
         tmp = d / "trace.tmp.npz"
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, d / "trace.npz")
         meta = {"rate_hz": self.rate_hz, "geometry": self.geometry}
-        (d / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
-        (d / "meta.json").write_text(json.dumps(meta, indent=2) + "\n")
+        _write_json(d / "summary.json", self.summary())
+        _write_json(d / "meta.json", meta)
         return d
 
 
+def _write_json(path: Path, data: dict) -> None:
+    """Atomically (a reader sees the old file or the new one, never half of one)."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
 def load_trace(directory: str | os.PathLike) -> dict[str, np.ndarray]:
-    with np.load(Path(directory) / "trace.npz", allow_pickle=False) as z:
+    """The trace arrays of a record: trace.npz, or for a run that did not end its journal."""
+    d = Path(directory)
+    if (d / JOURNAL).exists() or not (d / "trace.npz").exists():
+        return load_record(d).trace
+    with np.load(d / "trace.npz", allow_pickle=False) as z:
         return {k: z[k] for k in z.files}
+
+
+# ------------------------------------------------------------------ the journal
+
+JOURNAL = "trace.journal"
+FLUSH_INTERVAL_S = 0.5  # [s] wall: the writer flushes (and fsyncs) at least this often
+_MAGIC = b"CBFJ"
+_FRAME = struct.Struct("<4sII")  # magic, payload length, crc32 of the payload
+MAX_FRAME = 1 << 30
+
+
+def _pack_arrays(arrays: dict[str, np.ndarray]) -> dict:
+    out = {}
+    for k, v in arrays.items():
+        a = np.ascontiguousarray(v)
+        if a.dtype.kind not in "biuf":
+            raise CbfmixError(f"journal: array {k!r} has dtype {a.dtype} (numbers only)")
+        out[k] = [a.dtype.str, list(a.shape), a.tobytes()]
+    return out
+
+
+def _unpack_arrays(packed: dict) -> dict[str, np.ndarray]:
+    out = {}
+    for k, (dt, shape, raw) in packed.items():
+        out[str(k)] = np.frombuffer(raw, dtype=np.dtype(dt)).reshape(shape).copy()
+    return out
+
+
+def _frame(obj: dict) -> bytes:
+    payload = msgpack.packb(obj, use_bin_type=True)
+    return _FRAME.pack(_MAGIC, len(payload), zlib.crc32(payload)) + payload
+
+
+class RecordWriter:
+    """Writes a record as the run goes, so that a killed writer leaves a readable record.
+
+    At start: ``meta.json`` (atomic), ``summary.json`` (``partial: true``) and the journal
+    ``trace.journal`` with one header frame; stale ``trace.npz``/``summary.json`` of an earlier
+    run in the directory are removed first. :meth:`append` buffers ticks; :meth:`flush` writes
+    the buffered ticks as one frame (``write``, ``flush``, ``fsync``) and then the summary so
+    far (atomic replace). :meth:`finish` writes the final ``trace.npz``/``summary.json``
+    (the unchanged contract) and only then removes the journal.
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        header: dict,
+        geometry: dict,
+        *,
+        flush_interval: float = FLUSH_INTERVAL_S,
+        fsync: bool = True,
+    ):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        for stale in ("trace.npz", "summary.json", JOURNAL):
+            (self.dir / stale).unlink(missing_ok=True)
+        self.header = dict(header)
+        self.flush_interval = float(flush_interval)
+        self.fsync = fsync
+        self.ticks = 0  # ticks written to the journal
+        self._pending: list[dict[str, np.ndarray]] = []
+        self._pending_n = 0
+        self._names: tuple[str, ...] | None = None
+        _write_json(self.dir / "meta.json", {"rate_hz": header["rate_hz"], "geometry": geometry})
+        self._f = open(self.dir / JOURNAL, "wb")  # noqa: SIM115 - held for the run
+        self._write(_frame({"header": self.header}))
+        self.write_summary({**_empty_summary(self.header), "partial": True})
+        self._t_flush = time.monotonic()
+
+    @property
+    def path(self) -> Path:
+        return self.dir / JOURNAL
+
+    def append(self, arrays: dict[str, np.ndarray]) -> None:
+        """Buffer n new ticks: every array (n, ...), the same names in every call."""
+        names = tuple(sorted(arrays))
+        if self._names is None:
+            self._names = names
+        elif names != self._names:
+            raise CbfmixError(f"journal: arrays {names} differ from the first chunk's")
+        ns = {int(np.shape(v)[0]) for v in arrays.values()}
+        if len(ns) != 1:
+            raise CbfmixError(f"journal: arrays of different lengths {sorted(ns)}")
+        n = ns.pop()
+        if n:
+            self._pending.append({k: np.asarray(v) for k, v in arrays.items()})
+            self._pending_n += n
+
+    def due(self, now: float | None = None) -> bool:
+        now = time.monotonic() if now is None else now
+        return now - self._t_flush >= self.flush_interval
+
+    def flush(self, summary: dict | None = None) -> None:
+        """The buffered ticks as one frame on disk, then ``summary`` (marked partial)."""
+        if self._pending_n:
+            chunk = {k: np.concatenate([c[k] for c in self._pending]) for k in self._pending[0]}
+            self._write(_frame({"k0": self.ticks, "n": self._pending_n,
+                                "arrays": _pack_arrays(chunk)}))  # fmt: skip
+            self.ticks += self._pending_n
+            self._pending, self._pending_n = [], 0
+        if summary is not None:
+            self.write_summary({**summary, "partial": True})
+        self._t_flush = time.monotonic()
+
+    def write_summary(self, summary: dict) -> None:
+        _write_json(self.dir / "summary.json", summary)
+
+    def _write(self, data: bytes) -> None:
+        self._f.write(data)
+        self._f.flush()
+        if self.fsync:
+            os.fsync(self._f.fileno())
+
+    def finish(self, record: Record) -> Path:
+        """The final record (trace.npz, summary.json, meta.json as ever); the journal goes."""
+        self.close()
+        record.write(self.dir)
+        self.path.unlink(missing_ok=True)
+        return self.dir
+
+    def close(self) -> None:
+        """Flush what is buffered and close the journal (it stays: the record is partial)."""
+        if not self._f.closed:
+            self.flush()
+            self._f.close()
+
+
+def _empty_summary(header: dict) -> dict:
+    return {
+        "scenario": header["scenario"], "method": header["method"], "steps": 0,
+        "duration_s": 0.0, "min_h": {}, "violations": 0, "tolerance": header["tolerance"],
+        "verdict": "SAFE",
+    }  # fmt: skip
+
+
+@dataclass
+class JournalRead:
+    header: dict
+    arrays: dict[str, np.ndarray]
+    chunks: int
+    ignored_bytes: int  # a torn or corrupt tail after the last whole frame (not an error)
+
+
+def read_journal(path: str | os.PathLike) -> JournalRead:
+    """Every whole frame of a journal up to the first torn, corrupt or inconsistent one."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise CbfmixError(f"{path}: unreadable journal: {exc.strerror or exc}") from None
+    pos, header, chunks = 0, None, []
+    names = None
+    ticks = 0
+    while pos + _FRAME.size <= len(data):
+        magic, length, crc = _FRAME.unpack_from(data, pos)
+        end = pos + _FRAME.size + length
+        if magic != _MAGIC or length > MAX_FRAME or end > len(data):
+            break
+        payload = data[pos + _FRAME.size : end]
+        if zlib.crc32(payload) != crc:
+            break
+        try:
+            obj = msgpack.unpackb(payload, raw=False)
+            if header is None:
+                header = dict(obj["header"])
+            else:
+                if int(obj["k0"]) != ticks:
+                    break
+                arrays = _unpack_arrays(obj["arrays"])
+                n = int(obj["n"])
+                if names is None:
+                    names = set(arrays)
+                if set(arrays) != names or any(a.shape[0] != n for a in arrays.values()):
+                    break
+                chunks.append(arrays)
+                ticks += n
+        except (KeyError, TypeError, ValueError, msgpack.UnpackException):
+            break
+        pos = end
+    if header is None:
+        raise CbfmixError(f"{path}: not a cbfmix journal (no readable header frame)")
+    joined = {k: np.concatenate([c[k] for c in chunks]) for k in names} if chunks else {}
+    return JournalRead(header, joined, len(chunks), len(data) - pos)
+
+
+@dataclass
+class Loaded:
+    """A record directory as read back: a finished record, or a partial one from its journal."""
+
+    path: Path
+    summary: dict
+    meta: dict
+    trace: dict[str, np.ndarray]  # trace.npz's names, with h_names
+    partial: bool
+
+
+def _read_json(file: Path) -> dict:
+    try:
+        data = json.loads(file.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise CbfmixError(f"{file}: unreadable JSON: {exc}") from None
+    if not isinstance(data, dict):
+        raise CbfmixError(f"{file}: must hold a JSON object")
+    return data
+
+
+def load_record(directory: str | os.PathLike) -> Loaded:
+    """Read a record directory. If it holds a journal (the run did not finish: killed, or still
+    running) the trace is everything up to the journal's last whole frame and the summary's
+    verdict keys are recomputed from it, ``partial: true``; the summary's other keys (those only
+    the writer knew, such as untrusted truth) are kept from the last summary.json written."""
+    d = Path(directory)
+    if not d.is_dir():
+        what = "is not a directory" if d.exists() else "does not exist"
+        raise CbfmixError(
+            f"{d}: no record here (the path {what}); write one with "
+            f"`cbfmix simulate SCENARIO --record {d}`"
+        )
+    if (d / JOURNAL).exists():
+        j = read_journal(d / JOURNAL)
+        meta = _read_json(d / "meta.json") if (d / "meta.json").is_file() else {}
+        old = {}
+        if (d / "summary.json").is_file():
+            try:
+                old = _read_json(d / "summary.json")
+            except CbfmixError:
+                old = {}  # the summary is rewritten as the run goes; the journal is the source
+        if not j.arrays:
+            raise CbfmixError(f"{d / JOURNAL}: partial record with no tick written yet")
+        rec = Record.from_arrays(j.header, j.arrays, meta.get("geometry"))
+        rec.partial = True
+        summary = {**old, **rec.summary()}
+        for key in ("untrusted_truth",):
+            if key in old:
+                summary[key] = old[key]
+        summary["journal"] = {"chunks": j.chunks, "ignored_bytes": j.ignored_bytes}
+        summary["verdict"] = verdict_word(summary)
+        trace = dict(j.arrays)
+        trace["h_names"] = np.array(rec.h_names, dtype=str)
+        meta.setdefault("rate_hz", rec.rate_hz)
+        return Loaded(d, summary, meta, trace, True)
+    missing = [f for f in ("summary.json", "meta.json", "trace.npz") if not (d / f).is_file()]
+    if missing:
+        raise CbfmixError(f"{d}: incomplete record: missing {', '.join(missing)}")
+    summary = _read_json(d / "summary.json")
+    meta = _read_json(d / "meta.json")
+    try:
+        with np.load(d / "trace.npz", allow_pickle=False) as z:
+            trace = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as exc:
+        raise CbfmixError(f"{d / 'trace.npz'}: unreadable trace: {exc}") from None
+    return Loaded(d, summary, meta, trace, bool(summary.get("partial", False)))
+
+
+def finalize(directory: str | os.PathLike) -> Loaded:
+    """Turn a partial record (a journal) into trace.npz + summary.json (``partial: true``), the
+    files other tools read; the journal is removed once they are written. A finished record is
+    left as it is."""
+    rec = load_record(directory)
+    d = rec.path
+    if not (d / JOURNAL).exists():
+        return rec
+    arrays = dict(rec.trace)
+    tmp = d / "trace.tmp.npz"
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, d / "trace.npz")
+    _write_json(d / "summary.json", rec.summary)
+    if not (d / "meta.json").exists():
+        _write_json(d / "meta.json", rec.meta)
+    (d / JOURNAL).unlink()
+    return load_record(d)
 
 
 def format_summary(s: dict) -> str:
@@ -159,16 +602,39 @@ def format_summary(s: dict) -> str:
     lines = [
         f"scenario {s['scenario']}  method {method}  {s['steps']} ticks ({s['duration_s']:.1f} s)"
     ]
+    if s.get("partial"):
+        lines.append("  PARTIAL record: the run did not end; the verdict is the verdict so far")
     lines.append("  min h per family (counted ticks):")
     for f, v in s["min_h"].items():
         lines.append(f"    {f:<9} {'never safe' if v is None else f'{v:+.4f}'}")
-    verdict_word = "SAFE" if s["violations"] == 0 else "VIOLATED"
-    lines.append(f"  violations: {s['violations']} ticks  -> {verdict_word}")
+    word = s.get("verdict") or verdict_word(s)
+    lines.append(f"  violations: {s['violations']} ticks  -> {word}")
     if s.get("violated_rows"):
         lines.append(f"    rows: {', '.join(s['violated_rows'][:10])}")
+    if s.get("speed_violations"):
+        lines.append(
+            f"    speed above max_speed {s.get('max_speed')} m/s: {s['speed_violations']} ticks,"
+            f" robots {s.get('speed_violated_robots')} (largest {s.get('max_applied_speed')})"
+        )
     if s.get("rows_never_safe"):
         lines.append(
             f"  rows that never entered the safe set: {', '.join(s['rows_never_safe'][:10])}"
+        )
+    st = s.get("stall") or {}
+    if st.get("uncommanded_robot_ticks") or st.get("stalled"):
+        lines.append(
+            f"  {'STALLED' if st.get('stalled') else 'uncommanded'}:"
+            f" {st.get('uncommanded_robot_ticks', 0)} robot-ticks without a fresh command"
+            f" ({100 * st.get('uncommanded_fraction', 0.0):.1f} %, bound"
+            f" {100 * STALL_FRACTION:g} %), longest gap {st.get('longest_gap_s', 0.0):.2f} s"
+            f" (bound {STALL_MAX_S:g} s)"
+            + (f", robots {st['robots_over_gap']}" if st.get("robots_over_gap") else "")
+        )
+    ut = {k: v for k, v in (s.get("untrusted_truth") or {}).items() if v}
+    if ut:
+        lines.append(
+            "  UNTRUSTED truth (refused, the verdict cannot be trusted): "
+            + ", ".join(f"{k} {v}" for k, v in ut.items())
         )
     lines.append(f"  fallbacks: {s['fallbacks']} robot-ticks with a nonzero status")
     lines.append(f"  filter active: {100 * s['filter_active_fraction']:.1f} % of robot-ticks")

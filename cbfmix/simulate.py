@@ -3,6 +3,11 @@
 Every control tick (at ``control.rate_hz``): read the true positions, compute u_nom and the
 human blend, filter with the chosen method, log, then hold the command for ``substeps`` sim
 steps while extra agents follow their scripts. The first tick is at t = 0 before any motion.
+
+With ``record_dir`` the record is written as the run goes (:class:`cbfmix.record.RecordWriter`:
+the ticks so far flushed to an append-only journal at least every
+:data:`cbfmix.record.FLUSH_INTERVAL_S` of wall time, with the verdict so far), and the usual
+trace.npz / summary.json at the end; a killed run leaves a partial record.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ import numpy as np
 from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.mixer import Mixer
 from cbfmix.core.rows import RowBuilder
-from cbfmix.record import Record
+from cbfmix.record import Record, RecordWriter
 from cbfmix.scenario import Scenario
 from cbfmix.sim.plant import Plant
 
@@ -77,9 +82,12 @@ def simulate(
     seed: int | None = None,
     progress: bool | None = None,
     controller: object | None = None,
+    record_dir: str | None = None,
     **options: object,
 ) -> Record:
-    """Run ``scenario`` closed-loop in this process and return its :class:`Record`."""
+    """Run ``scenario`` closed-loop in this process and return its :class:`Record`.
+
+    ``record_dir``: write the record there as the run goes, and finished at the end."""
     method = method or scenario.control.method
     ctl = controller or make_controller(scenario, method, **options)
     mixer = Mixer(scenario)
@@ -98,6 +106,12 @@ def simulate(
     show = sys.stderr.isatty() if progress is None else progress
     human = scenario.human
     t_wall = time.perf_counter()
+    names = list(builder.names)
+    writer = None
+    if record_dir is not None:
+        head = _record(scenario, method, rec, names, 0)
+        writer = RecordWriter(record_dir, head.header(), geometry(scenario))
+    written = 0  # ticks handed to the writer
     for k in range(T):
         t = k / rate
         p = plant.p.copy()
@@ -121,6 +135,15 @@ def simulate(
             extra_series.setdefault(key, []).append(val)
         for _ in range(scenario.substeps):
             plant.step(out.u)
+        if writer is not None and (writer.due() or k == T - 1):
+            part = _record(scenario, method, rec, names, k + 1)
+            chunk = {key: val[written : k + 1] for key, val in part.arrays().items()}
+            for key in RECORDED_SERIES:
+                if key in extra_series:
+                    chunk[key] = np.asarray(extra_series[key][written : k + 1])
+            writer.append(chunk)
+            written = k + 1
+            writer.flush(part.summary())
         if show and (k % 25 == 0 or k == T - 1):
             _progress(k + 1, T, t, time.perf_counter() - t_wall)
     if show:
@@ -130,17 +153,26 @@ def simulate(
         extra_summary["schedule"] = ctl.schedule
         if ctl.schedule == "lockstep":
             extra_summary["iterations_k"] = int(ctl.iterations)
+    out = _record(scenario, method, rec, names, T)
+    out.extra_arrays, out.extra_summary = extra_arrays, extra_summary
+    if writer is not None:
+        writer.finish(out)
+    return out
+
+
+def _record(scenario: Scenario, method: str, rec: dict, names: list[str], k: int) -> Record:
+    """The record of the first ``k`` ticks of the preallocated arrays ``rec`` (views)."""
     return Record(
         scenario=scenario.name,
         method=method,
-        rate_hz=rate,
+        rate_hz=scenario.control.rate_hz,
         tolerance=scenario.safety.tolerance,
-        t=rec["t"], p=rec["p"], yaw=rec["yaw"], u=rec["u"], u_ref=rec["u_ref"],
-        u_nom=rec["u_nom"], human=rec["human"], extra_p=rec["extra_p"], h=rec["h"],
-        h_names=list(builder.names), status=rec["status"], solve_time_s=rec["solve"],
-        extra_arrays=extra_arrays,
-        extra_summary=extra_summary,
+        t=rec["t"][:k], p=rec["p"][:k], yaw=rec["yaw"][:k], u=rec["u"][:k],
+        u_ref=rec["u_ref"][:k], u_nom=rec["u_nom"][:k], human=rec["human"][:k],
+        extra_p=rec["extra_p"][:k], h=rec["h"][:k], h_names=names, status=rec["status"][:k],
+        solve_time_s=rec["solve"][:k],
         geometry=geometry(scenario),
+        max_speed=scenario.safety.max_speed,
     )  # fmt: skip
 
 
