@@ -55,6 +55,30 @@ def disk(p: np.ndarray, center: np.ndarray, radius: float):
     return np.einsum("...k,...k->...", d, d) - radius * radius, 2.0 * d
 
 
+def cm_hold_bound(max_speed: float | None) -> float:
+    """Bound Q of the CM hold term over the speed box: |u_i - u_j|^2 <= 8 max_speed^2.
+
+    Zero without a speed box: the term cannot be bounded and the CM rows keep the
+    continuous-time constant (docs/safety-filter.md, "Sampled-data rows").
+    """
+    return 0.0 if max_speed is None else 8.0 * float(max_speed) * float(max_speed)
+
+
+def sampled_data_b(b, x, rate_hz: float, q_bound: float):
+    """Row constant of the sampled-data condition, from the continuous one ``b = a x``.
+
+    ``x = h - margin`` and ``a = min(alpha, rate_hz)``; ``q_bound`` bounds the loss of the
+    zero-order hold's second-order term over one period, h(t + dt) >= h + dt grad(h).u -
+    dt^2 q_bound (0 for barriers convex or linear in the positions, which need no change).
+    Returns ``min(b, max(x / dt, b) - dt q_bound)`` elementwise (scalars or arrays): the same
+    as ``b`` wherever ``x >= dt^2 q_bound / (1 - a dt)``. Under any held command in the box
+    satisfying the row, h(t + dt) - margin >= max(0, (1 - a dt) x - dt^2 q_bound) when x >= 0
+    and >= (1 - a dt) x when x < 0 (derivation in docs/safety-filter.md). Pure floating-point
+    operations in a fixed order: both endpoints of an edge get the same bits from the same h.
+    """
+    return np.minimum(b, np.maximum(x * rate_hz, b) - q_bound / rate_hz)
+
+
 def extra_robust_term(p: np.ndarray, pe: np.ndarray, max_speed: np.ndarray) -> np.ndarray:
     """Worst case of -dh/dp_e^T v_e over |v_x| <= v_x_max, |v_y| <= v_y_max: 2(|dx| vx + |dy| vy).
 

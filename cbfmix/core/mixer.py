@@ -4,6 +4,11 @@ u_nom = -gain (L (x) I2)(p - p_d): a Laplacian consensus on relative positions, 
 translation of the desired shape p_d is an equilibrium. For the human-driven robot h,
 u_ref_h = gain_H * u_human + gain_N * u_nom_h; every other robot's reference is its nominal.
 The blend happens *before* the filter, so the human's command is filtered like any other.
+
+The human command is sanitized first (:func:`sanitize_human`, the one entry point used by the
+centralized mixer and by every per-robot solver's :func:`~cbfmix.core.distributed.view.reference`):
+clipped to the speed box, and refused (treated as no input, and counted) when it is not two
+finite numbers, so no solver ever sees a non-finite or out-of-box human command.
 """
 
 from __future__ import annotations
@@ -24,6 +29,26 @@ def laplacian(n: int, edges: np.ndarray) -> np.ndarray:
     return L
 
 
+def sanitize_human(u_human, max_speed: float | None) -> tuple[np.ndarray | None, bool]:
+    """The human command the blend may use, and whether it was refused.
+
+    ``None`` stays ``None`` (no input, not refused). Anything that is not two finite numbers is
+    refused: ``(None, True)``, the blend then uses no human input. A finite command is clipped
+    to the speed box ``|u_x|, |u_y| <= max_speed`` when the scenario has one.
+    """
+    if u_human is None:
+        return None, False
+    try:
+        u = np.array(u_human, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        return None, True
+    if u.shape != (2,) or not np.isfinite(u).all():
+        return None, True
+    if max_speed is not None:
+        np.clip(u, -max_speed, max_speed, out=u)
+    return u, False
+
+
 class Mixer:
     """Computes u_nom and u_ref for the whole team (fresh arrays, never aliased)."""
 
@@ -32,6 +57,8 @@ class Mixer:
         self.shape = np.asarray(scenario.shape, dtype=float)
         self.L = laplacian(scenario.n, scenario.edges)
         self.human = scenario.human
+        self.max_speed = scenario.safety.max_speed
+        self.human_refused = 0  # human commands refused (not finite or malformed): no input
 
     def nominal(self, p: np.ndarray) -> np.ndarray:
         """u_nom (N, 2) [m/s] at positions p (N, 2)."""
@@ -42,7 +69,9 @@ class Mixer:
         u_ref = np.array(u_nom, dtype=float, copy=True)
         if self.human is not None:
             h = self.human.robot
-            uh = np.zeros(2) if u_human is None else np.asarray(u_human, dtype=float)
+            uh, refused = sanitize_human(u_human, self.max_speed)
+            self.human_refused += refused
+            uh = np.zeros(2) if uh is None else uh
             u_ref[h] = self.human.gain * uh + self.human.nominal_gain * u_nom[h]
         return u_ref
 

@@ -4,6 +4,11 @@ A row involves one robot (individual: arena, wedge, obstacle, extra agent) or tw
 OA). It is stored in agent-block form: robot ``i`` with its 1x2 block ``gi`` and robot ``j``
 (``-1`` for individual rows) with ``gj``, so ``A_r u = gi . u_i + gj . u_j`` and
 ``b_r = alpha (h_r - margin) - robust_r``. The robust term is nonzero for extra agents only.
+With ``safety.sampled_data: exact`` (the default) the constants are those of the sampled-data
+condition (:func:`barriers.sampled_data_b`, docs/safety-filter.md): alpha is capped at the
+control rate, and the CM rows, the only family concave in the positions, are tightened in a
+thin layer near their boundary so that every row holds after one held period; ``off`` gives
+the continuous-time constants above. The gradient blocks are the same in both modes.
 
 Row order (the index into ``names``) is fixed per scenario: CM per edge, OA per pair, arena
 (4 per robot), wedge (2 per robot), obstacle k x robot, extra agent k x robot.
@@ -104,6 +109,13 @@ class RowBuilder:
         self.alpha = float(self.safety.alpha)
         self.margin = float(self.safety.margin if margin is None else margin)
         s = self.safety
+        # Sampled-data rows (docs/safety-filter.md): alpha capped at the control rate, and the
+        # bound of the CM rows' hold term (zero without a speed box: nothing to bound with).
+        self.sampled_data = s.sampled_data == "exact"
+        self.rate_hz = float(scenario.control.rate_hz)
+        if self.sampled_data:
+            self.alpha = min(self.alpha, self.rate_hz)
+        self._cm_q = bar.cm_hold_bound(s.max_speed) if self.sampled_data else 0.0
         n = self.n
         self.cm_pairs = scenario.edges.copy() if s.cm_radius is not None else np.zeros((0, 2), int)
         self.cm_pairs = self.cm_pairs.astype(np.int64).reshape(-1, 2)
@@ -417,6 +429,10 @@ class RowBuilder:
             b[:] = h  # the same as 1 * (h - 0)
         else:
             np.multiply(h, self.alpha, out=b)  # the same as alpha * (h - 0)
+        ncm = len(self.cm_pairs)  # the CM rows are the first pair rows on every path
+        if self._cm_q and ncm:
+            x = h[:ncm] - self.margin if self.margin else h[:ncm]
+            b[:ncm] = bar.sampled_data_b(b[:ncm], x, self.rate_hz, self._cm_q)
         if self._nind and self.extras:
             off = npair + e0
             for kx in range(len(self.extras)):

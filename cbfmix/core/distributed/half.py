@@ -21,6 +21,7 @@ from cbfmix.core.distributed.view import (
     RobotView,
     local_rows,
     reference,
+    row_constant,
 )
 from cbfmix.core.status import Status
 
@@ -119,7 +120,11 @@ def robust_half_command(
             delta = float(stale[r.partner][1])
             dn = 0.5 * float(np.hypot(*r.g_self))  # |d_hat|: |g| = 2 |d| for both families
             shrink = 2.0 * dn * delta + (delta * delta if r.family == bar.CM else 0.0)
-            half = 0.5 * (r.b - a * shrink) - 2.0 * math.sqrt(2.0) * float(vmax) * delta
+            if view.sampled_data == "exact":  # b at the lowest h in the disc (b is monotone
+                lo = float(row_constant(view, r.family, r.h - shrink))  # in h, slope <= rate)
+            else:
+                lo = r.b - a * shrink
+            half = 0.5 * lo - 2.0 * math.sqrt(2.0) * float(vmax) * delta
         G.append(r.g_self[None, :])
         b.append(np.array([half]))
         fam.append(np.array([r.family]))

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cbfmix.core import barriers as bar
+from cbfmix.core.mixer import sanitize_human
 from cbfmix.scenario import Arena, Obstacle, Scenario, Wedge
 
 
@@ -53,6 +54,7 @@ class RobotView:
     # global constants the composite (consensus) method needs; see docs/distributed.md
     global_rows: int = 0
     options: dict = field(default_factory=dict)
+    sampled_data: str = "exact"  # safety.sampled_data (row constants: see row_constant)
 
     @property
     def neighbours(self) -> tuple[int, ...]:
@@ -106,6 +108,7 @@ def robot_view(scenario: Scenario, i: int, **options: object) -> RobotView:
         human_nominal_gain=1.0 if h is None or h.robot != i else h.nominal_gain,
         global_rows=RowBuilder(scenario).m,
         options=dict(options),
+        sampled_data=s.sampled_data,
     )
 
 
@@ -182,13 +185,30 @@ class LocalRows:
         return [r for r in self.edge if r.partner == j]
 
 
+def row_constant(view: RobotView, family: int, h):
+    """The row constant b of a row of ``family`` at barrier value ``h``, robust term excluded.
+
+    The same numbers as :class:`cbfmix.core.rows.RowBuilder`: alpha (h - margin) with
+    ``sampled_data: off``; with ``exact``, alpha capped at the control rate and the CM rows
+    tightened near their boundary (:func:`barriers.sampled_data_b`). Monotone in ``h``, and a
+    function of data both endpoints of an edge hold, so both compute the same bits.
+    """
+    x = h - view.margin
+    if view.sampled_data != "exact":
+        return view.alpha * x
+    b = min(view.alpha, view.rate_hz) * x
+    if family == bar.CM and view.max_speed is not None:
+        b = bar.sampled_data_b(b, x, view.rate_hz, bar.cm_hold_bound(view.max_speed))
+    return b
+
+
 def local_rows(view: RobotView, obs: Observation) -> LocalRows:
     """Robot i's rows from its own and its neighbours' positions.
 
     Edge rows are evaluated in the canonical orientation (lower-numbered robot first), so both
     endpoints compute bit-identical values from the same samples.
     """
-    i, a, m = view.id, view.alpha, view.margin
+    i = view.id
     edge: list[EdgeRow] = []
     for fam, partners, fn, r in (
         (bar.CM, view.cm_partners, bar.communication, view.cm_radius),
@@ -200,7 +220,9 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
             lo, hi = (obs.p, obs.neighbours[j]) if i < j else (obs.neighbours[j], obs.p)
             h, g_lo, g_hi = fn(lo, hi, r)
             g_self, g_other = (g_lo, g_hi) if i < j else (g_hi, g_lo)
-            edge.append(EdgeRow(fam, j, g_self, g_other, float(h), float(a * (h - m))))
+            edge.append(
+                EdgeRow(fam, j, g_self, g_other, float(h), float(row_constant(view, fam, h)))
+            )
     gs, bs, hs, fs = [], [], [], []
     p = obs.p[None, :]
     if view.arena is not None:
@@ -208,19 +230,19 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
         h, g = bar.arena(p, A.x_min, A.x_max, A.y_min, A.y_max)
         gs.append(g)
         hs.append(h[0])
-        bs.append(a * (h[0] - m))
+        bs.append(row_constant(view, bar.ARENA, h[0]))
         fs.append(np.full(4, bar.ARENA))
     if view.wedge is not None:
         h, g = bar.wedge(p, view.wedge.slope, view.wedge.offset)
         gs.append(g)
         hs.append(h[0])
-        bs.append(a * (h[0] - m))
+        bs.append(row_constant(view, bar.WEDGE, h[0]))
         fs.append(np.full(2, bar.WEDGE))
     for ob in view.obstacles:
         h, g = bar.disk(p, ob.center, ob.radius)
         gs.append(g)
         hs.append(h)
-        bs.append(a * (h - m))
+        bs.append(row_constant(view, bar.OBSTACLE, h))
         fs.append(np.array([bar.OBSTACLE]))
     for k, ex in enumerate(view.extras):
         if obs.extra_p is None:
@@ -229,7 +251,7 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
         rob = bar.extra_robust_term(p, obs.extra_p[k], ex.max_speed)
         gs.append(g)
         hs.append(h)
-        bs.append(a * (h - m) - rob)
+        bs.append(row_constant(view, bar.EXTRA, h) - rob)
         fs.append(np.array([bar.EXTRA]))
     if gs:
         return LocalRows(
@@ -247,6 +269,7 @@ def reference(view: RobotView, obs: Observation) -> tuple[np.ndarray, np.ndarray
             u += (obs.neighbours[j] - obs.p) - (view.shape[j] - si)
     u_nom = view.formation_gain * u
     if view.is_human:
-        uh = np.zeros(2) if obs.u_human is None else np.asarray(obs.u_human, dtype=float)
+        uh, _ = sanitize_human(obs.u_human, view.max_speed)  # clipped to the box; bad: none
+        uh = np.zeros(2) if uh is None else uh
         return u_nom, view.human_gain * uh + view.human_nominal_gain * u_nom
     return u_nom, u_nom.copy()
