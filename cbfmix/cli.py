@@ -164,6 +164,7 @@ PROCESSES = (
     ("operator", "cbfmix.operator.main", "the human operator's command source (Zenoh)"),
     ("router", "cbfmix.router", "a Zenoh router for multi-machine runs"),
     ("swarm", "cbfmix.swarm", "the whole swarm on this machine as separate processes"),
+    ("identities", "cbfmix.identities", "a lab's identities: a CA and one per process"),
 )
 
 

@@ -42,9 +42,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="a Zenoh JSON5 config file (overrides the flags)",
     )
+    from cbfmix.security import add_security_arguments
     from cbfmix.transport import add_parent_pid_argument
 
     add_parent_pid_argument(p)
+    add_security_arguments(p)
 
 
 def configured_endpoints(conf) -> list[str]:
@@ -90,6 +92,13 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.zenoh_config is not None:
         listen = configured_endpoints(conf)
+    from cbfmix.security import SecurityError, secure_router
+
+    try:
+        listen = secure_router(conf, args, listen)
+    except SecurityError as exc:
+        print(f"cbfmix router: {exc}", file=sys.stderr)
+        return 2
     # the router reads its own admin space once, locally, to say where it listens
     conf.insert_json5("adminspace/enabled", "true")
     try:

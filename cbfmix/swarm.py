@@ -166,6 +166,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="router port on 127.0.0.1 (default: a free port)",
     )
     p.add_argument("--namespace", default="cbfmix", help="key prefix (default: cbfmix)")
+    from cbfmix.security import add_security_arguments
+
+    # secured by default: per-run identities, every process a mutual-TLS client of the router
+    add_security_arguments(p, default_secure=True)
     p.add_argument(
         "--zenoh-mode",
         choices=("auto", "neighbours", "client", "peer"),
@@ -773,7 +777,10 @@ class Launcher:
         self.sink = parse_sink(args.rerun)
         self.keys = Keys(args.namespace)
         self.port = args.zenoh_port or _free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        # secured (the default): mutual TLS through the router only (cbfmix.security)
+        self.secured = not getattr(args, "insecure", False)
+        self.secrets = None  # the run's identities (RunSecrets), made in run()
+        self.endpoint = f"{'tls' if self.secured else 'tcp'}/127.0.0.1:{self.port}"
         self.recording_id = args.recording_id or f"cbfmix-{self.scn.name}-{uuid.uuid4().hex[:12]}"
         duration = args.duration if args.duration is not None else self.scn.sim.duration_s
         self.ticks = int(round(duration * self.scn.control.rate_hz))
@@ -813,7 +820,15 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.zenoh_mode = args.zenoh_mode
         if self.zenoh_mode == "auto":
-            self.zenoh_mode = "neighbours"
+            self.zenoh_mode = "client" if self.secured else "neighbours"
+        if self.secured and self.zenoh_mode != "client":
+            from cbfmix.errors import UsageError
+
+            raise UsageError(
+                f"swarm: --zenoh-mode {self.zenoh_mode} links processes directly, where the"
+                " router's access control cannot see them; a secured run is client mode"
+                " (or pass --insecure)"
+            )
         self.zenoh_file = self._zenoh_config()
         self.agent_ports: dict[int, int] = {}  # neighbours mode: agent id -> listen port
         self.hub_ports: dict[str, int] = {}  # neighbours mode: sim, mocap -> listen port
@@ -832,7 +847,7 @@ class Launcher:
         from cbfmix.viz import child_sink
 
         url = self.server.grpc_url if self.server is not None else None
-        out = [*self._parent(), "--connect", self.endpoint]
+        out = [*self._parent(), "--connect", self.endpoint, *self._security_args()]
         if self.hub_ports and name != "operator":  # the launcher listens before any child
             out += ["--connect", f"tcp/127.0.0.1:{self.hub_ports['launcher']}"]
         if agent is not None and self.zenoh_mode == "neighbours":
@@ -887,6 +902,47 @@ class Launcher:
                 self._nbrs[r + 1] = {j + 1 for j in ids}
         return self._nbrs[i]
 
+    def _security_args(self) -> list[str]:
+        """Every child's ``--security DIR`` (the run's or the lab's identities) or
+        ``--insecure``; each child picks its own role's identity from DIR."""
+        if not self.secured:
+            return ["--insecure"]
+        return ["--security", str(self._security_dir())]
+
+    def _security_dir(self) -> Path:
+        if self.args.security is not None:  # a lab's identities (cbfmix identities)
+            return Path(self.args.security)
+        if self.secrets is None:
+            raise SwarmError("internal: the run's identities were not created")
+        return self.secrets.directory
+
+    def _make_secrets(self) -> None:
+        """Secured runs: a fresh CA and one identity per process in a private temporary
+        directory (not under the logs or the record), removed at the end (:meth:`run`)."""
+        from cbfmix import security
+
+        if not self.secured:
+            self.say(
+                "INSECURE (--insecure): plain TCP, no authentication, no access control: any"
+                " process that reaches these ports can command the robots"
+            )
+            return
+        if self.args.security is None:
+            roles = security.roles_for(self.scn.n, operator=self.scn.human is not None)
+            self.secrets = security.RunSecrets(roles, acl=security.acl_config(roles, self.keys))
+            what = "per-run CA and identities, removed at the end"
+        else:
+            what = f"the identities in {self.args.security}"
+        self.launcher_identity = security.load_identity(self._security_dir(), "launcher")
+        self.say(
+            f"secured: mutual TLS ({what}); the router denies whatever a role is not granted"
+        )
+
+    def _remove_secrets(self) -> None:
+        if self.secrets is not None:
+            self.secrets.remove()
+            self.secrets = None
+
     def _parent(self) -> list[str]:
         """``--parent-pid`` for every child: each stops cleanly once this launcher is gone, even
         killed with SIGKILL (:mod:`cbfmix.signals`); a launcher that can clean up still does."""
@@ -909,7 +965,8 @@ class Launcher:
                 "router",
                 "router",
                 0,
-                ["router", "--listen", self.endpoint, "--namespace", self.keys.ns, *self._parent()],
+                ["router", "--listen", self.endpoint, "--namespace", self.keys.ns, *self._parent()]
+                + self._security_args(),
                 d / "router.log",
             )
         ]
@@ -1087,6 +1144,7 @@ class Launcher:
         if self.sink.kind == "serve":
             self.server = RerunServer(log_file=self.log_dir / "rerun-server.log").start()
             self.say(f"Rerun web viewer: {self.server.web_url}  (gRPC {self.server.grpc_url})")
+        self._make_secrets()  # before the plan: the children's --security DIR
         self.children = self._plan()
         viz = None
         col = Collector(self.keys, self.scn)
@@ -1103,6 +1161,10 @@ class Launcher:
                 conf = transport.make_config(mode="client", connect=[self.endpoint])
             else:
                 conf = transport.make_config(listen=["tcp/127.0.0.1:0"], connect=[self.endpoint])
+            if self.secured:
+                from cbfmix import security
+
+                security.apply(conf, self.launcher_identity)
             with transport.open_session(conf) as session:
                 col.subscribe(session)
                 ctl = session.declare_publisher(
@@ -1153,6 +1215,7 @@ class Launcher:
             self.token_losses = col.lost()  # before shutdown: every token goes then
             t_down = time.monotonic()
             self.shutdown()
+            self._remove_secrets()  # every child has stopped: nobody reads them any more
             self.say(f"all processes stopped in {time.monotonic() - t_down:.2f} s")
             if viz is not None:
                 if self.failure:

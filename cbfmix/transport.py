@@ -182,6 +182,9 @@ def add_common_arguments(p) -> None:
         "--recording-id", default=None, help="Rerun recording id shared by a run's processes"
     )
     add_parent_pid_argument(p)
+    from cbfmix.security import add_security_arguments  # --security DIR / --insecure
+
+    add_security_arguments(p)
 
 
 def _pid(text: str) -> int:
@@ -214,7 +217,7 @@ def session_config(args, *, mode: str = "peer") -> zenoh.Config:
     ``ZENOH_RUNTIME`` in the environment wins).
     """
     use_single_worker_runtime()
-    return make_config(
+    conf = make_config(
         mode=mode,
         listen=args.listen if args.listen else ["tcp/127.0.0.1:0"],
         connect=args.connect if args.connect else [DEFAULT_HUB],
@@ -222,3 +225,8 @@ def session_config(args, *, mode: str = "peer") -> zenoh.Config:
         gossip=not getattr(args, "no_gossip", False),
         lowlatency=False if getattr(args, "no_lowlatency", False) else None,
     )
+    if getattr(args, "module", None) is None:  # not a process command (tests, scripts)
+        return conf
+    from cbfmix.security import secure_session  # mutual TLS and its mode line (security.py)
+
+    return secure_session(conf, args)

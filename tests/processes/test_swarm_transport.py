@@ -28,9 +28,11 @@ def _values(argv: list[str], flag: str) -> list[str]:
     return [argv[i + 1] for i, a in enumerate(argv) if a == flag]
 
 
-def test_default_links_agents_along_the_graph_and_to_sim_mocap_and_launcher(tmp_path, monkeypatch):
+def test_insecure_default_links_agents_along_the_graph_and_to_sim_mocap_and_launcher(
+    tmp_path, monkeypatch
+):
     monkeypatch.delenv(RUNTIME_ENV, raising=False)
-    la = make_launcher(tmp_path)
+    la = make_launcher(tmp_path, "--insecure")
     assert la.zenoh_mode == "neighbours"
     kids = {c.name: c for c in la._plan()}
     ports = la.agent_ports
@@ -67,9 +69,38 @@ def test_default_links_agents_along_the_graph_and_to_sim_mocap_and_launcher(tmp_
 
 def test_peer_mode_keeps_the_gossip_mesh_and_an_explicit_runtime_wins(tmp_path, monkeypatch):
     monkeypatch.setenv(RUNTIME_ENV, "(app: (worker_threads: 2))")
-    la = make_launcher(tmp_path, "--zenoh-mode", "peer")
+    la = make_launcher(tmp_path, "--zenoh-mode", "peer", "--insecure")
     kids = {c.name: c for c in la._plan()}
     argv = kids["agent-3"].argv
     assert "--no-gossip" not in argv and "--zenoh-config" not in argv
     assert _values(argv, "--connect") == [la.endpoint]
     assert la._env()[RUNTIME_ENV] == "(app: (worker_threads: 2))"
+
+
+def test_the_default_is_secured_every_process_a_tls_client_of_the_router(tmp_path):
+    la = make_launcher(tmp_path)
+    assert la.secured and la.zenoh_mode == "client" and la.endpoint.startswith("tls/")
+    la._make_secrets()
+    try:
+        secrets = la.secrets.directory
+        kids = {c.name: c for c in la._plan()}
+        for name, c in kids.items():
+            assert _values(c.argv, "--security") == [str(secrets)], name
+            assert "--insecure" not in c.argv
+            if name != "router":  # clients: no listener a direct link could reach
+                assert "--listen" not in c.argv
+                assert _values(c.argv, "--connect") == [la.endpoint]
+        assert _values(kids["router"].argv, "--listen") == [la.endpoint]
+        assert (secrets / "router" / "acl.json").is_file()
+        assert not any(secrets.is_relative_to(p) for p in (tmp_path, la.log_dir))
+    finally:
+        la._remove_secrets()
+    assert not secrets.exists()
+
+
+@pytest.mark.parametrize("mode", ["neighbours", "peer"])
+def test_direct_peer_links_are_refused_in_a_secured_run(tmp_path, mode):
+    from cbfmix.errors import UsageError
+
+    with pytest.raises(UsageError, match="--insecure"):
+        make_launcher(tmp_path, "--zenoh-mode", mode)

@@ -1,0 +1,539 @@
+"""Authenticated Zenoh sessions and per-role access control (mutual TLS, default deny).
+
+Every process of a secured run holds one *identity*: an X.509 certificate whose common name is
+its role (``agent-3``, ``sim``, ``mocap``, ``operator``, ``launcher``, ``router``), signed by
+the run's (or the lab's) certificate authority, with its private key. Links are ``tls/``
+endpoints with mutual TLS: each end proves it holds a key the CA certified, so a session
+without such an identity cannot open a link at all, and a client also checks that the router
+it reached is the run's router. The router then filters every message by the certified common
+name of the link it came on or goes to (Zenoh's ``access_control``, default deny): agent i may
+publish only ``robot/i/cmd`` and ``agent/i/**`` and declare only its own liveliness token, the
+simulator only ``sim/truth``, and so on (:func:`grants`). Only the router enforces the policy,
+so a secured run puts every process behind it (client mode): a direct peer link would bypass it.
+
+Why mutual TLS and not user/password: a password is a shared secret the verifying side must
+hold (the router's dictionary holds every process's password), a client cannot check that its
+router is genuine, and peers would need each other's passwords; with certificates each machine
+holds only its own private key and the CA certificate (public). The cost per message is
+measured in ``benchmarks/bench_transport_floor.py`` (secured and unsecured side by side).
+
+Layouts:
+
+- per run (``cbfmix swarm``): :func:`create_identities` writes a fresh CA and one identity per
+  process into a private temporary directory (mode 0700, files 0600); the CA's private key is
+  never written; the directory is removed when the run ends (:class:`RunSecrets`).
+- a lab (``cbfmix identities DIR``): ``DIR/<role>/`` holds ``ca.pem``, ``cert.pem``,
+  ``key.pem`` (and, for the router, ``acl.json``: the policy for the lab's robots); each
+  machine gets only its own ``DIR/<role>`` directory. ``--security PATH`` takes either that
+  directory or the lab directory itself (the process then uses ``PATH/<its role>``).
+"""
+
+from __future__ import annotations
+
+import atexit
+import datetime
+import ipaddress
+import json
+import os
+import re
+import shutil
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from cbfmix.errors import UsageError
+from cbfmix.protocol import Keys
+
+CA_FILE, CERT_FILE, KEY_FILE, ACL_FILE = "ca.pem", "cert.pem", "key.pem", "acl.json"
+FIXED_ROLES = ("router", "launcher", "sim", "mocap", "operator")
+VALID_DAYS = 365  # a lab's identities; a run's live as long as the run (they are deleted)
+ROLE_RE = re.compile(r"^(router|launcher|sim|mocap|operator|agent-[1-9][0-9]*)$")
+MODULE_ROLES = {
+    "cbfmix.sim.main": "sim",
+    "cbfmix.mocap_bridge.main": "mocap",
+    "cbfmix.operator.main": "operator",
+    "cbfmix.router": "router",
+    "cbfmix.swarm": "launcher",
+}
+
+
+class SecurityError(UsageError):
+    """Missing or unreadable identity files, a bad role, a non-TLS endpoint."""
+
+
+def agent_role(rid: int) -> str:
+    return f"agent-{int(rid)}"
+
+
+def roles_for(n_robots: int, *, operator: bool = True) -> list[str]:
+    """Every identity a run (or lab) with ``n_robots`` robots needs."""
+    if n_robots < 1:
+        raise SecurityError(f"a team needs at least one robot, got {n_robots}")
+    fixed = [r for r in FIXED_ROLES if operator or r != "operator"]
+    return fixed + [agent_role(i) for i in range(1, n_robots + 1)]
+
+
+# ------------------------------------------------------------------ certificates
+
+
+def _write_private(path: Path, data: bytes) -> None:
+    """Create ``path`` with mode 0600 from the start (never world-readable, even briefly)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.write(fd, data)
+    finally:
+        os.close(fd)
+    os.chmod(path, 0o600)  # O_CREAT's mode does not change an existing file's
+
+
+def create_identities(
+    directory: str | Path,
+    roles: list[str],
+    *,
+    ca_name: str = "cbfmix run CA",
+    days: int = VALID_DAYS,
+    acl: dict | None = None,
+    hosts: tuple[str, ...] = (),
+) -> Path:
+    """A fresh CA and one identity per role under ``directory/<role>/``; returns ``directory``.
+
+    Keys are ECDSA P-256; every certificate names ``localhost``, ``127.0.0.1`` and ``hosts``
+    (host names or IP addresses: a client checks the router's name against them) and is
+    valid for both ends of a link. The CA's private key exists only in memory here: adding an
+    identity later means creating a new set (see docs/security.md, rotation). ``acl`` (the
+    router's policy) is written to ``router/acl.json``.
+    """
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    bad = [r for r in roles if not ROLE_RE.match(r)]
+    if bad:
+        raise SecurityError(f"not a role name: {bad[0]!r} (router, launcher, sim, mocap, operator,"
+                            " agent-N)")  # fmt: skip
+    root = Path(directory)
+    root.mkdir(parents=True, exist_ok=True, mode=0o700)
+    now = datetime.datetime.now(datetime.UTC)
+    start, end = now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=days)
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ca_name)])
+    ca_cert = (
+        x509.CertificateBuilder()
+        .subject_name(ca_subject)
+        .issuer_name(ca_subject)
+        .public_key(ca_key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(
+            x509.KeyUsage(
+                digital_signature=True,
+                content_commitment=False,
+                key_encipherment=False,
+                data_encipherment=False,
+                key_agreement=False,
+                key_cert_sign=True,
+                crl_sign=True,
+                encipher_only=False,
+                decipher_only=False,
+            ),
+            critical=True,
+        )  # fmt: skip
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    ca_pem = ca_cert.public_bytes(serialization.Encoding.PEM)
+    names: list = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+    for h in hosts:
+        try:
+            names.append(x509.IPAddress(ipaddress.ip_address(h)))
+        except ValueError:
+            names.append(x509.DNSName(h))
+    san = x509.SubjectAlternativeName(names)
+    usage = x509.ExtendedKeyUsage(
+        [ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]
+    )
+    aki = x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key())
+    for role in roles:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]))
+            .issuer_name(ca_subject)
+            .public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(start)
+            .not_valid_after(end)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(san, critical=False)
+            .add_extension(usage, critical=False)
+            .add_extension(aki, False)
+            .sign(ca_key, hashes.SHA256())
+        )  # fmt: skip
+        d = root / role
+        d.mkdir(exist_ok=True, mode=0o700)
+        os.chmod(d, 0o700)
+        _write_private(d / CA_FILE, ca_pem)  # public, but 0600 like the rest: one rule
+        _write_private(d / CERT_FILE, cert.public_bytes(serialization.Encoding.PEM))
+        _write_private(
+            d / KEY_FILE,
+            key.private_bytes(
+                serialization.Encoding.PEM,
+                serialization.PrivateFormat.PKCS8,
+                serialization.NoEncryption(),
+            ),
+        )
+        if role == "router" and acl is not None:
+            _write_private(d / ACL_FILE, (json.dumps(acl, indent=1) + "\n").encode())
+    return root
+
+
+@dataclass(frozen=True)
+class Identity:
+    """One process's identity files (``role`` is the certificate's common name)."""
+
+    role: str
+    directory: Path
+
+    @property
+    def ca(self) -> Path:
+        return self.directory / CA_FILE
+
+    @property
+    def cert(self) -> Path:
+        return self.directory / CERT_FILE
+
+    @property
+    def key(self) -> Path:
+        return self.directory / KEY_FILE
+
+    @property
+    def acl(self) -> Path:
+        return self.directory / ACL_FILE
+
+    def check(self) -> Identity:
+        for f in (self.ca, self.cert, self.key):
+            if not f.is_file():
+                raise SecurityError(f"--security: {f} is missing (identity {self.role!r})")
+        mode = self.key.stat().st_mode & 0o077
+        if mode:
+            raise SecurityError(
+                f"--security: {self.key} is readable by others (mode {oct(mode)}); chmod 600 it"
+            )
+        return self
+
+
+def load_identity(path: str | Path, role: str) -> Identity:
+    """The identity of ``role`` at ``path``: an identity directory (holding ``cert.pem``) or a
+    lab directory holding ``<role>/``. The certificate's common name must be ``role``."""
+    p = Path(path)
+    if not p.is_dir():
+        raise SecurityError(f"--security: {p} is not a directory")
+    d = p if (p / CERT_FILE).is_file() else p / role
+    ident = Identity(role, d).check()
+    cn = common_name(ident.cert)
+    if cn != role:
+        raise SecurityError(
+            f"--security: {ident.cert} is the identity of {cn!r}, not of this process ({role!r})"
+        )
+    return ident
+
+
+def common_name(cert_file: Path) -> str:
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    try:
+        cert = x509.load_pem_x509_certificate(Path(cert_file).read_bytes())
+    except (OSError, ValueError) as exc:
+        raise SecurityError(f"--security: cannot read the certificate {cert_file}: {exc}") from exc
+    names = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(names[0].value) if names else ""
+
+
+class RunSecrets:
+    """A run's identities in a private temporary directory, removed by :meth:`remove` (also on
+    exit through a context manager). The directory is not under the run's log or record
+    directory, so nothing secret is recorded."""
+
+    def __init__(self, roles: list[str], acl: dict | None = None):
+        self.directory = Path(tempfile.mkdtemp(prefix="cbfmix-secrets-"))  # mode 0700
+        atexit.register(self.remove)  # also on a path that never reaches remove()
+        try:
+            create_identities(self.directory, roles, acl=acl)
+        except BaseException:
+            self.remove()
+            raise
+
+    def identity(self, role: str) -> Identity:
+        return Identity(role, self.directory / role)
+
+    def remove(self) -> None:
+        shutil.rmtree(self.directory, ignore_errors=True)
+        atexit.unregister(self.remove)
+
+    def __enter__(self) -> RunSecrets:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.remove()
+
+
+# ------------------------------------------------------------------ policy
+
+
+@dataclass(frozen=True)
+class Grant:
+    """What one role may do at the router (key expressions, all under the namespace)."""
+
+    publish: tuple[str, ...] = ()
+    subscribe: tuple[str, ...] = ()
+    tokens: tuple[str, ...] = ()  # liveliness tokens it may declare
+    watch: tuple[str, ...] = ()  # liveliness tokens it may see (subscribe, query)
+
+
+def grants(roles: list[str], keys: Keys) -> dict[str, Grant]:
+    """The per-role grants: everything not listed here is denied."""
+    k = keys
+    out: dict[str, Grant] = {}
+    for role in roles:
+        if role.startswith("agent-"):
+            i = int(role.split("-", 1)[1])
+            out[role] = Grant(
+                publish=(k.cmd(i), f"{k.ns}/agent/{i}/**"),
+                subscribe=(
+                    k.clock(), k.frame(), k.pose(i), k.human(i), k.extra("*"), k.state("*"),
+                    k.solver("*", i), k.inbox(i), k.control(),
+                ),
+                tokens=(k.alive("agent", i),),
+            )  # fmt: skip
+        elif role == "sim":
+            out[role] = Grant(
+                publish=(k.truth(),),
+                subscribe=(k.cmd("*"), k.control()),
+                tokens=(k.alive("sim", 0),),
+            )
+        elif role == "mocap":
+            out[role] = Grant(
+                publish=(k.pose("*"), k.extra("*"), k.clock(), k.frame()),
+                subscribe=(k.truth(), k.control()),
+                tokens=(k.alive("mocap", 0),),
+            )
+        elif role == "operator":
+            out[role] = Grant(
+                publish=(k.human("*"),),
+                subscribe=(k.clock(), k.control()),
+                tokens=(k.alive("operator", 0),),
+            )
+        elif role == "launcher":
+            out[role] = Grant(
+                publish=(k.control(),),
+                subscribe=(f"{k.ns}/**",),
+                watch=(f"{k.ns}/alive/**",),
+            )
+        # the router's own session is local to it: the policy does not apply to it
+    return out
+
+
+def acl_config(roles: list[str], keys: Keys) -> dict:
+    """Zenoh's ``access_control`` section for the router: default deny, one subject per role
+    (the certificate's common name) and the rules of :func:`grants`.
+
+    At the router, ``ingress`` is what a session sends (puts, declarations) and ``egress`` what
+    it is sent: a publisher's puts are checked on ingress, a subscriber's deliveries on egress.
+    Every authenticated session may be told of any subscription of the run (its publishers'
+    matching status needs it; it carries no data).
+    """
+    rules: list[dict] = []
+    subjects: list[dict] = []
+    policies: list[dict] = []
+    everything = [f"{keys.ns}/**"]
+
+    def rule(rid: str, flows, messages, key_exprs) -> str:
+        rules.append(
+            {
+                "id": rid,
+                "permission": "allow",
+                "flows": list(flows),
+                "messages": list(messages),
+                "key_exprs": list(key_exprs),
+            }
+        )
+        return rid
+
+    learn = rule("learn subscriptions", ["egress"], ["declare_subscriber"], everything)
+    for role, g in grants(roles, keys).items():
+        ids = [learn]
+        if g.publish:
+            ids.append(rule(f"{role} publishes", ["ingress"], ["put", "delete"], g.publish))
+        if g.subscribe:
+            ids.append(rule(f"{role} subscribes", ["ingress"], ["declare_subscriber"], g.subscribe))
+            ids.append(rule(f"{role} receives", ["egress"], ["put", "delete"], g.subscribe))
+        if g.tokens:
+            ids.append(rule(f"{role} is alive", ["ingress"], ["liveliness_token"], g.tokens))
+        if g.watch:
+            ids.append(
+                rule(
+                    f"{role} watches",
+                    ["ingress"],
+                    ["declare_liveliness_subscriber", "liveliness_query"],
+                    g.watch,
+                )
+            )
+            ids.append(rule(f"{role} sees", ["egress"], ["liveliness_token", "reply"], g.watch))
+        subjects.append({"id": role, "cert_common_names": [role]})
+        policies.append({"id": role, "rules": ids, "subjects": [role]})
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+# ------------------------------------------------------------------ session configs
+
+
+def apply(conf, identity: Identity, *, acl: dict | None = None) -> None:
+    """Merge the mutual-TLS section (and, for the router, the access-control policy) into a
+    Zenoh config; the endpoints must be ``tls/`` (:func:`require_tls`)."""
+    tls = {
+        "root_ca_certificate": str(identity.ca),
+        "enable_mtls": True,
+        "listen_private_key": str(identity.key),
+        "listen_certificate": str(identity.cert),
+        "connect_private_key": str(identity.key),
+        "connect_certificate": str(identity.cert),
+        "verify_name_on_connect": True,
+    }
+    for name, value in tls.items():
+        conf.insert_json5(f"transport/link/tls/{name}", json.dumps(value))
+    # no plain-TCP (or any other) link may carry the run's traffic
+    conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+    if acl is not None:
+        conf.insert_json5("access_control", json.dumps(acl))
+
+
+def require_tls(endpoints, flag: str) -> list[str]:
+    out = [str(e) for e in endpoints or []]
+    for e in out:
+        if not e.startswith("tls/"):
+            raise SecurityError(f"{flag} {e}: a secured session uses tls/ endpoints only")
+    return out
+
+
+def role_of(args) -> str:
+    """The identity a process command uses (from the parsed arguments)."""
+    module = getattr(args, "module", None)
+    if module == "cbfmix.agent.main":  # --id I (dest "robot"; "id" before)
+        rid = getattr(args, "robot", None)
+        return agent_role(rid if rid is not None else args.id)
+    if module in MODULE_ROLES:
+        return MODULE_ROLES[module]
+    raise SecurityError(f"no identity role for {module!r}")
+
+
+def announce(name: str, identity: Identity | None) -> None:
+    """The start-up line that says which mode the process runs in (nothing secret in it)."""
+    if identity is None:
+        print(
+            f"{name}: INSECURE: unauthenticated Zenoh links, no access control; anyone who"
+            " reaches its endpoints can publish on any key (use --security DIR)",
+            file=sys.stderr,
+            flush=True,
+        )
+    else:
+        print(
+            f"{name}: secured: mutual TLS as {identity.role!r} (CA {identity.ca})",
+            file=sys.stderr,
+            flush=True,
+        )
+
+
+def add_security_arguments(p, *, default_secure: bool = False) -> None:
+    """``--security PATH`` and ``--insecure`` (mutually exclusive)."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument(
+        "--security",
+        default=None,
+        metavar="DIR",
+        help="identities (cbfmix identities DIR): mutual TLS as this process's role;"
+        " DIR is the lab directory or this process's own identity directory",
+    )
+    g.add_argument(
+        "--insecure",
+        action="store_true",
+        help="plain TCP without authentication or access control"
+        + (" (the default is a secured run with per-run identities)" if default_secure else
+           " (the default without --security; said loudly at start-up)"),
+    )  # fmt: skip
+
+
+DEFAULT_TLS_HUB = "tls/127.0.0.1:7447"
+
+
+def secure_session(conf, args, *, name: str | None = None):
+    """The security hook of :func:`cbfmix.transport.session_config`: with ``--security`` the
+    process becomes a mutual-TLS client of the router (no listener of its own: a direct link
+    would bypass the router's access control; default router ``tls/127.0.0.1:7447``), else it
+    stays as it was and says loudly that it is insecure. Prints the mode line; returns conf."""
+    path = getattr(args, "security", None)
+    role = role_of(args)
+    label = name or f"cbfmix {role}"
+    if path is None:
+        announce(label, None)
+        return conf
+    ident = load_identity(path, role)
+    if getattr(args, "zenoh_config", None) is not None:
+        connect = json.loads(conf.get_json("connect/endpoints") or "[]")
+        if isinstance(connect, dict):
+            connect = connect.get("client", [])
+    else:
+        connect = args.connect or [DEFAULT_TLS_HUB]
+    connect = require_tls(connect, "--connect")
+    if not connect:
+        raise SecurityError("--security: no router endpoint to connect to (--connect tls/...)")
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", "[]")
+    conf.insert_json5("scouting/gossip/enabled", "false")
+    if getattr(args, "zenoh_config", None) is None and not getattr(args, "no_lowlatency", False):
+        conf.insert_json5("transport/unicast/lowlatency", "true")  # as the router's link end
+        conf.insert_json5("transport/unicast/qos/enabled", "false")
+    apply(conf, ident)
+    announce(label, ident)
+    return conf
+
+
+def secure_router(conf, args, listen: list[str]) -> list[str]:
+    """The router's side of :func:`secure_session`: with ``--security`` its identity, tls/
+    listen endpoints only (default ``tls/127.0.0.1:7447``) and the access-control policy from
+    ``acl.json`` beside its identity (written by ``cbfmix identities`` or the launcher).
+    Returns the listen endpoints; prints the mode line."""
+    path = getattr(args, "security", None)
+    if path is None:
+        announce("cbfmix router", None)
+        return listen
+    ident = load_identity(path, "router")
+    if not ident.acl.is_file():
+        raise SecurityError(f"--security: {ident.acl} is missing (the router's access policy)")
+    try:
+        acl = json.loads(ident.acl.read_text())
+    except (OSError, ValueError) as exc:
+        raise SecurityError(f"--security: cannot read {ident.acl}: {exc}") from exc
+    if not isinstance(acl, dict) or acl.get("default_permission") != "deny":
+        raise SecurityError(f"--security: {ident.acl} is not a default-deny access policy")
+    if getattr(args, "zenoh_config", None) is None:
+        listen = require_tls(args.listen or [DEFAULT_TLS_HUB], "--listen")
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+        conf.insert_json5("connect/endpoints", json.dumps(require_tls(args.connect, "--connect")))
+    else:
+        require_tls(listen, "listen endpoint in --zenoh-config")
+    apply(conf, ident, acl=acl)
+    announce("cbfmix router", ident)
+    return listen

@@ -1,0 +1,256 @@
+"""Authenticated sessions and per-role access control (cbfmix.security).
+
+A lab's identities are made by ``cbfmix identities`` and a ``cbfmix router --security`` runs as
+a subprocess; the sessions of the test (an attacker's and the processes' own) are opened here.
+Refusals are checked against a sentinel: a message the policy allows, sent after the refused
+ones over the same link, so "nothing arrived" means the router dropped it, not that it was
+still on its way.
+"""
+
+from __future__ import annotations
+
+import json
+import select
+import stat
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+zenoh = pytest.importorskip("zenoh")
+pytest.importorskip("cryptography")
+
+from cbfmix import security  # noqa: E402
+from cbfmix.protocol import Keys  # noqa: E402
+from cbfmix.transport import close, free_port, make_config, track  # noqa: E402
+from tests.processes.conftest import WAIT, wait_until  # noqa: E402
+
+K = Keys("cbfmix")
+N_ROBOTS = 3
+
+
+class Seen:
+    """Keys received by one session's subscribers (inline callbacks), with a condition."""
+
+    def __init__(self):
+        self.keys: list[str] = []
+        self.cv = threading.Condition()
+
+    def handler(self):
+        def on(sample):
+            with self.cv:
+                self.keys.append(str(sample.key_expr))
+                self.cv.notify_all()
+
+        return zenoh.handlers.Callback(on, indirect=False)
+
+    def count(self, key: str) -> int:
+        with self.cv:
+            return self.keys.count(key)
+
+    def wait(self, key: str, n: int = 1) -> None:
+        with self.cv:
+            assert self.cv.wait_for(lambda: self.keys.count(key) >= n, WAIT), (key, self.keys)
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory) -> Path:
+    d = tmp_path_factory.mktemp("lab") / "ids"
+    p = subprocess.run(
+        [sys.executable, "-m", "cbfmix", "identities", str(d), "--robots", str(N_ROBOTS)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 0, p.stderr
+    return d
+
+
+@pytest.fixture(scope="module")
+def router(lab):
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    p = subprocess.Popen(
+        [sys.executable, "-m", "cbfmix", "router", "--security", str(lab), "--listen", endpoint],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    lines = []
+    try:
+        while not any("listening on" in ln for ln in lines):
+            ready, _, _ = select.select([p.stderr], [], [], 30.0)
+            assert ready and p.poll() is None, f"router did not start: {lines}"
+            lines.append(p.stderr.readline().decode())
+        yield {"endpoint": endpoint, "lines": lines}
+    finally:
+        p.terminate()
+        try:
+            p.wait(10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+        p.stderr.close()
+
+
+@pytest.fixture
+def sessions(lab, router):
+    """``open(role=None, lab=lab)``: a client of the router, as ``role`` (None: no identity)."""
+    opened = []
+
+    def open_(role: str | None, where: Path | None = None):
+        conf = make_config(mode="client", connect=[router["endpoint"]])
+        if role is None:  # a TLS client that trusts the CA but has no certificate of its own
+            ca = (where or lab) / "router" / "ca.pem"
+            conf.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ca)))
+        else:
+            security.apply(conf, security.load_identity(where or lab, role))
+        s = track(zenoh.open(conf))
+        opened.append(s)
+        return s
+
+    yield open_
+    for s in opened:
+        close(s)
+
+
+# ------------------------------------------------------------------ identities
+
+
+def test_identities_are_private_files_one_directory_per_role(lab):
+    roles = security.roles_for(N_ROBOTS)
+    assert sorted(p.name for p in lab.iterdir()) == sorted(roles)
+    for role in roles:
+        d = lab / role
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700
+        for f in d.iterdir():
+            assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+        assert security.common_name(d / "cert.pem") == role
+    assert not list(lab.rglob("*ca*key*")), "the CA's private key must not be kept"
+    acl = json.loads((lab / "router" / "acl.json").read_text())
+    assert acl["default_permission"] == "deny"
+
+
+def test_the_identities_command_refuses_a_used_directory_and_changes_nothing(lab):
+    before = sorted((p, p.stat().st_mtime_ns) for p in lab.rglob("*"))
+    p = subprocess.run(
+        [sys.executable, "-m", "cbfmix", "identities", str(lab), "--robots", "2"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert p.returncode == 2 and str(lab) in p.stderr and len(p.stderr.splitlines()) == 1
+    assert sorted((p, p.stat().st_mtime_ns) for p in lab.rglob("*")) == before
+
+
+def test_a_process_refuses_another_roles_identity_and_a_readable_key(lab, tmp_path):
+    with pytest.raises(security.SecurityError, match="identity of 'agent-2'"):
+        security.load_identity(lab / "agent-2", "agent-3")
+    d = tmp_path / "copy"
+    d.mkdir()
+    for f in (lab / "sim").iterdir():
+        (d / f.name).write_bytes(f.read_bytes())
+    (d / "key.pem").chmod(0o644)
+    with pytest.raises(security.SecurityError, match="readable by others"):
+        security.load_identity(d, "sim")
+
+
+def test_run_secrets_are_private_and_removed():
+    roles = security.roles_for(2, operator=False)
+    with security.RunSecrets(roles, acl=security.acl_config(roles, K)) as sec:
+        d = sec.directory
+        assert stat.S_IMODE(d.stat().st_mode) == 0o700
+        assert security.load_identity(d, "agent-2").role == "agent-2"
+        assert (d / "router" / "acl.json").is_file() and not (d / "operator").exists()
+    assert not d.exists()
+
+
+# ------------------------------------------------------------------ the router
+
+
+def test_the_router_says_it_is_secured_and_listens_on_tls_only(router):
+    text = "".join(router["lines"])
+    assert "secured: mutual TLS as 'router'" in text and "INSECURE" not in text
+    assert f"listening on {router['endpoint']}" in text
+    assert "PRIVATE KEY" not in text
+
+
+def test_sessions_without_the_labs_identity_are_refused(router, sessions, lab, tmp_path):
+    port = router["endpoint"].rsplit(":", 1)[1]
+    plain = make_config(mode="client", connect=[f"tcp/127.0.0.1:{port}"])
+    with pytest.raises(zenoh.ZError):  # plain TCP to the TLS port
+        track(zenoh.open(plain))
+    with pytest.raises(zenoh.ZError):  # TLS without a client certificate
+        sessions(None)
+    other = tmp_path / "other"  # a certificate for "agent-2", but from another CA
+    security.create_identities(other, ["agent-2"])
+    with pytest.raises(zenoh.ZError):
+        sessions("agent-2", where=other)
+
+
+def test_robot_2s_identity_publishes_only_within_its_grant(sessions):
+    sim, mocap, a3, launcher = Seen(), Seen(), Seen(), Seen()
+    s_sim = sessions("sim")
+    s_sim.declare_subscriber(K.cmd("*"), sim.handler())
+    s_sim.declare_subscriber(K.control(), sim.handler())
+    s_mocap = sessions("mocap")
+    s_mocap.declare_subscriber(K.truth(), mocap.handler())
+    s_a3 = sessions("agent-3")
+    for key in (K.clock(), K.state("*"), K.inbox(3), K.control()):
+        s_a3.declare_subscriber(key, a3.handler())
+    s_launcher = sessions("launcher")
+    s_launcher.declare_subscriber(f"{K.ns}/**", launcher.handler())
+    attacker = sessions("agent-2")
+    cmd2 = attacker.declare_publisher(K.cmd(2))
+    assert wait_until(lambda: cmd2.matching_status.matching)
+    state2 = attacker.declare_publisher(K.state(2))
+    assert wait_until(lambda: state2.matching_status.matching)
+
+    forbidden = (K.cmd(3), K.truth(), K.clock(), K.control(), K.pose(3), K.state(3),
+                 K.solver(3, 1), K.human(2))  # fmt: skip
+    for _ in range(5):
+        for key in forbidden:
+            attacker.put(key, b"\x80")
+    cmd2.put(b"\x80")  # the sentinels, after the forbidden puts on the same link
+    state2.put(b"\x80")
+    sim.wait(K.cmd(2))
+    a3.wait(K.state(2))
+    launcher.wait(K.state(2))
+    s_sim.put(K.truth(), b"\x80")  # the simulator's own truth reaches the mocap bridge
+    mocap.wait(K.truth())
+
+    assert sim.count(K.cmd(3)) == 0 and sim.count(K.control()) == 0
+    assert mocap.count(K.truth()) == 1
+    assert a3.count(K.clock()) == 0 and a3.count(K.control()) == 0
+    assert a3.count(K.solver(3, 1)) == 0
+    for key in forbidden:
+        assert launcher.count(key) == 0, key
+
+
+def test_robot_2s_identity_cannot_declare_another_process_liveliness(sessions):
+    seen: list[tuple[str, bool]] = []
+    cv = threading.Condition()
+
+    def on(sample):
+        with cv:
+            seen.append((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            cv.notify_all()
+
+    watcher = sessions("launcher")
+    watcher.liveliness().declare_subscriber(
+        K.alive("*", "*"), zenoh.handlers.Callback(on, indirect=False), history=True
+    )
+    attacker = sessions("agent-2")
+    fakes = [attacker.liveliness().declare_token(k)
+             for k in (K.alive("agent", 3), K.alive("sim", 0), K.alive("mocap", 0),
+                       K.alive("router", 1))]  # fmt: skip
+    own = attacker.liveliness().declare_token(K.alive("agent", 2))
+    with cv:
+        assert cv.wait_for(lambda: (K.alive("agent", 2), True) in seen, WAIT), seen
+    live = {str(r.ok.key_expr) for r in watcher.liveliness().get(K.alive("*", "*"), timeout=2.0)
+            if r.ok is not None}  # fmt: skip
+    assert K.alive("agent", 2) in live and K.alive("router", 0) in live
+    for k in (K.alive("agent", 3), K.alive("sim", 0), K.alive("mocap", 0), K.alive("router", 1)):
+        assert k not in live and (k, True) not in seen, k
+    for t in [*fakes, own]:
+        t.undeclare()
