@@ -45,8 +45,19 @@ and its own sink (``save:run.rrd`` -> ``run.agent-3.rrd`` per agent, ``serve`` -
 gRPC URL), and each agent logs its own series under ``agents/<id>/``. The simulator, mocap
 bridge and operator do not log: the launcher's world view already shows what they publish.
 
+With ``--record DIR`` the record is written as the run goes (:class:`cbfmix.record.RecordWriter`):
+every :data:`cbfmix.record.FLUSH_INTERVAL_S` the ticks that truth has passed by
+``JOURNAL_LAG_S`` go to ``DIR/trace.journal`` and the summary so far to ``summary.json``
+(``partial: true``); a SIGKILLed launcher leaves that partial record (``cbfmix plot`` reads it).
+
+The simulator's truth is checked before it is used (:class:`TruthCheck`: the run's nonce,
+increasing sequence numbers, consistent stamps near the launcher's clock, one Zenoh source);
+refused truth makes the run UNTRUSTED. Agents that stop commanding make it STALLED
+(:func:`cbfmix.record.stall_check`). The operator exiting is not a failure (reported as
+``human.left``).
+
 Exit codes: 0 safe run, 1 a violation, 2 usage, 3 a process failed (exited early, never came
-up), 130 interrupted.
+up), 4 STALLED, 5 UNTRUSTED, 130 interrupted.
 """
 
 from __future__ import annotations
@@ -54,6 +65,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import os
 import shutil
 import signal
@@ -105,6 +117,17 @@ CLIENT_JSON5 = """{{
 }}
 """
 LOOP_SLEEP = 0.02  # [s] the launcher's loop; receipt times are taken in the callbacks
+EXIT_STALLED, EXIT_UNTRUSTED = 4, 5  # the verdict codes (cbfmix.record.exit_code)
+# Truth (the simulator's ground truth, the basis of the verdict) is checked before it is used;
+# a message that fails a check is refused and makes the run UNTRUSTED. Same machine, same
+# clock: a truth published more than TRUTH_WALL_FUTURE ahead of its receipt, or received more
+# than TRUTH_WALL_LATE after its publication (STALL_TIMEOUT: later than that the run has failed
+# anyway), has an invalid stamp.
+TRUTH_WALL_FUTURE = 1.0  # [s]
+TRUTH_WALL_LATE = 10.0  # [s]
+STAMP_EPS = 1e-6  # [s] truth stamp vs step / sim.rate_hz
+CLOCK_AHEAD_S = 1.0  # [s] sim time: a clock tick further ahead of the truth is not used
+JOURNAL_LAG_S = 0.5  # [s] sim time: a tick is journaled once truth is this far past it
 # The simulator holds a robot's latest command until it is this many control periods old. A
 # command is computed for one period (the CBF's sampled-data argument assumes it is applied for
 # one tick); the sim's own default (0.25 s, 12 periods at 50 Hz) let a robot whose agent fell
@@ -350,13 +373,86 @@ class Collected:
     clock_tick: int = -1
     last_truth: tuple | None = None  # (step, p, yaw, extra, wall, recv)
     refused: collections.Counter = field(default_factory=collections.Counter)
+    # tick -> (N,) largest applied box-norm speed over the tick's sim steps (from the truth)
+    speed: dict[int, np.ndarray] = field(default_factory=dict)
+    untrusted: collections.Counter = field(default_factory=collections.Counter)  # by reason
+    untrusted_first: list[dict] = field(default_factory=list)  # the first few, with details
+
+
+UNTRUSTED_DETAILS = 10  # refused truth messages described in the summary (the rest counted)
+
+
+class TruthCheck:
+    """Whether a truth message comes from this run's simulator, with a valid stamp.
+
+    The simulator gets a per-run ``nonce`` on its command line and puts it in every truth
+    message, with a strictly increasing ``seq`` and ``step`` (sim steps taken, one per message
+    at most) and ``stamp = step / sim.rate_hz``. A message is refused (the reason returned) if
+    it does not decode, carries another nonce or sender id, has a non-finite or inconsistent
+    stamp, a sequence number that does not increase, a step that goes back or jumps further
+    than its sequence number, a ``wall`` stamp far from the launcher's clock, arrays of the
+    wrong size, or comes from a second Zenoh session (the HLC id of its timestamp) after the
+    first accepted one. Without authentication a forger who copies the nonce and outpaces the
+    sequence is still caught: the real simulator's next messages then regress.
+    """
+
+    def __init__(self, scenario, nonce: str | None):
+        self.nonce = nonce
+        self.n = scenario.n
+        self.n_extra = len(scenario.extras)
+        self.sim_rate = float(scenario.sim.rate_hz)
+        self.seq = -1
+        self.step = -1
+        self.source: str | None = None
+
+    def check(self, m: dict, recv: float, source: str | None) -> str | None:
+        if self.nonce is not None and m.get("nonce") != self.nonce:
+            return "foreign nonce"
+        if m["id"] != 0:
+            return "wrong sender id"
+        step = m.get("step")
+        if not isinstance(step, int) or isinstance(step, bool) or step < 0:
+            return "bad step"
+        if abs(float(m["stamp"]) - step / self.sim_rate) > STAMP_EPS:
+            return "stamp mismatch"
+        wall = m.get("wall")
+        if not isinstance(wall, (int, float)) or isinstance(wall, bool) or not math.isfinite(wall):
+            return "bad wall stamp"
+        if wall - recv > TRUTH_WALL_FUTURE or recv - wall > TRUTH_WALL_LATE:
+            return "wall stamp far from the launcher's clock"
+        if len(m["p"]) != 2 * self.n or len(m["yaw"]) != self.n:
+            return "bad shape"
+        if len(m["extra"]) != 2 * self.n_extra:
+            return "bad shape"
+        ap = m.get("applied")
+        if ap is not None and (
+            not isinstance(ap, list)
+            or len(ap) != 2 * self.n
+            or not all(isinstance(x, (int, float)) and math.isfinite(x) for x in ap)
+        ):
+            return "bad applied"
+        if m["seq"] <= self.seq:
+            return "sequence regress"
+        if step < self.step:
+            return "step regress"
+        if self.step >= 0 and step - self.step > m["seq"] - self.seq:
+            return "step jump"
+        if source is not None:
+            if self.source is None:
+                self.source = source
+            elif source != self.source:
+                return "second source"
+        self.seq, self.step = int(m["seq"]), step
+        return None
 
 
 class Collector:
     """Zenoh callbacks (inline, tiny: append to a deque) and the decoding of what they stored."""
 
-    def __init__(self, keys: Keys, scenario):
+    def __init__(self, keys: Keys, scenario, nonce: str | None = None):
         self.keys = keys
+        self.truth_check = TruthCheck(scenario, nonce)
+        self.rate = float(scenario.control.rate_hz)
         self.n = scenario.n
         self.n_extra = len(scenario.extras)
         self.substeps = scenario.substeps
@@ -373,6 +469,15 @@ class Collector:
     def on_sample(self, sample) -> None:
         try:
             self.q.append((str(sample.key_expr), sample.payload.to_bytes(), time.time()))
+        except Exception:  # noqa: BLE001 - never raise into Zenoh
+            pass
+
+    def on_truth(self, sample) -> None:
+        """As :meth:`on_sample`, with the publishing session's id (its timestamp's HLC id)."""
+        try:
+            ts = sample.timestamp
+            src = str(ts.get_id()) if ts is not None else None
+            self.q.append((str(sample.key_expr), sample.payload.to_bytes(), time.time(), src))
         except Exception:  # noqa: BLE001 - never raise into Zenoh
             pass
 
@@ -414,7 +519,8 @@ class Collector:
                 return fn
 
         k = self.keys
-        for key in (k.truth(), k.cmd("*"), k.telemetry("*"), k.human("*"), k.clock()):
+        self.subs.append(session.declare_subscriber(k.truth(), inline(self.on_truth)))
+        for key in (k.cmd("*"), k.telemetry("*"), k.human("*"), k.clock()):
             self.subs.append(session.declare_subscriber(key, inline(self.on_sample)))
         self.subs.append(
             session.liveliness().declare_subscriber(
@@ -428,24 +534,14 @@ class Collector:
         d = self.data
         while True:
             try:
-                key, payload, recv = self.q.popleft()
+                key, payload, recv, *src = self.q.popleft()
             except IndexError:
                 return n
             n += 1
             try:
                 kind, ids = self.keys.parse(key)
                 if kind == "truth":
-                    m = decode("truth", payload)
-                    p = np.asarray(m["p"], dtype=float).reshape(self.n, 2)
-                    yaw = np.asarray(m["yaw"], dtype=float)
-                    ex = np.asarray(m["extra"], dtype=float).reshape(self.n_extra, 2)
-                    step = m.get("step")
-                    if not isinstance(step, int):
-                        step = int(round(m["stamp"] * self.sim_rate))
-                    wall = float(m.get("wall", recv))
-                    if step % self.substeps == 0 and step not in d.truth:
-                        d.truth[step] = (p, yaw, ex, wall, recv)
-                    d.last_truth = (step, p, yaw, ex, wall, recv)
+                    self._truth(payload, recv, src[0] if src else None)
                 elif kind == "cmd":
                     m = decode("cmd", payload, key_ids=ids, valid_ids=self.valid)
                     tick = m.get("tick")
@@ -474,16 +570,53 @@ class Collector:
                     d.human.append((float(m["stamp"]), float(m["vx"]), float(m["vy"])))
                 elif kind == "clock":
                     m = decode("clock", payload)
-                    d.clock_tick = max(d.clock_tick, int(m["tick"]))
+                    truth_tick = max(d.last_truth[0] // self.substeps if d.last_truth else 0, 0)
+                    if m["tick"] < 0 or m["tick"] > truth_tick + max(1, CLOCK_AHEAD_S * self.rate):
+                        d.refused["clock jump"] += 1  # a jump cannot freeze the launcher's view
+                    else:
+                        d.clock_tick = max(d.clock_tick, int(m["tick"]))
             except (ProtocolError, ValueError, TypeError) as exc:
                 d.refused[getattr(exc, "reason", type(exc).__name__)] += 1
+
+    def _truth(self, payload: bytes, recv: float, source: str | None) -> None:
+        """Check a truth message (:class:`TruthCheck`); store it, or count it as untrusted."""
+        d = self.data
+        try:
+            m = decode("truth", payload)
+            why = self.truth_check.check(m, recv, source)
+        except ProtocolError as exc:
+            m, why = None, f"malformed ({exc.reason})"
+        if why is not None:
+            d.untrusted[why] += 1
+            if len(d.untrusted_first) < UNTRUSTED_DETAILS:
+                info = {"reason": why, "recv": recv, "source": source}
+                if m is not None:
+                    info.update({k: m.get(k) for k in ("seq", "step", "stamp", "wall")})
+                d.untrusted_first.append(info)
+            return
+        p = np.asarray(m["p"], dtype=float).reshape(self.n, 2)
+        yaw = np.asarray(m["yaw"], dtype=float)
+        ex = np.asarray(m["extra"], dtype=float).reshape(self.n_extra, 2)
+        step = m["step"]
+        wall = float(m["wall"])
+        if step % self.substeps == 0 and step not in d.truth:
+            d.truth[step] = (p, yaw, ex, wall, recv)
+        d.last_truth = (step, p, yaw, ex, wall, recv)
+        ap = m.get("applied")
+        if ap is not None and step > 0:  # the command the step (step - 1 -> step) integrated
+            sp = np.abs(np.asarray(ap, dtype=float).reshape(self.n, 2)).max(axis=1)
+            tick = (step - 1) // self.substeps
+            old = d.speed.get(tick)
+            d.speed[tick] = sp if old is None else np.maximum(old, sp)
 
 
 # ------------------------------------------------------------------ the record
 
 
-def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None):
-    """The foundation record of the ticks 0..T-1 that have a truth sample (T <= ``ticks``)."""
+def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None, start: int = 0):
+    """The foundation record of the ticks ``start``..T-1, T <= ``ticks`` the tick after the last
+    one with a truth sample (``start > 0``: a slice, for the journal; its ``extra_summary``
+    covers the slice only)."""
     from cbfmix.core.rows import RowBuilder
     from cbfmix.record import Record
     from cbfmix.simulate import geometry
@@ -493,69 +626,76 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None)
     sub = scn.substeps
     have = sorted(s // sub for s in data.truth if s // sub < ticks)
     T = (have[-1] + 1) if have else 0
+    ks = range(start, max(T, start))
+    L = len(ks)
     N, E, M = scn.n, len(scn.extras), builder.m
-    t = np.arange(T) / rate
-    p = np.zeros((T, N, 2))
-    yaw = np.zeros((T, N))
-    extra_p = np.zeros((T, E, 2))
-    truth_gap = np.zeros(T, dtype=bool)
-    truth_wall = np.full(T, np.nan)  # the sim's publication time of the tick's truth [s]
-    last = None
-    for k in range(T):
+    t = np.arange(start, start + L) / rate
+    p = np.zeros((L, N, 2))
+    yaw = np.zeros((L, N))
+    extra_p = np.zeros((L, E, 2))
+    truth_gap = np.zeros(L, dtype=bool)
+    truth_wall = np.full(L, np.nan)  # the sim's publication time of the tick's truth [s]
+    speed = np.zeros((L, N))  # the largest applied box-norm speed over the tick's sim steps
+    before = [s for s in data.truth if s < start * sub]
+    last = data.truth[max(before)] if before else None
+    for j, k in enumerate(ks):
         got = data.truth.get(k * sub)
         if got is None:  # a dropped truth sample: hold the previous one (counted)
-            truth_gap[k] = True
+            truth_gap[j] = True
             got = last
         if got is None:
             got = next(data.truth[s] for s in sorted(data.truth))
         last = got
-        p[k], yaw[k], extra_p[k] = got[0], got[1], got[2]
-        if not truth_gap[k]:
-            truth_wall[k] = got[3]
-    u = np.zeros((T, N, 2))
-    u_ref = np.zeros((T, N, 2))
-    status = np.full((T, N), int(Status.STOPPED), dtype=np.int64)
-    have_cmd = np.zeros((T, N), dtype=bool)
-    iterations = np.zeros((T, N), dtype=np.int64)
-    step_us = np.full((T, N), np.nan)
-    compute_us = np.full((T, N), np.nan)
-    latency_ms = np.full((T, N), np.nan)
-    missing_state = np.zeros((T, N), dtype=bool)  # a neighbour's state for the tick was missing
-    for k in range(T):
+        p[j], yaw[j], extra_p[j] = got[0], got[1], got[2]
+        if not truth_gap[j]:
+            truth_wall[j] = got[3]
+        sp = data.speed.get(k)
+        if sp is not None:
+            speed[j] = sp
+    u = np.zeros((L, N, 2))
+    u_ref = np.zeros((L, N, 2))
+    status = np.full((L, N), int(Status.STOPPED), dtype=np.int64)
+    have_cmd = np.zeros((L, N), dtype=bool)
+    iterations = np.zeros((L, N), dtype=np.int64)
+    step_us = np.full((L, N), np.nan)
+    compute_us = np.full((L, N), np.nan)
+    latency_ms = np.full((L, N), np.nan)
+    missing_state = np.zeros((L, N), dtype=bool)  # a neighbour's state for the tick was missing
+    for j, k in enumerate(ks):
         for i in range(N):
             c = data.cmd.get((i + 1, k))
             tel = data.tel.get((i + 1, k))
             if c is not None:
-                u[k, i] = c[0], c[1]
-                status[k, i] = c[2]
-                have_cmd[k, i] = True
+                u[j, i] = c[0], c[1]
+                status[j, i] = c[2]
+                have_cmd[j, i] = True
                 if c[4] is not None:
-                    latency_ms[k, i] = 1e3 * (c[3] - c[4])
+                    latency_ms[j, i] = 1e3 * (c[3] - c[4])
             elif tel is not None:
-                u[k, i] = tel["u"]
-                status[k, i] = tel["status"]
+                u[j, i] = tel["u"]
+                status[j, i] = tel["status"]
             if tel is not None:
-                u_ref[k, i] = tel["u_ref"]
-                iterations[k, i] = tel["iterations"]
-                step_us[k, i] = tel["step_us"]
+                u_ref[j, i] = tel["u_ref"]
+                iterations[j, i] = tel["iterations"]
+                step_us[j, i] = tel["step_us"]
                 if tel["compute_us"] is not None:
-                    compute_us[k, i] = tel["compute_us"]
-                missing_state[k, i] = bool(tel.get("missing"))
-    human = np.zeros((T, 2))
+                    compute_us[j, i] = tel["compute_us"]
+                missing_state[j, i] = bool(tel.get("missing"))
+    human = np.zeros((L, 2))
     if data.human:
         hs = sorted(data.human)
         stamps = np.array([x[0] for x in hs])
-        for k in range(T):
-            j = int(np.searchsorted(stamps, t[k] + 1e-9, side="right")) - 1
-            if j >= 0:
-                human[k] = hs[j][1], hs[j][2]
-    h = np.zeros((T, M))
-    for k in range(T):
-        h[k] = builder.values(p[k], extra_p[k] if E else None)
+        for j in range(L):
+            i = int(np.searchsorted(stamps, t[j] + 1e-9, side="right")) - 1
+            if i >= 0:
+                human[j] = hs[i][1], hs[i][2]
+    h = np.zeros((L, M))
+    for j in range(L):
+        h[j] = builder.values(p[j], extra_p[j] if E else None)
     solve = (
         np.nan_to_num(
             np.nanmax(np.where(np.isnan(compute_us), -np.inf, compute_us), axis=1)
-            if T
+            if L
             else np.zeros(0),
             neginf=0.0,
         )
@@ -571,7 +711,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None)
         yaw=yaw,
         u=u,
         u_ref=u_ref,
-        u_nom=np.zeros((T, N, 2)),
+        u_nom=np.zeros((L, N, 2)),
         human=human,
         extra_p=extra_p,
         h=h,
@@ -587,14 +727,24 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None)
             "truth_gap": truth_gap,
             "truth_wall": truth_wall,
             "missing_state": missing_state,
+            "speed": speed,
         },
         geometry=geometry(scn),
+        max_speed=scn.safety.max_speed,
     )
+    rec.extra_summary = command_summary(rec.extra_arrays, status)
+    return rec
+
+
+def command_summary(arrays: dict, status: np.ndarray) -> dict:
+    """Missing commands, truth gaps, iterations, compute time and statuses of swarm arrays."""
+    have_cmd, iterations = arrays["cmd_received"], arrays["iterations"]
+    compute_us = arrays["compute_us"]
     it = iterations[have_cmd]
     comp = compute_us[np.isfinite(compute_us)]
-    rec.extra_summary = {
+    return {
         "missing_commands": int((~have_cmd).sum()),
-        "truth_gaps": int(truth_gap.sum()),
+        "truth_gaps": int(arrays["truth_gap"].sum()),
         "iterations": {"p50": float(np.median(it)), "max": int(it.max())} if it.size else {},
         "compute_us_per_robot": {"p50": _pct(comp, 50), "p99": _pct(comp, 99)} if comp.size else {},
         "statuses": {
@@ -602,7 +752,6 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None)
             for s, c in zip(*np.unique(status[have_cmd], return_counts=True), strict=True)
         },
     }
-    return rec
 
 
 def timing_summary(
@@ -810,6 +959,12 @@ class Launcher:
         self.res1: dict = {}
         self.temp_logs = False
         self.token_losses = 0
+        self.nonce = uuid.uuid4().hex  # the simulator stamps its truth with it (TruthCheck)
+        self.writer = None  # RecordWriter with --record: the record as the run goes
+        self.j_next = 0  # the next tick to journal
+        self.j_chunks: list[dict] = []
+        self.human_left: dict | None = None  # the operator exited during the run
+        self.alive_at_end: set[str] = set()
         if args.log_dir is not None:
             self.log_dir = Path(args.log_dir)
         elif args.record is not None:
@@ -975,7 +1130,15 @@ class Launcher:
                 "sim",
                 "sim",
                 0,
-                ["sim", s, "--cmd-timeout", repr(self.cmd_timeout), *self._common("sim")],
+                [
+                    "sim",
+                    s,
+                    "--cmd-timeout",
+                    repr(self.cmd_timeout),
+                    "--run-nonce",
+                    self.nonce,
+                    *self._common("sim"),
+                ],  # fmt: skip
                 d / "sim.log",
             )
         )
@@ -1060,6 +1223,13 @@ class Launcher:
         for c in self.children:
             rc = c.poll()
             if rc is None:
+                continue
+            if c.kind == "operator" and not startup and self.wall0 is not None:
+                # a human leaving is not a failure: the agents decay the human input to zero
+                # and the team holds formation; it is reported in the summary
+                if self.human_left is None:
+                    self.human_left = {"returncode": rc, "after_s": time.time() - self.wall0}
+                    self.say(f"the operator left ({c.describe_exit()}); the run goes on")
                 continue
             tail = c.tail()
             msg = c.describe_exit() + (" during start-up" if startup else "")
@@ -1147,8 +1317,18 @@ class Launcher:
         self._make_secrets()  # before the plan: the children's --security DIR
         self.children = self._plan()
         viz = None
-        col = Collector(self.keys, self.scn)
-        data = col.data
+        col = Collector(self.keys, self.scn, nonce=self.nonce)
+        if self.args.record is not None:
+            from cbfmix.record import RecordWriter
+            from cbfmix.simulate import geometry
+
+            header = {
+                "scenario": self.scn.name, "method": self.method,
+                "rate_hz": float(self.scn.control.rate_hz),
+                "tolerance": self.scn.safety.tolerance, "h_names": list(builder.names),
+                "max_speed": self.scn.safety.max_speed,
+            }  # fmt: skip
+            self.writer = RecordWriter(self.args.record, header, geometry(self.scn))
         try:
             self._start_router(env)
             if self.zenoh_mode == "neighbours":  # a peer the simulator, mocap, agents link to
@@ -1213,6 +1393,7 @@ class Launcher:
                 print(f"cbfmix swarm: {exc}", file=sys.stderr, flush=True)
         finally:
             self.token_losses = col.lost()  # before shutdown: every token goes then
+            self.alive_at_end = col.alive_now()
             t_down = time.monotonic()
             self.shutdown()
             self._remove_secrets()  # every child has stopped: nobody reads them any more
@@ -1225,7 +1406,7 @@ class Launcher:
                 self._serve_hold()
                 self.server.stop()
             col.drain()
-        return self._report(data, builder)
+        return self._report(col, builder)
 
     def _tick0(self, col: Collector) -> None:
         """Wait (bounded) for every agent's command of tick 0, so the record starts complete."""
@@ -1260,6 +1441,7 @@ class Launcher:
         while True:
             now = time.monotonic()
             col.drain()
+            self._journal(col, builder)
             lt = data.last_truth
             step = lt[0] if lt is not None else -1
             if step != last_step:
@@ -1322,6 +1504,72 @@ class Launcher:
                 progress_next = now + 2.0
                 self.say(f"t = {step / self.scn.sim.rate_hz:6.2f} s")
             time.sleep(LOOP_SLEEP)
+
+    def _journal(self, col: Collector, builder) -> None:
+        """With --record, every FLUSH_INTERVAL_S: the ticks that truth has passed by
+        JOURNAL_LAG_S (their commands are in by then) to the journal, and the summary so far."""
+        w = self.writer
+        if w is None or not w.due():
+            return
+        from cbfmix.record import Record
+
+        d = col.data
+        lt = d.last_truth
+        lag = int(math.ceil(JOURNAL_LAG_S * self.scn.control.rate_hz))
+        k_hi = min(self.ticks, lt[0] // self.scn.substeps + 1 - lag) if lt is not None else 0
+        if k_hi > self.j_next:
+            part = build_record(self.scn, self.method, d, k_hi, builder=builder, start=self.j_next)
+            if part.steps:
+                arrays = part.arrays()
+                w.append(arrays)
+                self.j_chunks.append(arrays)
+                self.j_next += part.steps
+        if not self.j_chunks:
+            w.flush()
+            return
+        so_far = {k: np.concatenate([c[k] for c in self.j_chunks]) for k in self.j_chunks[0]}
+        rec = Record.from_arrays(w.header, so_far, {})
+        rec.partial = True
+        rec.extra_summary = command_summary(so_far, so_far["status"])
+        rec.extra_summary.update(self._trust_summary(col))
+        rec.extra_summary.update(
+            {
+                "processes": self.processes(),
+                "failure": self.failure_public(),
+                "stopped": "running",
+                "recording_id": self.recording_id,
+                "schedule": self.schedule,
+                "iterations_k": self.iterations,
+            }
+        )
+        w.flush(rec.summary())
+
+    def _trust_summary(self, col: Collector) -> dict:
+        """Untrusted truth, refusals and the human operator: what only the launcher saw."""
+        d = col.data
+        return {
+            "untrusted_truth": dict(d.untrusted),
+            "untrusted_truth_first": list(d.untrusted_first),
+            "truth_source": col.truth_check.source,
+            "launcher_refused": dict(d.refused),
+            "human": self._human_summary(d),
+        }
+
+    def _human_summary(self, d: Collected) -> dict | None:
+        """The operator's commands as received: how many, when the last came, the longest gap,
+        and whether the operator left (its process exited, or its token was gone at the end)."""
+        if self.scn.human is None:
+            return None
+        stamps = np.sort(np.array([x[0] for x in d.human], dtype=float))
+        present = "operator/0" in (self.alive_at_end or {"operator/0"})
+        return {
+            "commands": int(stamps.size),
+            "first_t": float(stamps[0]) if stamps.size else None,
+            "last_t": float(stamps[-1]) if stamps.size else None,
+            "longest_gap_s": float(np.diff(stamps).max()) if stamps.size > 1 else None,
+            "left": self.human_left is not None or not present,
+            "left_after_s": None if self.human_left is None else self.human_left["after_s"],
+        }
 
     def _agent_alive(self, i: int) -> bool:
         c = next((c for c in self.children if c.kind == "agent" and c.ident == i), None)
@@ -1390,7 +1638,8 @@ class Launcher:
         _kill_all([c for c in self.children if c.kind == "router"], ROUTER_GRACE)
 
     # ---- the report
-    def _report(self, data: Collected, builder) -> int:
+    def _report(self, col: Collector, builder) -> int:
+        data = col.data
         rec = build_record(self.scn, self.method, data, self.ticks, builder=builder)
         timing = timing_summary(self.scn, data, self.ticks, self.wall0, self.wall1)
         per_agent = timing.pop("per_agent")
@@ -1412,8 +1661,8 @@ class Launcher:
                     k: {kk: vv for kk, vv in v.items() if kk != "t"} for k, v in res.items()
                 },
                 "agents_dropped": dict(drops),
-                "launcher_refused": dict(data.refused),
                 "failure": self.failure_public(),
+                **self._trust_summary(col),
                 "stopped": self.stop_reason or ("failure" if self.failure else "?"),
                 "recording_id": self.recording_id,
                 "rerun": str(self.sink),
@@ -1429,8 +1678,8 @@ class Launcher:
             }
         )
         summary = rec.summary()
-        if self.args.record is not None:
-            rec.write(self.args.record)
+        if self.writer is not None:
+            self.writer.finish(rec)  # trace.npz, summary.json, meta.json; the journal goes
         if self.args.json:
             print(json.dumps(summary))
         elif not self.quiet:
@@ -1452,10 +1701,10 @@ class Launcher:
             rc = EXIT_INTERRUPTED
         elif self.failure is not None:
             rc = EXIT_PROCESS
-        elif summary["violations"]:
-            rc = EXIT_UNSAFE
         else:
-            rc = EXIT_OK
+            from cbfmix.record import exit_code
+
+            rc = exit_code(summary)  # 0 SAFE, 1 VIOLATED, 4 STALLED, 5 UNTRUSTED
         if self.temp_logs:
             if rc == EXIT_OK:
                 shutil.rmtree(self.log_dir, ignore_errors=True)

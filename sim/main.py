@@ -21,7 +21,11 @@ them). Every sim step it publishes ground truth on ``Keys.truth()``:
     {"v": 1, "id": 0, "seq", "stamp": sim time [s], "step": sim steps taken,
      "p": [x1, y1, x2, y2, ...] [m], "yaw": [yaw1, ...] [rad], "extra": [x1, y1, ...] [m],
      "applied": [vx1, vy1, ...] [m/s] (the commands the step just taken integrated),
-     "refused": {"expired": n, "out of range": m} (cumulative), "wall": time.time() [s]}
+     "refused": {"expired": n, "out of range": m} (cumulative), "wall": time.time() [s],
+     "nonce": the --run-nonce string (empty without one)}
+
+``seq`` increases by one per message and ``step`` by at most one; the launcher refuses truth
+that breaks this or carries another nonce (the run is then UNTRUSTED, ``cbfmix.swarm``).
 
 Sim time stays at 0 (truth is published, nothing moves) until a ``Keys.control()`` message
 with ``command: "start"`` arrives, or from the first step with ``--autostart``; ``"stop"``
@@ -242,6 +246,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--seed", type=int, default=None, help="actuator noise seed (default sim.seed)")
     p.add_argument(
+        "--run-nonce",
+        default="",
+        metavar="HEX",
+        help="put this string in every truth message (the launcher's per-run nonce)",
+    )
+    p.add_argument(
         "--duration",
         type=float,
         default=None,
@@ -295,7 +305,8 @@ def run(args: argparse.Namespace) -> int:
                 if node.stop_requested:
                     break
                 node.step(now)
-                pub.put(encode("truth", seq=seq, **node.truth_fields(), wall=time.time()))
+                fields = node.truth_fields()
+                pub.put(encode("truth", seq=seq, **fields, wall=time.time(), nonce=args.run_nonce))
                 seq += 1
                 if end_step is not None and node.plant.k >= end_step:
                     break
