@@ -163,6 +163,7 @@ PROCESSES = (
     ("mocap", "cbfmix.mocap_bridge.main", "the mocap bridge: poses and the control clock (Zenoh)"),
     ("operator", "cbfmix.operator.main", "the human operator's command source (Zenoh)"),
     ("router", "cbfmix.router", "a Zenoh router for multi-machine runs"),
+    ("driver", "cbfmix.driver", "robot commands out as ROS 2 Twist messages (Zenoh)"),
     ("swarm", "cbfmix.swarm", "the whole swarm on this machine as separate processes"),
     ("identities", "cbfmix.identities", "a lab's identities: a CA and one per process"),
 )

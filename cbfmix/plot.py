@@ -1,4 +1,7 @@
-"""PNG figures of a run record: barrier values, filter deviation and trajectories (thesis style)."""
+"""Figures of a run record: barrier values, filter deviation and trajectories (thesis style).
+
+PNG by default, PDF or SVG for papers (``cbfmix plot DIR --format pdf``).
+"""
 
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
 DPI = 120
+FORMATS = ("png", "pdf", "svg")
 TRACE_NEEDED = ("t", "p", "u", "u_ref", "u_nom", "human", "extra_p", "h", "h_names")
 LABELLED_ROWS = 8  # a family with at most this many rows gets one labelled line per row
 LINE_ROWS = 200  # above this, a min-max band replaces the individual thin lines
@@ -76,12 +80,17 @@ class _Run:
         return f"method {self.method}, {len(self.t)} ticks ({dur:.1f} s)"
 
 
-def plot_record(record_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> list[Path]:
-    """Write barriers.png, deviation.png and trajectories.png for a record; return their paths.
+def plot_record(
+    record_dir: str | os.PathLike, out: str | os.PathLike | None = None, fmt: str = "png"
+) -> list[Path]:
+    """Write barriers, deviation and trajectories figures for a record; return their paths.
 
     ``out`` is the directory for the figures (created if missing; default: the record directory).
+    ``fmt`` is the file format: ``png`` (default), ``pdf`` or ``svg`` (vector, for papers).
     Raises :class:`CbfmixError` naming the path when the record is missing or incomplete.
     """
+    if fmt not in FORMATS:
+        raise CbfmixError(f"--format: must be one of {', '.join(FORMATS)}, got {fmt!r}")
     run = _load(Path(record_dir))
     out_dir = Path(out) if out is not None else run.path
     try:
@@ -91,11 +100,11 @@ def plot_record(record_dir: str | os.PathLike, out: str | os.PathLike | None = N
             f"{out_dir}: cannot create the output directory: {exc.strerror or exc}"
         ) from None
     figures = {
-        "barriers.png": _barriers_figure,
-        "deviation.png": _deviation_figure,
-        "trajectories.png": _trajectories_figure,
+        "barriers": _barriers_figure,
+        "deviation": _deviation_figure,
+        "trajectories": _trajectories_figure,
     }
-    return [_save(draw(run), out_dir / name) for name, draw in figures.items()]
+    return [_save(draw(run), out_dir / f"{name}.{fmt}", fmt) for name, draw in figures.items()]
 
 
 # --------------------------------------------------------------------------- loading
@@ -180,9 +189,9 @@ def _new_figure(width: float, height: float) -> Figure:
     return fig
 
 
-def _save(fig: Figure, file: Path) -> Path:
-    tmp = file.with_name(file.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=DPI, format="png")
+def _save(fig: Figure, file: Path, fmt: str = "png") -> Path:
+    tmp = file.with_name(f"{file.stem}.tmp.{fmt}")
+    fig.savefig(tmp, dpi=DPI, format=fmt)
     os.replace(tmp, file)
     return file
 
@@ -211,7 +220,7 @@ def _barriers_figure(run: _Run) -> Figure:
     fams = np.array([family_of(n) for n in run.h_names], dtype=str)
     present = [f for f in FAMILY_NAMES if (fams == f).any()]
     present += sorted({f for f in fams if f not in FAMILY_NAMES})  # rows of a future family
-    fig = _new_figure(10.0, max(4.0, 1.0 + 2.3 * len(present)))
+    fig = _new_figure(10.0, max(4.0, 1.0 + 3.0 * len(present)))
     _title(fig, run, "barrier values h(t) per family")
     if not present:
         ax = fig.subplots()
@@ -225,48 +234,115 @@ def _barriers_figure(run: _Run) -> Figure:
         )
         ax.set_axis_off()
         return fig
-    axes = fig.subplots(len(present), 1, sharex=True, squeeze=False)[:, 0]
+    # per family: the whole range, and under it a zoom on h = 0 where the tolerance band shows
+    axes = fig.subplots(
+        2 * len(present), 1, sharex=True, squeeze=False, height_ratios=[3, 1] * len(present)
+    )[:, 0]
     armed = counted(run.h)
     bad = armed & (run.h < -run.tolerance)  # the record's violation rule (cbfmix.record.verdict)
-    for ax, fam in zip(axes, present, strict=True):
-        _barrier_panel(ax, run, fam, np.flatnonzero(fams == fam), armed, bad)
+    for k, fam in enumerate(present):
+        idx = np.flatnonzero(fams == fam)
+        _barrier_panel(axes[2 * k], run, fam, idx, armed, bad)
+        _barrier_zoom(axes[2 * k + 1], run, fam, idx, armed)
     axes[-1].set_xlabel("time t [s]")
     return fig
+
+
+UNCOUNTED_COLOR = "0.62"
+UNCOUNTED_LABEL = "uncounted: before the row first reaches h ≥ 0 (not in the verdict)"
+BAND_COLOR = "lightcoral"
+
+
+def _split_counted(h: np.ndarray, armed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(counted, uncounted) copies of ``h`` (T, k) with NaN gaps; the uncounted part runs one
+    tick into the counted one, so the two pieces of a row join."""
+    before = ~armed
+    joined = before | np.vstack([np.zeros((1, h.shape[1]), bool), before[:-1]])
+    return np.where(armed, h, np.nan), np.where(joined, h, np.nan)
+
+
+def _rows_drawing(
+    ax: Axes, run: _Run, fam: str, idx: np.ndarray, armed: np.ndarray, *, labels: bool
+) -> None:
+    """The rows of one family: counted parts in colour, uncounted parts thick and grey."""
+    from matplotlib.collections import LineCollection
+    from matplotlib.lines import Line2D
+
+    t, h = run.t, run.h[:, idx]
+    color = FAMILY_COLORS.get(fam, "tab:gray")
+    on, off = _split_counted(h, armed[:, idx])
+    unc = bool(np.isfinite(off).any())
+    if len(idx) <= LABELLED_ROWS:
+        colors = _row_colors(color, len(idx))
+        styles = _line_styles(len(idx))
+        for k, row in enumerate(idx):
+            ax.plot(
+                t, on[:, k], lw=1.1, color=colors[k], ls=styles[k],
+                label=run.h_names[row] if labels else None,
+            )  # fmt: skip
+            if np.isfinite(off[:, k]).any():
+                ax.plot(t, off[:, k], lw=2.2, color=UNCOUNTED_COLOR, alpha=0.7)
+    else:
+        hmin_on = _nanmin_rows(on)
+        hmin_off = _nanmin_rows(off)
+        if len(idx) <= LINE_ROWS:
+            for part, col, alpha, lab in (
+                (on, color, 0.35, f"{len(idx)} rows"),
+                (off, UNCOUNTED_COLOR, 0.5, None),
+            ):
+                if not np.isfinite(part).any():
+                    continue
+                segs = np.stack([np.broadcast_to(t[:, None], h.shape), part], axis=-1)
+                ax.add_collection(
+                    LineCollection(
+                        segs.transpose(1, 0, 2), colors=col, linewidths=0.6, alpha=alpha,
+                        label=lab if labels else None,
+                    )
+                )  # fmt: skip
+        else:
+            hmax_on = -_nanmin_rows(-on)
+            hmax_off = -_nanmin_rows(-off)
+            ax.fill_between(
+                t, hmin_on, hmax_on, color=color, alpha=0.3, lw=0,
+                label=f"range of {len(idx)} rows" if labels else None,
+            )  # fmt: skip
+            if unc:
+                ax.fill_between(t, hmin_off, hmax_off, color=UNCOUNTED_COLOR, alpha=0.3, lw=0)
+        ax.plot(t, hmin_on, lw=2.0, color="black", label="minimum over rows" if labels else None)
+        if unc:
+            ax.plot(t, hmin_off, lw=2.2, color=UNCOUNTED_COLOR, alpha=0.7)
+    if unc and labels:
+        ax.add_line(Line2D([], [], color=UNCOUNTED_COLOR, lw=2.2, alpha=0.7, label=UNCOUNTED_LABEL))
+
+
+def _nanmin_rows(a: np.ndarray) -> np.ndarray:
+    """Row-wise minimum over the finite entries, NaN where a row has none (no warning)."""
+    m = np.where(np.isfinite(a), a, np.inf).min(axis=1) if a.shape[1] else np.full(len(a), np.inf)
+    return np.where(np.isfinite(m), m, np.nan)
+
+
+def _tolerance_band(ax: Axes, tol: float, *, labels: bool) -> None:
+    ax.axhline(0.0, color="black", lw=0.9, ls="-", zorder=1)
+    if tol > 0:
+        ax.axhspan(
+            -tol, 0.0, color=BAND_COLOR, alpha=0.3, lw=0, zorder=0.5,
+            label=f"tolerance band −{tol:g} ≤ h < 0 (allowed)" if labels else None,
+        )  # fmt: skip
+    ax.axhline(
+        -tol, color=VIOLATION_COLOR, lw=0.9, ls="--", zorder=1,
+        label=f"−tolerance ({tol:g}): below is a violation" if labels else None,
+    )  # fmt: skip
 
 
 def _barrier_panel(
     ax: Axes, run: _Run, fam: str, idx: np.ndarray, armed: np.ndarray, bad: np.ndarray
 ) -> None:
     """One family's rows; ``armed`` (T, M) marks ticks after a row was once >= 0."""
-    from matplotlib.collections import LineCollection
-
     t, h = run.t, run.h[:, idx]
-    color = FAMILY_COLORS.get(fam, "tab:gray")
+    _shade_human(ax, run)
+    _rows_drawing(ax, run, fam, idx, armed, labels=True)
+    _tolerance_band(ax, run.tolerance, labels=True)
     hmin = h.min(axis=1)
-    if len(idx) <= LABELLED_ROWS:
-        colors = _row_colors(color, len(idx))
-        for k, row in enumerate(idx):
-            ax.plot(t, run.h[:, row], lw=1.0, color=colors[k], label=run.h_names[row])
-    elif len(idx) <= LINE_ROWS:
-        segs = np.stack([np.broadcast_to(t[:, None], h.shape), h], axis=-1).transpose(1, 0, 2)
-        ax.add_collection(
-            LineCollection(segs, colors=color, linewidths=0.6, alpha=0.35, label=f"{len(idx)} rows")
-        )
-        ax.plot(t, hmin, lw=2.0, color="black", label="minimum over rows")
-    else:
-        ax.fill_between(
-            t, hmin, h.max(axis=1), color=color, alpha=0.3, lw=0, label=f"range of {len(idx)} rows"
-        )
-        ax.plot(t, hmin, lw=2.0, color="black", label="minimum over rows")
-    ax.axhline(0.0, color="black", lw=0.9, ls="-", zorder=1)
-    ax.axhline(
-        -run.tolerance,
-        color=VIOLATION_COLOR,
-        lw=0.9,
-        ls="--",
-        zorder=1,
-        label=f"-tolerance ({run.tolerance:g})",
-    )
     ticks = bad[:, idx].any(axis=1)
     n_bad = int(ticks.sum())
     if n_bad:
@@ -293,19 +369,52 @@ def _barrier_panel(
             color="black",
             zorder=5,
             clip_on=False,
-            label=f"min h at t = {t[k]:.2f} s",
+            label=f"min h (counted) at t = {t[k]:.2f} s",
         )
     ax.autoscale_view()
     unit = FAMILY_UNITS.get(fam, "")
     low = f"min h = {counted:+.4g} {unit}" if np.isfinite(counted) else "never entered the safe set"
     verdict = f"{n_bad} violation ticks" if n_bad else "no violations"
+    never = int((~armed[:, idx]).all(axis=0).sum())
+    note = f", {never} rows never counted" if never else ""
     ax.set_title(
-        f"{FAMILY_TITLES.get(fam, fam)}: {len(idx)} rows, {low}, {verdict}", fontsize=10, loc="left"
+        f"{FAMILY_TITLES.get(fam, fam)}: {len(idx)} rows, {low}, {verdict}{note}",
+        fontsize=10,
+        loc="left",
     )
     ax.set_ylabel(f"h [{FAMILY_UNITS.get(fam, '-')}]")
     ax.grid(True, alpha=0.3)
     ax.set_xlim(*_time_limits(run))
     ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, frameon=False)
+
+
+def _zoom_half_height(tol: float) -> float:
+    return 3.0 * tol if tol > 0 else 1e-3
+
+
+def _barrier_zoom(ax: Axes, run: _Run, fam: str, idx: np.ndarray, armed: np.ndarray) -> None:
+    """The same rows near h = 0, where the tolerance band is visible."""
+    z = _zoom_half_height(run.tolerance)
+    _shade_human(ax, run, label=False)
+    _rows_drawing(ax, run, fam, idx, armed, labels=False)
+    _tolerance_band(ax, run.tolerance, labels=False)
+    ax.set_ylim(-z, z)
+    ax.set_ylabel("zoom", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.grid(True, alpha=0.3)
+    ax.set_xlim(*_time_limits(run))
+    ax.text(
+        1.01, 0.5, f"zoom on h = 0 (±{z:g}): shaded band = tolerance",
+        transform=ax.transAxes, fontsize=7.5, va="center", ha="left",
+    )  # fmt: skip
+
+
+LINE_STYLES = ("-", "--", "-.", ":", (0, (5, 1.5)), (0, (3, 1, 1, 1, 1, 1)), (0, (1, 2)))
+MARKERS = ("o", "s", "^", "v", "D", "P", "X", "*", "<", ">")
+
+
+def _line_styles(k: int) -> list[Any]:
+    return [LINE_STYLES[i % len(LINE_STYLES)] for i in range(k)]
 
 
 def _row_colors(color: str, k: int) -> list[Any]:
@@ -330,19 +439,34 @@ def _deviation_figure(run: _Run) -> Figure:
     d_nom = np.linalg.norm(run.u - run.u_nom, axis=2)
     d_ref = np.linalg.norm(run.u - run.u_ref, axis=2)
     label_each = run.n <= 10
+    styles = _line_styles(run.n)
+    every = max(1, len(run.t) // 12)
     for ax, d in ((ax_nom, d_nom), (ax_ref, d_ref)):
         _shade_human(ax, run)
         for i in range(run.n):
             human = i == hr
             label = f"robot {i + 1}" + (" (human)" if human else "")
-            # the human's line is thick and underneath: thin lines on it stay visible
+            # the human's line is thick and underneath: thin lines on it stay visible; each
+            # robot has its own line style and markers at staggered ticks, so curves that
+            # coincide (robots that move together) stay distinguishable
+            marks = {}
+            if label_each:
+                marks = {
+                    "marker": MARKERS[i % len(MARKERS)],
+                    "markevery": ((i * every) // max(run.n, 1), every),
+                    "ms": 5,
+                    "mfc": "white",
+                    "mew": 1.2,
+                }
             ax.plot(
                 run.t,
                 d[:, i],
                 color=colors[i],
-                lw=2.6 if human else 1.0,
+                lw=2.6 if human else 1.1,
+                ls="-" if human else styles[i],
                 label=label if label_each or human else None,
                 zorder=2 if human else 3,
+                **marks,
             )
         ax.grid(True, alpha=0.3)
         ax.set_ylim(bottom=0.0)
@@ -404,7 +528,7 @@ def _robot_colorbar(fig: Figure, axes: list[Axes], colors: list[Any]) -> None:
     bar.set_ticks(np.arange(1, n + 1, step))
 
 
-def _shade_human(ax: Axes, run: _Run) -> None:
+def _shade_human(ax: Axes, run: _Run, *, label: bool = True) -> None:
     """Shade the time spans where the raw human command is nonzero (held until the next tick)."""
     on = np.linalg.norm(run.human, axis=1) > 0.0
     if not on.any():
@@ -419,7 +543,7 @@ def _shade_human(ax: Axes, run: _Run) -> None:
             color=HUMAN_SPAN_COLOR,
             alpha=0.18,
             lw=0,
-            label="human command ≠ 0" if k == 0 else None,
+            label="human command ≠ 0" if k == 0 and label else None,
             zorder=0,
         )
 
@@ -467,10 +591,19 @@ def _trajectories_figure(run: _Run) -> Figure:
         handles.append(Line2D([], [], color="dimgray", lw=1.8, label="edges (final)"))
         handles.append(Line2D([], [], color="gray", lw=1.0, ls=":", label="edges (initial)"))
 
+    step = _arrow_step(run)
+    timed = hr if hr is not None else 0  # the robot whose arrows carry their times
+    human_on = np.linalg.norm(run.human, axis=1) > 0.0
     for i in range(run.n):
         human = i == hr
         path = run.p[:, i]
+        if human and human_on.any():  # where the human was pushing, under the path
+            ax.plot(
+                *np.where(human_on[:, None], path, np.nan).T,
+                color=HUMAN_SPAN_COLOR, lw=7.0, alpha=0.55, solid_capstyle="round", zorder=2.5,
+            )  # fmt: skip
         ax.plot(path[:, 0], path[:, 1], color=colors[i], lw=2.2 if human else 1.3, zorder=3)
+        _direction_arrows(ax, run, path, colors[i], step, times=i == timed, halo=halo)
         ax.plot(*path[0], marker="o", ms=7, mfc="white", mec=colors[i], mew=1.8, zorder=4)
         ax.plot(*path[-1], marker="o", ms=8, color=colors[i], mec="black", mew=0.8, zorder=5)
         ax.annotate(
@@ -494,6 +627,20 @@ def _trajectories_figure(run: _Run) -> Figure:
         handles.append(
             Line2D([], [], color=colors[hr], lw=2.2, label=f"robot {hr + 1} (human, 'H')")
         )
+        if human_on.any():
+            handles.append(
+                Line2D(
+                    [], [], color=HUMAN_SPAN_COLOR, lw=7.0, alpha=0.55, label="human command ≠ 0"
+                )
+            )
+    if step is not None:
+        handles.append(
+            Line2D(
+                [], [], ls="none", marker=">", ms=7, color="gray",
+                label=f"direction of travel, one arrow every {step:g} s\n"
+                f"(times on robot {timed + 1}'s path)",
+            )
+        )  # fmt: skip
 
     radii = list(g.get("extra_radius") or [])
     for e in range(run.extra_p.shape[1]):
@@ -546,6 +693,52 @@ def _trajectories_figure(run: _Run) -> Figure:
     ax.grid(True, alpha=0.3)
     fig.legend(handles=handles, loc="outside right upper", fontsize=9, frameon=False)
     return fig
+
+
+def _arrow_step(run: _Run) -> float | None:
+    """A round time step [s] giving about six arrows over the run (None: too short)."""
+    t0, t1 = _time_limits(run)
+    span = t1 - t0
+    if len(run.t) < 3 or span <= 0:
+        return None
+    for step in (0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 30.0, 60.0, 120.0, 300.0, 600.0):
+        if span / step <= 7.0:
+            return step
+    return float(np.ceil(span / 7.0))
+
+
+def _direction_arrows(
+    ax: Axes, run: _Run, path: np.ndarray, color: Any, step: float | None, *, times: bool, halo
+) -> None:
+    """Arrow heads along ``path`` at t = step, 2 step, ... pointing the way the robot moved."""
+    from matplotlib.patches import FancyArrowPatch
+
+    if step is None:
+        return
+    t = run.t
+    scale = max(float(np.ptp(run.p.reshape(-1, 2), axis=0).max()), 1e-9)
+    k = 1
+    while t[0] + k * step < t[-1]:
+        a = int(np.searchsorted(t, t[0] + k * step))
+        k += 1
+        # the direction over the next few ticks, skipped where the robot stands still
+        b = min(a + max(2, len(t) // 200), len(t) - 1)
+        a0 = max(a - 1, 0)
+        d = path[b] - path[a0]
+        if np.hypot(*d) < 1e-4 * scale:
+            continue
+        tip = path[a] + 0.5 * d / np.hypot(*d) * 1e-3 * scale
+        ax.add_patch(
+            FancyArrowPatch(
+                path[a], tip, arrowstyle="-|>", mutation_scale=14, color=color, lw=0,
+                shrinkA=0, shrinkB=0, zorder=4.5,
+            )
+        )  # fmt: skip
+        if times:
+            ax.annotate(
+                f"{t[a] - t[0]:g} s", path[a], xytext=(-4, -11), textcoords="offset points",
+                fontsize=7, color=color, zorder=6, path_effects=halo,
+            )  # fmt: skip
 
 
 def _draw_wedge(ax: Axes, slope: float, offset: float, lo: np.ndarray, hi: np.ndarray) -> None:

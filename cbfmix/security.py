@@ -54,6 +54,7 @@ MODULE_ROLES = {
     "cbfmix.mocap_bridge.main": "mocap",
     "cbfmix.operator.main": "operator",
     "cbfmix.router": "router",
+    "cbfmix.driver": "driver",  # the lab's ROS 2 command output (grants: see docs/lab.md)
     "cbfmix.swarm": "launcher",
 }
 

@@ -13,7 +13,7 @@ import pytest
 from cbfmix.cli import main
 from cbfmix.errors import CbfmixError
 from cbfmix.plot import plot_record
-from cbfmix.record import Record
+from cbfmix.record import Record, counted
 from cbfmix.scenario import load_scenario, parse_scenario
 from cbfmix.simulate import simulate
 
@@ -226,3 +226,156 @@ def test_unreadable_files(k5_record: Record, tmp_path: Path):
 def test_matplotlib_is_imported_lazily():
     code = "import sys, cbfmix, cbfmix.plot; assert 'matplotlib' not in sys.modules, 'eager'"
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+# --------------------------------------------------------------------------- what the figures say
+
+
+def _figures(record: Record, directory: Path):
+    from cbfmix import plot
+
+    record.write(directory)
+    run = plot._load(directory)
+    return plot, run
+
+
+def _legend_texts(ax) -> list[str]:
+    legend = ax.get_legend()
+    return [t.get_text() for t in legend.get_texts()] if legend is not None else []
+
+
+@pytest.mark.parametrize(
+    "fmt, magic", [("pdf", b"%PDF"), ("svg", b"<?xml"), ("png", PNG_SIGNATURE)]
+)
+def test_each_format_gives_three_files(k5_record: Record, tmp_path: Path, fmt: str, magic: bytes):
+    k5_record.write(tmp_path / "rec")
+    paths = plot_record(tmp_path / "rec", out=tmp_path / "out", fmt=fmt)
+    assert [p.name for p in paths] == [
+        f"{n}.{fmt}" for n in ("barriers", "deviation", "trajectories")
+    ]
+    for p in paths:
+        assert p.read_bytes().startswith(magic), p
+        assert p.stat().st_size > 5000
+    if fmt == "svg":
+        assert "<svg" in paths[0].read_text()
+    assert sorted(f.name for f in (tmp_path / "out").iterdir()) == sorted(p.name for p in paths)
+
+
+def test_cli_plot_format_and_a_bad_format(k5_record: Record, tmp_path: Path, capsys):
+    k5_record.write(tmp_path / "rec")
+    assert main(["plot", str(tmp_path / "rec"), "--format", "pdf"]) == 0
+    printed = capsys.readouterr().out.split()
+    assert [Path(p).name for p in printed] == ["barriers.pdf", "deviation.pdf", "trajectories.pdf"]
+    with pytest.raises(SystemExit) as exc:
+        main(["plot", str(tmp_path / "rec"), "--format", "jpeg"])
+    assert exc.value.code == 2 and "--format" in capsys.readouterr().err
+    with pytest.raises(CbfmixError, match="--format"):
+        plot_record(tmp_path / "rec", fmt="gif")
+
+
+def test_uncounted_ticks_are_grey_and_the_legend_says_so(k5_record: Record, tmp_path: Path):
+    """K5 starts with CM rows below zero: their first ticks are not counted by the verdict."""
+    plot, run = _figures(k5_record, tmp_path)
+    fig = plot._barriers_figure(run)
+    main_axes = fig.axes[0::2]
+    cm = main_axes[0]
+    assert cm.get_title(loc="left").startswith("communication maintenance")
+    texts = _legend_texts(cm)
+    assert any("uncounted" in t and "not in the verdict" in t for t in texts), texts
+    armed = counted(run.h)
+    for row in [k for k, n in enumerate(run.h_names) if n.startswith("cm:")]:
+        if armed[:, row].all():
+            continue  # starts inside its safe set: no grey part
+        first = int(np.argmax(armed[:, row]))  # the first counted tick
+        grey = [
+            ln
+            for ln in cm.get_lines()
+            if ln.get_color() == plot.UNCOUNTED_COLOR
+            and len(ln.get_ydata()) == len(run.t)
+            and np.allclose(np.asarray(ln.get_ydata())[:first], run.h[:first, row])
+        ]
+        assert len(grey) == 1, run.h_names[row]
+        y = np.asarray(grey[0].get_ydata(), dtype=float)
+        assert np.isfinite(y[: first + 1]).all() and np.isnan(y[first + 1 :]).all()
+        coloured = [ln for ln in cm.get_lines() if ln.get_label() == run.h_names[row]]
+        yc = np.asarray(coloured[0].get_ydata(), dtype=float)
+        assert np.isnan(yc[:first]).all() and np.isfinite(yc[first:]).all()
+    # OA starts inside its safe set: nothing uncounted, no such legend entry
+    oa = main_axes[1]
+    assert oa.get_title(loc="left").startswith("collision avoidance")
+    assert not any("uncounted" in t for t in _legend_texts(oa))
+
+
+def test_the_tolerance_band_fills_a_visible_share_of_each_zoom(k5_record: Record, tmp_path: Path):
+    from matplotlib.patches import Rectangle
+
+    plot, run = _figures(k5_record, tmp_path)
+    fig = plot._barriers_figure(run)
+    for zoom in fig.axes[1::2]:
+        lo, hi = zoom.get_ylim()
+        assert np.isclose(lo, -3 * run.tolerance) and np.isclose(hi, 3 * run.tolerance)
+        bands = [
+            p
+            for p in zoom.patches
+            if isinstance(p, Rectangle) and np.isclose(p.get_height(), run.tolerance)
+        ]
+        assert bands, "no patch spans -tolerance..0"
+        assert any("tolerance" in t.get_text() for t in zoom.texts)
+    assert any("tolerance band" in t for t in _legend_texts(fig.axes[0]))
+
+
+def _human_spans(ax, plot) -> list:
+    from matplotlib.colors import to_rgba
+
+    gold = to_rgba(plot.HUMAN_SPAN_COLOR)[:3]
+    return [p for p in ax.patches if tuple(p.get_facecolor()[:3]) == gold]
+
+
+def test_the_human_periods_are_shaded_on_every_time_panel(tmp_path: Path):
+    rec = simulate(load_scenario(K5), duration=7.0, progress=False)  # the human starts at 5 s
+    plot, run = _figures(rec, tmp_path)
+    on = np.linalg.norm(run.human, axis=1) > 0
+    assert on.any() and not on.all()
+    for fig in (plot._barriers_figure(run), plot._deviation_figure(run)):
+        for ax in fig.axes:
+            spans = _human_spans(ax, plot)
+            assert spans, ax.get_title(loc="left")
+            x0 = min(s.get_x() for s in spans)
+            assert np.isclose(x0, run.t[np.argmax(on)])
+
+
+def test_coinciding_deviation_curves_have_distinct_styles(tmp_path: Path):
+    """Five robots with exactly the same deviation: every line still has its own look."""
+    rec = synthetic_record(5, ["cm:1-2"])
+    rec.u_ref[:] = rec.u + 0.2  # every robot's |u - u_ref| is the same curve
+    plot, run = _figures(rec, tmp_path)
+    fig = plot._deviation_figure(run)
+    for ax in fig.axes:
+        lines = [ln for ln in ax.get_lines() if ln.get_label().startswith("robot")]
+        assert len(lines) == 5
+        looks = {(ln.get_linestyle(), ln.get_marker(), str(ln.get_markevery())) for ln in lines}
+        assert len(looks) == 5, looks
+        ys = [np.asarray(ln.get_ydata()) for ln in lines]
+        assert all(np.allclose(ys[0], y) for y in ys)  # they do coincide
+
+
+def test_trajectory_arrows_point_the_way_the_robots_moved(tmp_path: Path):
+    from matplotlib.patches import FancyArrowPatch
+
+    rec = synthetic_record(2, ["cm:1-2"], T=200)
+    rec.p[:, 0] = np.stack([np.linspace(0, 5, 200), np.zeros(200)], axis=1)  # +x
+    rec.p[:, 1] = np.stack([np.zeros(200), np.linspace(3, -3, 200)], axis=1)  # -y
+    plot, run = _figures(rec, tmp_path)
+    fig = plot._trajectories_figure(run)
+    ax = fig.axes[0]
+    arrows = [p for p in ax.patches if isinstance(p, FancyArrowPatch)]
+    step = plot._arrow_step(run)
+    per_robot = int(np.ceil((run.t[-1] - run.t[0]) / step)) - 1
+    assert len(arrows) >= 2 * per_robot >= 8
+    for a in arrows:
+        (x0, y0), (x1, y1) = a._posA_posB  # tail and tip in data coordinates
+        assert (x1 > x0 and abs(y1 - y0) < 1e-12) or (y1 < y0 and abs(x1 - x0) < 1e-12)
+    times = [t.get_text() for t in ax.texts if t.get_text().endswith(" s")]
+    assert len(times) == per_robot  # the times ride on one robot's arrows
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert any("direction of travel" in t and f"{step:g} s" in t for t in labels)
