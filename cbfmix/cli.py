@@ -86,6 +86,16 @@ def _cmd_plot(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_finalize(args: argparse.Namespace) -> int:
+    from cbfmix.record import finalize, format_summary
+
+    rec = finalize(args.record)
+    if not args.quiet:
+        print(format_summary(rec.summary))
+        print(f"{args.record}/trace.npz and summary.json written (partial: {rec.partial})")
+    return EXIT_OK
+
+
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The parser; a process command's own arguments are loaded only when it is ``selected``
     (so ``cbfmix check`` never imports Zenoh or Rerun)."""
@@ -147,6 +157,15 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("record", type=Path)
     p.add_argument("--out", type=Path, default=None, help="default: the record directory")
     p.set_defaults(func=_cmd_plot)
+
+    p = sub.add_parser(
+        "finalize",
+        help="turn a partial record (a killed run's trace.journal) into trace.npz and"
+        " summary.json marked partial, the files other tools read",
+    )
+    p.add_argument("record", type=Path)
+    p.add_argument("--quiet", action="store_true", help="print nothing")
+    p.set_defaults(func=_cmd_finalize)
 
     for name, module, help_ in PROCESSES:
         p = sub.add_parser(name, help=help_, description=help_)

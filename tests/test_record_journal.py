@@ -315,3 +315,18 @@ def test_a_sigkilled_simulate_leaves_a_plottable_partial_record(tmp_path):
     )  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert (rec / "barriers.png").stat().st_size > 0
+
+
+def test_cbfmix_finalize_converts_a_partial_record_in_one_command(tmp_path, capsys):
+    from cbfmix.cli import main
+
+    rec = _record(9)
+    _write_chunks(tmp_path, rec, [4, 9])
+    assert main(["finalize", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "PARTIAL record" in out and "9 ticks" in out
+    with np.load(tmp_path / "trace.npz") as z:
+        np.testing.assert_array_equal(z["h"], rec.h)
+    assert json.loads((tmp_path / "summary.json").read_text())["partial"] is True
+    assert main(["finalize", str(tmp_path / "missing")]) == 1  # a one-line error, no traceback
+    assert "no record here" in capsys.readouterr().err
