@@ -105,6 +105,27 @@ class Keyboard:
 
 
 @dataclass(frozen=True)
+class Gamepad:
+    """A gamepad read through Linux evdev: two axes to (vx, vy), nothing unless the deadman
+    button is held. Axis and button names are evdev codes (``ABS_Y``, ``BTN_TL``) or numbers."""
+
+    device: str  # /dev/input/eventN, or the device's name as evdev reports it
+    axis_x: str | int = "ABS_Y"  # the axis that gives vx (world x)
+    axis_y: str | int = "ABS_X"  # the axis that gives vy
+    invert_x: bool = True  # stick up reads negative on most pads: up = +x
+    invert_y: bool = True  # stick left reads negative: left = +y
+    deadman_button: str | int = "BTN_TL"
+    max_speed: float = 0.5  # [m/s] full deflection (clipped to safety.max_speed)
+    dead_zone: float = 0.1  # fraction of the half range around the centre that reads zero
+    rate_hz: float = 50.0
+    lost_s: float = 0.2  # [s] bound on the time to zero after the device disappears
+
+
+GAMEPAD_KEYS = {"device", "axis_x", "axis_y", "invert_x", "invert_y", "deadman_button",
+                "max_speed", "dead_zone", "rate_hz", "lost_s"}  # fmt: skip
+
+
+@dataclass(frozen=True)
 class Human:
     """The human-driven robot: u_ref = gain * u_human + nominal_gain * u_nom."""
 
@@ -114,6 +135,7 @@ class Human:
     priority: float = 1.0
     script: VelocityScript = field(default_factory=VelocityScript.empty)
     keyboard: Keyboard | None = None
+    gamepad: Gamepad | None = None
 
 
 @dataclass(frozen=True)
@@ -908,7 +930,10 @@ def _parse_human(c: _Checker, v: Any, n: int | None) -> Human | None:
     script = VelocityScript.empty()
     keyboard = None
     inp = d.get("input")
-    if inp is not None and c.mapping(inp, "human.input", {"script", "keyboard"}):
+    gamepad = None
+    if inp is not None and c.mapping(inp, "human.input", {"script", "keyboard", "gamepad"}):
+        if "gamepad" in inp:
+            gamepad = _parse_gamepad(c, inp["gamepad"], "human.input.gamepad")
         if "script" in inp:
             script = c.script(inp["script"], "human.input.script") or script
         if "keyboard" in inp:
@@ -927,7 +952,52 @@ def _parse_human(c: _Checker, v: Any, n: int | None) -> Human | None:
                     keyboard = Keyboard(**vals)
     if len(c.problems) > n_before or robot is None:
         return None
-    return Human(int(robot) - 1, gain, ngain, prio, script, keyboard)
+    return Human(int(robot) - 1, gain, ngain, prio, script, keyboard, gamepad)
+
+
+def _parse_gamepad(c: _Checker, v: Any, path: str) -> Gamepad | None:
+    d = c.mapping(v, path, GAMEPAD_KEYS, {"device"})
+    if d is None:
+        return None
+    n_before = len(c.problems)
+    dev = d.get("device")
+    if "device" in d and (not isinstance(dev, str) or not dev.strip()):
+        c.err(f"{path}.device", f"must be a device path or name, got {_kind(dev)}")
+    out: dict[str, Any] = {}
+    for k, prefixes in (("axis_x", ("ABS_",)), ("axis_y", ("ABS_",)),
+                        ("deadman_button", ("BTN_", "KEY_"))):  # fmt: skip
+        if k not in d:
+            continue
+        x = d[k]
+        if isinstance(x, int) and not isinstance(x, bool) and 0 <= x < 0x300:
+            out[k] = int(x)
+        elif isinstance(x, str) and x.startswith(prefixes) and x[len(x.split("_")[0]) + 1 :]:
+            out[k] = x
+        else:
+            c.err(
+                f"{path}.{k}",
+                f"must be an evdev code name ({' or '.join(p + '...' for p in prefixes)}) or"
+                f" number, got {_kind(x)}",
+            )
+    for k in ("invert_x", "invert_y"):
+        if k in d:
+            if isinstance(d[k], bool):
+                out[k] = d[k]
+            else:
+                c.err(f"{path}.{k}", f"must be true or false, got {_kind(d[k])}")
+    for k in ("max_speed", "rate_hz", "lost_s"):
+        if k in d:
+            out[k] = c.number(d[k], f"{path}.{k}", positive=True)
+    if "dead_zone" in d:
+        dz = c.number(d["dead_zone"], f"{path}.dead_zone", nonneg=True)
+        if dz is not None and dz >= 1:
+            c.err(f"{path}.dead_zone", f"must be below 1 (a fraction of the half range), got {dz}")
+        out["dead_zone"] = dz
+    if out.get("axis_x", "ABS_Y") == out.get("axis_y", "ABS_X"):
+        c.err(f"{path}.axis_y", "must differ from axis_x")
+    if len(c.problems) > n_before or not isinstance(dev, str):
+        return None
+    return Gamepad(device=dev.strip(), **out)
 
 
 def _parse_extra(c: _Checker, v: Any, path: str) -> ExtraAgent | None:

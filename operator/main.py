@@ -7,7 +7,9 @@ Message on ``Keys.human(robot)`` (robot id 1-based), every 1 / rate seconds of w
 
 ``stamp`` is the newest ``Keys.clock()`` stamp seen (0 before the first clock). ``--input
 script`` plays ``human.input.script`` at that sim time; ``--input keyboard`` is a terminal teleop
-(:mod:`cbfmix.operator.keyboard`). A final zero command is published on exit. Liveliness token
+(:mod:`cbfmix.operator.keyboard`); ``--input gamepad`` reads ``human.input.gamepad`` through
+evdev, zero unless its deadman button is held and zero as soon as the device is gone
+(:mod:`cbfmix.operator.gamepad`). A final zero command is published on exit. Liveliness token
 ``Keys.alive("operator", 0)``.
 """
 
@@ -32,10 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path)
     p.add_argument(
         "--input",
-        choices=("script", "keyboard"),
+        choices=("script", "keyboard", "gamepad"),
         default="script",
         help="script: play human.input.script on the sim clock (default);"
-        " keyboard: terminal teleop",
+        " keyboard: terminal teleop; gamepad: human.input.gamepad with its deadman button",
     )
     p.add_argument(
         "--rate",
@@ -91,6 +93,28 @@ def run(args: argparse.Namespace) -> int:
         return 2
     kb = scn.human.keyboard or Keyboard()
     rate = args.rate if args.rate is not None else kb.rate_hz
+    gamepad = None
+    if args.input == "gamepad":
+        if scn.human.gamepad is None:
+            print(
+                f"cbfmix operator: {scn.source}: human.input.gamepad: is required for"
+                " --input gamepad",
+                file=sys.stderr,
+            )
+            return 2
+        from cbfmix.operator.gamepad import GamepadError, GamepadReader
+
+        try:
+            gamepad = GamepadReader(
+                scn.human.gamepad,
+                speed_limit=scn.safety.max_speed,
+                log=lambda s: print(f"cbfmix operator: {s}", file=sys.stderr, flush=True),
+            )
+        except (GamepadError, ImportError) as exc:
+            print(f"cbfmix operator: {scn.source}: {exc}", file=sys.stderr)
+            return 2
+        if args.rate is None:
+            rate = scn.human.gamepad.rate_hz
     rates = {
         "forward": args.forward if args.forward is not None else kb.forward,
         "backward": args.backward if args.backward is not None else kb.backward,
@@ -160,7 +184,9 @@ def run(args: argparse.Namespace) -> int:
                 t_next = time.monotonic()
                 while not stop.is_set() and not teleop.quit:
                     t_sim = clock.poll()
-                    if keyboard:
+                    if gamepad is not None:
+                        vx, vy = gamepad.command()
+                    elif keyboard:
                         vx, vy = teleop.command(time.monotonic())
                     else:
                         vx, vy = (float(v) for v in script.command(t_sim))
@@ -179,6 +205,11 @@ def run(args: argparse.Namespace) -> int:
                         t_next = now  # stalled: rebase rather than burst
                     # wait for the next period; the keyboard reads keys meanwhile
                     while not stop.is_set() and (now := time.monotonic()) < t_next:
+                        if gamepad is not None:
+                            gamepad.poll(t_next - now)
+                            if gamepad.command() == (0.0, 0.0) and (vx, vy) != (0.0, 0.0):
+                                break  # released or lost: publish the zero now, not next period
+                            continue
                         if not keyboard:
                             stop.wait(t_next - now)
                             continue
@@ -196,6 +227,8 @@ def run(args: argparse.Namespace) -> int:
             except Exception:  # noqa: BLE001 - the session may already be failing
                 pass
             token.undeclare()
+            if gamepad is not None:
+                gamepad.close()
             if keyboard and tty_out:
                 print(file=sys.stderr)
             print(

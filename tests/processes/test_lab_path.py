@@ -231,3 +231,29 @@ def test_fake_qtm_to_agents_to_driver_end_to_end(lab, tmp_path):
             terminate(p)
     for i in (1, 2, 3):
         assert twists.of(f"nexus{i}/cmd_vel")[-1] == ros2.zero_twist()
+
+
+def test_operator_gamepad_publishes_zero_while_the_device_is_missing(lab, tmp_path):
+    pytest.importorskip("evdev")
+    start = [[0.0, 0.0], [2.0, 0.0]]
+    d = {
+        "name": "pad",
+        "robots": {"start": start},
+        "formation": {"shape": start, "edges": [[1, 2]]},
+        "safety": {"alpha": 1.0, "max_speed": 1.0},
+        "human": {"robot": 2, "input": {"gamepad": {"device": str(tmp_path / "no-such-pad")}}},
+        "control": {"rate_hz": 50},
+        "sim": {"rate_hz": 100, "duration_s": 10},
+    }
+    path = write(tmp_path, d, "pad")
+    p = lab.spawn("operator", str(path), "--input", "gamepad")
+    key = K.human(2)
+    lab.seen.wait(lambda: lab.seen.count(key) >= 10, what="human commands")
+    msgs = lab.seen.of(key)
+    assert all((m["vx"], m["vy"]) == (0.0, 0.0) and m["input"] == "gamepad" for m in msgs)
+    terminate(p)
+    # a scenario without the section: exit 2 naming it
+    del d["human"]["input"]
+    q = lab.spawn("operator", str(write(tmp_path, d, "nopad")), "--input", "gamepad")
+    assert q.wait(TIMEOUT) == 2
+    assert "human.input.gamepad: is required for --input gamepad" in stderr_of(q)
