@@ -19,6 +19,11 @@ Sinks (``--rerun``):
 - ``connect:URL``: connect to a running viewer or server over gRPC
   (e.g. ``rerun+http://127.0.0.1:9876/proxy``).
 
+The launcher's stream also sends a blueprint (:func:`blueprint`), so a viewer opens the
+recording on a layout: the world view beside the barrier plots and |u - u_ref|, and tabs with
+the run's timing series, its log and each agent's own series. With ``save:FILE`` it is stored
+in the file (a blueprint store of the same application id, ``RrdReader.blueprints()``).
+
 The native viewer is never spawned (there is no display here, and ``rr.spawn`` blocks for
 seconds before failing). Every process of a run logs with the same recording id (the swarm
 launcher passes one), so the viewer merges them into one recording.
@@ -292,6 +297,78 @@ def _edge_colors(score: np.ndarray) -> np.ndarray:
     return (rgb * 230 + 20).astype(np.uint8)
 
 
+AGENT_TIMING = ("step_ms", "compute_ms", "state_wait_ms")
+AGENT_SOLVER = ("iterations", "status", "late_rounds")
+
+
+def _view_bounds(scenario) -> tuple[list[float], list[float]]:
+    """x and y ranges of the world view: the arena with a margin, else the start and shape."""
+    a = scenario.safety.arena
+    if a is not None:
+        pad = 0.05 * max(a.x_max - a.x_min, a.y_max - a.y_min)
+        return [a.x_min - pad, a.x_max + pad], [a.y_min - pad, a.y_max + pad]
+    pts = np.asarray(scenario.start, dtype=float).reshape(-1, 2)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    pad = 0.2 * max(float((hi - lo).max()), 1.0)
+    return [float(lo[0] - pad), float(hi[0] + pad)], [float(lo[1] - pad), float(hi[1] + pad)]
+
+
+def blueprint(scenario, row_names: list[str] | None = None):
+    """The layout a viewer opens a recording with (``rerun.blueprint``; imports rerun).
+
+    Left, the world view (arena, robots, edges coloured by their barriers, the human command);
+    right, the barrier values (one plot per family present) and |u - u_ref| per robot; below,
+    the launcher's timing series and log, and one tab per agent with that agent's own series
+    (``agents/<id>/...``, written by ``cbfmix agent --rerun``).
+    """
+    import rerun.blueprint as rrb
+
+    fams = list(dict.fromkeys(nm.split(":", 1)[0] for nm in (row_names or [])))
+    x, y = _view_bounds(scenario)
+    world = rrb.Spatial2DView(
+        origin="/world", name="world", visual_bounds=rrb.VisualBounds2D(x_range=x, y_range=y)
+    )
+    barriers = [rrb.TimeSeriesView(origin=f"/series/h/{f}", name=f"h: {f}") for f in fams]
+    deviation = rrb.TimeSeriesView(origin="/series/u_dev", name="|u - u_ref| per robot")
+    right = rrb.Vertical(*barriers, deviation, name="barriers and deviation")
+    launcher = rrb.Grid(
+        rrb.TimeSeriesView(origin="/series/iterations", name="iterations per robot"),
+        rrb.TimeSeriesView(origin="/series/step_ms", name="agent step [ms]"),
+        rrb.TimeSeriesView(origin="/series/age_ms", name="ages [ms]"),
+        rrb.TextLogView(origin="/log", name="launcher log"),
+        name="run",
+    )
+    agents = []
+    for i in range(1, scenario.n + 1):
+        base = f"/agents/{i}"
+        agents.append(
+            rrb.Grid(
+                rrb.TimeSeriesView(origin=f"{base}/h", name=f"robot {i}: h"),
+                rrb.TimeSeriesView(origin=f"{base}/u_dev", name=f"robot {i}: |u - u_ref|"),
+                rrb.TimeSeriesView(
+                    origin=base,
+                    contents=[f"{base}/{k}" for k in AGENT_TIMING],
+                    name=f"robot {i}: timing [ms]",
+                ),
+                rrb.TimeSeriesView(
+                    origin=base,
+                    contents=[f"{base}/{k}" for k in AGENT_SOLVER],
+                    name=f"robot {i}: solver",
+                ),
+                name=f"agent {i}",
+            )
+        )
+    bottom = rrb.Tabs(launcher, *agents, name="per-agent series")
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(world, right, column_shares=[3, 2]),
+            bottom,
+            row_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
 class WorldLogger:
     """The world view and series of one run, logged to a sink at most ``hz`` frames per second.
 
@@ -329,6 +406,8 @@ class WorldLogger:
         for f in dict.fromkeys(fam):
             self.families[f] = np.array([k for k, x in enumerate(fam) if x == f], dtype=np.int64)
         self._edge_rows = self._edge_row_index()
+        # the layout travels with the data: a viewer (or a saved file) opens on it
+        self.rec.send_blueprint(blueprint(scenario, self.row_names))
         self._static()
 
     # ---- helpers

@@ -302,6 +302,8 @@ def test_swarm_rrd_is_readable_and_holds_robots_edges_and_barrier_series(
     rd = RrdReader(str(rrd))
     recs = rd.recordings()
     assert [r.recording_id for r in recs] == [s["recording_id"]]
+    # the launcher's file carries the layout (world view, barrier plots, per-agent tabs)
+    assert [b.application_id for b in rd.blueprints()] == [recs[0].application_id]
     rows: dict[str, int] = {}
     for ch in rd.stream().to_chunks():
         rows[str(ch.entity_path)] = rows.get(str(ch.entity_path), 0) + ch.num_rows
