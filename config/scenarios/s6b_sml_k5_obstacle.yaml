@@ -12,8 +12,8 @@
 #   rest of the K turns (obstacle:1:1 near zero from t = 10.6 s). From t = 16 s the human
 #   drives down (-x) and the team comes back past the obstacle to the x_min wall, robot 4
 #   sliding along the rim until t = 22 s. No robot centre ever gets closer to the obstacle's
-#   centre than 0.50 m. Min h: cm -0.0001 (sampled-data, inside the tolerance), oa 1e-6,
-#   arena 0.0069, obstacle 0.0001; filter active on 96 % of robot-ticks; no fallbacks. The
+#   centre than 0.50 m. Min h (sampled-data rows, the default): cm 0.0032, oa 1e-6, arena
+#   0.0063, obstacle 0.0001; filter active on 96 % of robot-ticks; no fallbacks. The
 #   filter keeps the robots out of the disk, it does not plan around it: what the team does
 #   at the obstacle follows from the human's legs and the formation pulling on each robot.
 # Deviations: as S6 (scripted human at the teleop rates, hand-placed starts inside every
