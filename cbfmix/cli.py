@@ -12,6 +12,22 @@ from cbfmix.scenario import METHODS, SCHEDULES, ScenarioError, load_scenario
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
+DESCRIPTION = """\
+Safe human-in-the-loop control of multi-robot teams with control barrier functions.
+A human steers one robot while the team holds its formation; a safety filter (a QP, solved
+centrally or by per-robot distributed methods) lets the human's command through whenever it
+is safe and otherwise applies the closest safe command."""
+
+EPILOG = """\
+examples:
+  cbfmix check config/scenarios/*.yaml
+  cbfmix simulate config/scenarios/k5_huil.yaml --record runs/k5
+  cbfmix simulate config/scenarios/k5_huil.yaml --method admm --compare-centralized
+  cbfmix plot runs/k5 --format pdf
+  cbfmix swarm config/scenarios/k5_huil.yaml --rerun save:runs/k5/run.rrd
+
+Each command has its own --help. Documentation: README.md and docs/ in the repository."""
+
 
 def _cmd_check(args: argparse.Namespace) -> int:
     rc = EXIT_OK
@@ -99,16 +115,37 @@ def _cmd_finalize(args: argparse.Namespace) -> int:
 def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     """The parser; a process command's own arguments are loaded only when it is ``selected``
     (so ``cbfmix check`` never imports Zenoh or Rerun)."""
-    ap = argparse.ArgumentParser(prog="cbfmix", description=__doc__)
+    ap = argparse.ArgumentParser(
+        prog="cbfmix",
+        description=DESCRIPTION,
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = ap.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("check", help="validate scenario files (exit 2 on any error)")
-    p.add_argument("files", nargs="+", type=Path)
+    p = sub.add_parser(
+        "check",
+        help="validate scenario files (exit 2 on any error)",
+        description="Validate scenario files against the schema (docs/scenarios.md). Exit 0"
+        " when every file is valid; otherwise exit 2 and print one line per problem on stderr,"
+        " as FILE: field.path: what is wrong. Nothing is run.",
+    )
+    p.add_argument(
+        "files", nargs="+", type=Path, metavar="FILE", help="scenario YAML files to validate"
+    )
     p.add_argument("--quiet", "-q", action="store_true", help="print nothing for valid files")
     p.set_defaults(func=_cmd_check)
 
-    p = sub.add_parser("simulate", help="run controller and plant in this process")
-    p.add_argument("scenario", type=Path)
+    p = sub.add_parser(
+        "simulate",
+        help="run controller and plant in this process",
+        description="Run a scenario in one process: the mixer and the safety filter"
+        " (centralized, or a distributed method over an in-memory message bus) and the"
+        " simulated robots, then print the safety verdict. Exit 0 when the run is SAFE, 1 when"
+        " a counted barrier row went below -tolerance (docs/records.md). A progress bar shows"
+        " on a terminal only (never with --quiet).",
+    )
+    p.add_argument("scenario", type=Path, metavar="SCENARIO", help="a scenario YAML file")
     p.add_argument("--method", choices=METHODS, default=None, help="default: the scenario's")
     p.add_argument("--duration", type=float, default=None, help="[s], default: sim.duration_s")
     p.add_argument("--seed", type=int, default=None, help="default: sim.seed")
@@ -153,8 +190,20 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="with --quiet: print the summary as JSON")
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("plot", help="turn a record directory into PNG figures")
-    p.add_argument("record", type=Path)
+    p = sub.add_parser(
+        "plot",
+        help="turn a record directory into figures (PNG, PDF or SVG)",
+        description="Draw a record's figures: barriers (every barrier value over time, with"
+        " the tolerance band and the ticks the verdict does not count in grey), deviation"
+        " (how much the filter changed each robot's command) and trajectories (paths in the"
+        " arena, with direction arrows).",
+    )
+    p.add_argument(
+        "record",
+        type=Path,
+        metavar="DIR",
+        help="a record directory (simulate --record DIR or swarm --record DIR)",
+    )
     p.add_argument("--out", type=Path, default=None, help="default: the record directory")
     p.set_defaults(func=_cmd_plot)
 
@@ -162,8 +211,13 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         "finalize",
         help="turn a partial record (a killed run's trace.journal) into trace.npz and"
         " summary.json marked partial, the files other tools read",
+        description="A run that was killed leaves its record as trace.journal (written as the"
+        " run goes). finalize turns it into trace.npz and summary.json, marked partial, so"
+        " cbfmix plot and other tools can read it (docs/records.md).",
     )
-    p.add_argument("record", type=Path)
+    p.add_argument(
+        "record", type=Path, metavar="DIR", help="the record directory of an interrupted run"
+    )
     p.add_argument("--quiet", action="store_true", help="print nothing")
     p.set_defaults(func=_cmd_finalize)
 
