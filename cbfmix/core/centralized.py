@@ -1,4 +1,5 @@
-"""Centralized CBF safety filter on PIQP: the reference every distributed method is checked against.
+"""Centralized CBF safety filter (daqp and PIQP): the reference every distributed method is
+checked against.
 
 Solves, every control tick,
 
@@ -8,25 +9,43 @@ with w_i = priority for the human robot and 1 otherwise. Rows that no command in
 box can make active are dropped first (exact; see :meth:`RowBuilder.build_active`) and robots
 left without rows get ``clip(u_ref)``, which is their exact optimum.
 
+Small teams (at most ``SMALL_TEAM`` robots, default back end): every row goes to daqp, a dense
+dual active-set solver, in one QP: no pruning, no rounds, a dense matrix whose nonzero
+positions are fixed per scenario. At this size the whole QP costs less than the bookkeeping of
+a working set (benchmarks/bench_filter.py, crowded family: N = 5 and 21).
+
 Working set (exact, and what keeps large teams cheap): of the rows that survive pruning only a
 few are active at the optimum (for 1000 robots with all-pairs collision avoidance, about ten
-of ten thousand). The filter first checks ``clip(u_ref)``, the optimum without rows: if it
-satisfies every row it is the answer. Otherwise it solves the QP on a working set (the rows
-``clip(u_ref)`` violates, plus the rows that were binding at the previous tick), checks every
-row at that solution, adds the violated ones (by more than ``ADD_TOL`` = 1e-10) and solves
-again, until nothing is violated. The last QP is a relaxation of the full one whose solution
-satisfies every row, so it is the full QP's solution (the QP is strictly convex, so that
-solution is unique). Each round adds at least one row; after ``MAX_ROUNDS`` the full row set is
-solved at once. Fewer rows also make PIQP's answer more accurate: an interior-point answer's
-distance to the exact one grows with the duality gap, which the inactive rows feed (sent whole,
-the benchmark's 10,000-row all-pairs QPs came out 5e-6 to 2e-5 away from the exact solution;
-with the working set, 1e-8). ``CentralizedFilter.working_set = False`` sends every candidate
-row in one QP instead (for comparisons).
+of ten thousand in a formation, one per robot in a crowd). The filter first checks
+``clip(u_ref)``, the optimum without rows: if it satisfies every row it is the answer.
+Otherwise it solves the QP on a working set (the rows ``clip(u_ref)`` violates, plus the rows
+that were binding at the previous tick), checks every row at that solution, adds the violated
+ones (by more than ``ADD_TOL`` = 1e-10) and solves again, until nothing is violated. The last
+QP is a relaxation of the full one whose solution satisfies every row, so it is the full QP's
+solution (the QP is strictly convex, so that solution is unique). Each round adds at least one
+row; after ``MAX_ROUNDS`` the full row set is solved at once. ``CentralizedFilter.working_set =
+False`` sends every candidate row in one QP instead (for comparisons).
+
+Components (default back end): the cost is separable by robot, so the working-set QP splits
+into the connected components of its rows' robot graph, each an independent QP. A component
+of at most ``DAQP_MAX_ROBOTS`` robots goes to daqp (small ones batched, ``BATCH_ROBOTS`` robots
+per call), warm-started with the previous round's multipliers; a bigger one goes to sparse
+PIQP, whose interior-point answer is then polished (:meth:`CentralizedFilter._polish`): the
+equality-constrained QP on its active rows and box faces is solved exactly and kept when it
+passes the KKT check. Components the round did not change keep their solution. Why two
+solvers: daqp is exact (active set) and has no interior-point overhead, which made it 2-5x
+faster than PIQP up to 100 robots in a crowd, but it is dense (its cost per iteration grows
+with the square of the component's size), while PIQP's sparse factorization scales to
+thousands of robots in one component (the degree-4 grid). Accuracy: daqp's answer is exact up
+to rounding; PIQP's alone was 2e-7 to 1.3e-6 off on crowded teams whose references lie exactly
+on a face of the speed box (a tight bound that carries no force; the interior point converges
+slowly there); with the polish, 1e-15.
 
 Fallback chain (never the nominal command silently):
-1. exact QP solved -> status OK;
+1. exact QP solved -> status OK; daqp stopping without an answer (cycling, iteration limit;
+   not infeasibility) hands the same QP to PIQP first;
 2. exact QP infeasible (an infeasible working set means the full QP is infeasible too), or the
-   solver fails or returns a point that violates a row -> the *relaxed* QP over every
+   solvers fail or return a point that violates a row -> the *relaxed* QP over every
    candidate row with one L1-penalised slack per row, priced by family (CM 1e2 < arena, wedge,
    obstacle 1e4 < OA, extra agent 1e6), so communication gives way first and collision rows
    last; it is always feasible. The L1 penalty is exact: when the exact QP is feasible and the
@@ -34,12 +53,12 @@ Fallback chain (never the nominal command silently):
    relaxed row get status RELAXED;
 3. relaxed QP fails too, or an input is not finite -> every robot commands zero: STOPPED.
 
-Back ends: a QP with at most ``DENSE_MAX_ROBOTS`` robots in it goes to a dense PIQP solver,
-a bigger one to the sparse solver (scipy CSC, built directly); ``sparse=True/False`` forces one.
-Dense solvers are kept alive across ticks, one per number of robots in the QP, with rows padded
-(``0 <= 1``) up to a capacity that only grows, and are ``update``d with c, G and h only (P changes
-only with unequal weights, the box never). Only the robots in the working set's rows are
-variables; every other robot gets ``clip(u_ref)``, its exact optimum.
+Back ends: ``sparse=None`` (default) is the above; ``sparse=True/False`` forces PIQP on the
+whole working-set QP, sparse (scipy CSC, built directly) or dense, polished the same way. Dense
+PIQP solvers are kept alive across ticks, one per number of robots in the QP, with rows padded
+(``0 <= 1``) up to a capacity that only grows, and are ``update``d with c, G and h only (P
+changes only with unequal weights, the box never). Only the robots in the working set's rows
+are variables; every other robot gets ``clip(u_ref)``, its exact optimum.
 """
 
 from __future__ import annotations
@@ -48,6 +67,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import daqp
 import numpy as np
 import piqp
 import scipy.sparse as sp
@@ -69,6 +89,16 @@ SLACK_PRICE = {
 _PRICE = np.array([SLACK_PRICE[f] for f in range(len(SLACK_PRICE))])
 FEASIBILITY_TOL = 1e-6  # a returned command may violate a row by at most this much
 DENSE_MAX_ROBOTS = 40  # above this many robots in the QP the sparse back end is used
+SMALL_TEAM = 24  # default back end: a team this small sends every candidate row in one QP
+COMPONENT_MIN_ROBOTS = 16  # a working set on at most this many robots is one QP, not split
+DAQP_MAX_ROBOTS = 120  # default back end: components up to this many robots go to daqp
+BATCH_ROBOTS = 16  # small components are solved together, up to this many robots per QP
+DAQP_INF = 1e30  # daqp's "no upper bound"
+DAQP_INFEASIBLE = -1  # daqp exit flag: primal infeasible
+# Tight primal tolerance: a row counts as violated (and joins daqp's active set) above 1e-12.
+DAQP_SETTINGS = {"primal_tol": 1e-12}
+POLISH_ACTIVE = 1e-6  # polish: rows with A x + b below this, box faces closer than this, active
+POLISH_DUAL_TOL = 1e-9  # polish: multipliers above -this count as nonnegative
 MAX_ROUNDS = 25  # working-set rounds before the full row set is solved at once
 ADD_TOL = 1e-10  # a row outside the working set violated by more than this joins it
 BINDING_TOL = 1e-7  # rows with A u + b below this at the solution seed the next working set
@@ -119,6 +149,31 @@ def _all_finite(p, u_ref, extra_p) -> bool:
         np.isfinite(a).all() and np.isfinite(b).all()
         and (extra_p is None or np.isfinite(np.asarray(extra_p, dtype=float)).all())
     )  # fmt: skip
+
+
+def _components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
+    """Connected components of the graph on ``n`` nodes with edges (a, b): (count, labels).
+
+    Vectorized union-find: every edge hooks the larger of its two roots onto the smaller, then
+    pointers jump until every node points at its root; repeated until no edge joins two roots.
+    (scipy's connected_components is as exact, but its matrix checks cost ~0.2 ms a call.)
+    """
+    lab = np.arange(n)
+    while True:
+        la, lb = lab.take(a), lab.take(b)
+        join = la != lb
+        if not join.any():
+            break
+        la, lb = la[join], lb[join]
+        np.minimum.at(lab, np.maximum(la, lb), np.minimum(la, lb))
+        while True:
+            nxt = lab.take(lab)
+            if np.array_equal(nxt, lab):
+                break
+            lab = nxt
+    root = lab == np.arange(n)
+    ids = np.cumsum(root) - 1
+    return int(ids[-1]) + 1 if n else 0, ids.take(lab)
 
 
 class _DenseQP:
@@ -173,6 +228,21 @@ class CentralizedFilter:
         self._cols = np.arange(2 * n).reshape(n, 2)  # robot -> its two variables
         self._ar = np.arange(n)
         self._boxes: dict[int, tuple] = {}
+        self._lam_row = self._lam_box = None  # daqp multipliers of this tick's last round
+        self._unpolished: list = []  # (rows, two-robot rows, robots) solved by PIQP this round
+        # Small-team path (daqp, dense, every candidate row): buffers sized for every row.
+        # A small team's QP goes to daqp whole: pruning its rows costs more than it saves.
+        self._small = sparse is None and n <= SMALL_TEAM
+        if n <= SMALL_TEAM:
+            self._small_H = np.diag(self._P_diag)
+            self._small_bounds(self.builder.m)
+            bld = self.builder
+            self._small_A = np.zeros((bld.m, 2 * n))
+            ix = self._row_base[: bld.m] + 2 * bld._all_i
+            self._small_ix = np.stack([ix, ix + 1], axis=1).reshape(-1)
+            npair = bld._npair
+            jx = self._row_base[:npair] + 2 * bld._all_j[:npair]
+            self._small_jx = np.stack([jx, jx + 1], axis=1).reshape(-1)
 
     # ------------------------------------------------------------------ public
 
@@ -185,12 +255,13 @@ class CentralizedFilter:
                 np.zeros((n, 2)), np.full(n, int(Status.STOPPED)), Rows.empty(),
                 solve_time_s=time.perf_counter() - t0, info={"reason": "non-finite input"},
             )  # fmt: skip
-        if self.prune:
-            rows, kp = self.builder._active(p, extra_p)
-        else:
+        full = not self.prune or self._small
+        if full:
             rows, kp = self.builder.build(p, extra_p), self.builder._npair
+        else:
+            rows, kp = self.builder._active(p, extra_p)
         # The builder's rows: two-robot rows first (kp of them), with gj = -gi.
-        res = self._solve(rows, kp, True, u_ref, rows)
+        res = self._solve(rows, kp, True, u_ref, rows, full)
         res.solve_time_s = time.perf_counter() - t0
         return res
 
@@ -208,7 +279,13 @@ class CentralizedFilter:
     # ------------------------------------------------------------------ internals
 
     def _solve(
-        self, rows: Rows, kp: int, antisym: bool, u_ref: np.ndarray, out_rows: Rows
+        self,
+        rows: Rows,
+        kp: int,
+        antisym: bool,
+        u_ref: np.ndarray,
+        out_rows: Rows,
+        full: bool = False,
     ) -> FilterResult:
         """The QP on ``rows`` (two-robot rows first, ``kp`` of them); reports ``out_rows``."""
         n = self.n
@@ -219,10 +296,16 @@ class CentralizedFilter:
         m = len(rows)
         if m == 0:
             return FilterResult(u, status, out_rows, info={"qp_rows": 0, "rounds": 0})
-        use_sparse = self.sparse  # None: chosen per QP by the number of robots in it
+        use_sparse = self.sparse  # None: daqp or sparse PIQP per component of the working set
         iters = rounds = 0
         ok = False
         sub = None
+        x = u
+        if use_sparse is None and n <= SMALL_TEAM and self.working_set:
+            res = self._solve_small(rows, kp, u, u_ref, out_rows, full)
+            if res is not None:
+                return res
+            use_sparse = True  # daqp did not finish (not infeasibility): PIQP on the same QP
         if self.working_set:
             lhs = self._lhs(rows, kp, antisym, u)
             if lhs.min() >= -ADD_TOL:  # clip(u_ref), the optimum without rows, satisfies them all
@@ -233,38 +316,56 @@ class CentralizedFilter:
             work = lhs < -ADD_TOL
             if len(self._binding):
                 work |= self._warm(rows)
+            fresh = work
+            self._lam_row = np.zeros(m)  # daqp's multipliers, warm starts for the next round
+            self._lam_box = np.zeros(2 * n)
             while rounds < MAX_ROUNDS:
                 sub = work.nonzero()[0]
                 kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
-                x, ok, it = self._solve_exact(rows, sub, kw, u, c, use_sparse)
+                self._unpolished = []
+                x, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fresh.take(sub))
                 iters += it
                 rounds += 1
                 if not ok:
                     break
                 lhs = self._lhs(rows, kp, antisym, x)
+                if lhs.min() >= -ADD_TOL and self._unpolished:
+                    # Polish once the working set looks complete; the polished point is checked
+                    # against every row again (it moved by up to ~1e-6).
+                    x = self._polish_all(rows, x, c)
+                    lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL:
                     break
                 new = lhs < -ADD_TOL
                 new &= ~work
                 if not new.any():
                     break  # only working-set rows below -ADD_TOL: judged by the check below
-                work |= new
+                work = work | new
+                fresh = new
             else:
                 sub = None  # too many rounds: solve with every row at once
         if sub is None:
             c = self._c_scale * u_ref.reshape(-1)
             sub = np.arange(m)
-            x, ok, it = self._solve_exact(rows, sub, kp, u, c, use_sparse)
+            self._lam_row, self._lam_box = np.zeros(m), np.zeros(2 * n)
+            self._unpolished = []
+            x, ok, it = self._solve_exact(rows, sub, kp, u, c, use_sparse, None)
             iters += it
             rounds += 1
             if ok:
+                x = self._polish_all(rows, x, c)
                 lhs = self._lhs(rows, kp, antisym, x)
         if ok and lhs.min() >= -FEASIBILITY_TOL:
             self._binding = rows.index.take(sub[lhs.take(sub) < BINDING_TOL])
             return FilterResult(
                 x, status, out_rows, iterations=iters, info={"qp_rows": len(sub), "rounds": rounds}
             )
-        # Fallback: relaxed QP with priced slacks over every candidate row.
+        return self._fallback(rows, u, u_ref, status, out_rows, use_sparse, iters, rounds)
+
+    def _fallback(self, rows, u, u_ref, status, out_rows, use_sparse, iters, rounds):
+        """The relaxed QP with priced slacks over every candidate row (exact QP infeasible or
+        failed); every robot stops if that fails too."""
+        n, m = self.n, len(rows)
         self._binding = self._binding[:0]
         if use_sparse or (use_sparse is None and n > DENSE_MAX_ROBOTS):
             involved = np.unique(np.concatenate([rows.i, rows.j[rows.j >= 0]]))
@@ -286,6 +387,75 @@ class CentralizedFilter:
             np.zeros((n, 2)), np.full(n, int(Status.STOPPED)), out_rows, relaxed=True,
             iterations=iters + iters2, info=info,
         )  # fmt: skip
+
+    def _solve_small(
+        self, rows: Rows, kp: int, u: np.ndarray, u_ref: np.ndarray, out_rows: Rows, full: bool
+    ) -> FilterResult | None:
+        """A small team: one daqp QP on every candidate row, dense, no working-set rounds.
+
+        ``u`` is clip(u_ref); ``full``: ``rows`` are the builder's full layout (``build``). Returns
+        None when daqp stops for another reason than an optimum
+        or infeasibility (cycling, iteration limit), so that PIQP is tried on the same QP.
+        """
+        n, m = self.n, len(rows)
+        nv = 2 * n
+        if full:  # the scenario's full row layout: A's nonzero positions never change
+            A = self._small_A
+            A.reshape(-1).put(self._small_ix, rows.gi)
+            if kp:
+                A.reshape(-1).put(self._small_jx, rows.gj[:kp])
+        else:
+            if m > len(self._row_base):  # hand-made rows can outnumber the scenario's
+                self._small_bounds(m)
+            A = np.zeros((m, nv))
+            Af = A.reshape(-1)
+            ix = self._row_base[:m] + 2 * rows.i
+            Af[ix] = rows.gi[:, 0]
+            Af[ix + 1] = rows.gi[:, 1]
+            if kp:
+                jx = ix[:kp] - 2 * rows.i[:kp] + 2 * rows.j[:kp]
+                Af[jx] = rows.gj[:kp, 0]
+                Af[jx + 1] = rows.gj[:kp, 1]
+        b = rows.b
+        status = np.zeros(n, dtype=np.int64)
+        ur = u.reshape(-1)
+        lhs = A @ ur
+        lhs += b
+        if lhs.min() >= -ADD_TOL:  # clip(u_ref), the optimum without rows, satisfies them all
+            return FilterResult(u, status, out_rows, info={"qp_rows": 0, "rounds": 0})
+        f = self._c_scale * u_ref.reshape(-1)
+        if self.vmax is None:
+            bu, bl = self._small_bu[:m], -b
+        else:
+            bu = self._small_bu[: nv + m]
+            bl = self._small_bl[: nv + m]
+            np.negative(b, out=bl[nv:])
+        x, _, flag, info = daqp.solve(self._small_H, f, A, bu, bl, **DAQP_SETTINGS)
+        iters = int(info["iterations"])
+        if flag == DAQP_INFEASIBLE:
+            return self._fallback(rows, u, u_ref, status, out_rows, None, iters, 1)
+        if flag != 1:
+            return None
+        x = np.asarray(x)
+        if self.vmax is not None:  # daqp may overshoot a face by an ulp
+            np.clip(x, -self.vmax, self.vmax, out=x)
+        lhs = A @ x
+        lhs += b
+        if not math.isfinite(x.dot(x)) or lhs.min() < -FEASIBILITY_TOL:
+            return None
+        return FilterResult(
+            x.reshape(n, 2), status, out_rows, iterations=iters, info={"qp_rows": m, "rounds": 1}
+        )
+
+    def _small_bounds(self, mx: int) -> None:
+        """daqp's bounds for up to ``mx`` rows (box first, then rows: -b <= A u <= inf)."""
+        nv = 2 * self.n
+        self._row_base = np.arange(0, mx * nv, nv, dtype=np.int64)
+        self._small_bu = np.full(nv + mx, DAQP_INF)
+        self._small_bl = np.full(nv + mx, -DAQP_INF)
+        if self.vmax is not None:
+            self._small_bu[:nv] = self.vmax
+            self._small_bl[:nv] = -self.vmax
 
     @staticmethod
     def _lhs(rows: Rows, kp: int, antisym: bool, u: np.ndarray) -> np.ndarray:
@@ -382,12 +552,14 @@ class CentralizedFilter:
         u0: np.ndarray,
         c: np.ndarray,
         sparse: bool | None,
+        fresh: np.ndarray | None,
     ) -> tuple[np.ndarray, bool, int]:
         """Solve the QP on rows ``sub`` (sorted, the first ``kw`` two-robot rows).
 
         Returns the team's command (N, 2), ok, iterations. Only the robots in these rows are
-        variables; the others keep ``u0`` (= clip(u_ref)), their exact optimum, since the cost
-        is separable and their box is then their only constraint.
+        variables; the others keep ``u0``, which is clip(u_ref) (their exact optimum, since the
+        cost is separable and their box is then their only constraint) or, for robots of a
+        component without ``fresh`` rows, the previous round's solution of that same component.
         """
         ri = rows.i.take(sub)
         rj = rows.j.take(sub[:kw])
@@ -396,10 +568,13 @@ class CentralizedFilter:
         flags[rj] = True
         involved = flags.nonzero()[0]
         ni = len(involved)
+        pos = np.empty(self.n, dtype=np.int64)
+        pos[involved] = self._ar[:ni]
+        li, lj = pos.take(ri), pos.take(rj)
+        if sparse is None:
+            return self._solve_components(rows, sub, kw, involved, li, lj, u0, c, fresh)
         cols = self._cols.take(involved, axis=0).reshape(-1)
         c_loc = c.take(cols)
-        if sparse is None:
-            sparse = ni > DENSE_MAX_ROBOTS
         if sparse:
             rs = rows.take(sub)
             xl, xu = self._box(2 * ni)
@@ -408,9 +583,6 @@ class CentralizedFilter:
             P = sp.diags(self._P_diag.take(cols), format="csc")
             solver.setup(P, c_loc, G=self._G(rs, involved, True), h_u=rs.b, x_l=xl, x_u=xu)
         else:
-            pos = np.empty(self.n, dtype=np.int64)
-            pos[involved] = self._ar[:ni]
-            li, lj = pos.take(ri), pos.take(rj)
             d = self._dense_solvers.get(ni)
             k = len(sub)
             if d is None or k > d.cap:
@@ -433,9 +605,257 @@ class CentralizedFilter:
         x = solver.result.x.copy()
         iters = int(solver.result.info.iter)
         ok = st == piqp.PIQP_SOLVED and math.isfinite(x.dot(x))
+        if ok:
+            self._unpolished.append((sub, kw, involved))
         u = u0.copy()
         u[involved] = x.reshape(-1, 2)
         return u, ok, iters
+
+    def _solve_components(
+        self,
+        rows: Rows,
+        sub: np.ndarray,
+        kw: int,
+        involved: np.ndarray,
+        li: np.ndarray,
+        lj: np.ndarray,
+        u0: np.ndarray,
+        c: np.ndarray,
+        fresh: np.ndarray | None,
+    ) -> tuple[np.ndarray, bool, int]:
+        """The working-set QP split into its connected components, each solved exactly.
+
+        The cost is separable by robot, so robots linked by no chain of rows are independent
+        QPs. A component of at most ``DAQP_MAX_ROBOTS`` robots goes to daqp (a dense dual
+        active-set solver: its answer is exact up to rounding); a bigger one to sparse PIQP,
+        whose answer is then polished on its active set (:meth:`_polish`). Components without
+        a ``fresh`` row are the previous round's, unchanged, and keep its solution in ``u0``.
+        """
+        ni = len(involved)
+        k = len(sub)
+        if ni <= COMPONENT_MIN_ROBOTS or kw == 0:
+            nc, lab = 1, np.zeros(ni, dtype=np.int64)
+        else:
+            nc, lab = _components(ni, li[:kw], lj)
+        u = u0.copy()
+        gi = rows.gi.take(sub, axis=0)
+        gj = rows.gj.take(sub[:kw], axis=0)
+        b = rows.b.take(sub)
+        iters = 0
+        if nc == 1:
+            groups = [(self._ar[:ni], np.arange(k), np.arange(ni))]
+        else:
+            rl = lab.take(li)
+            dirty = np.zeros(nc, dtype=bool)
+            dirty[rl if fresh is None else rl[fresh]] = True
+            # Groups to solve: each big dirty component alone; small ones batched into QPs of
+            # up to BATCH_ROBOTS robots (one daqp call instead of many tiny ones); clean
+            # components get group -1 and are not solved again.
+            size = np.bincount(lab, minlength=nc)
+            dq = dirty.nonzero()[0]
+            small = size.take(dq) <= BATCH_ROBOTS
+            sq, bq = dq[small], dq[~small]
+            gid = np.full(nc, -1, dtype=np.int64)
+            gid[sq] = np.cumsum(size.take(sq)) // BATCH_ROBOTS
+            ng = int(gid[sq[-1]]) + 1 if len(sq) else 0
+            gid[bq] = ng + np.arange(len(bq))
+            ng += len(bq)
+            glab = gid.take(lab)
+            grl = glab.take(li)
+            rorder = np.argsort(glab, kind="stable")
+            rbound = np.searchsorted(glab.take(rorder), np.arange(ng + 1))
+            order = np.argsort(grl, kind="stable")  # within a group, positions ascend
+            bound = np.searchsorted(grl.take(order), np.arange(ng + 1))
+            loc = np.empty(ni, dtype=np.int64)
+            loc[rorder] = self._ar[:ni] - rbound.take(glab.take(rorder))
+            groups = [
+                (rorder[rbound[q] : rbound[q + 1]], order[bound[q] : bound[q + 1]], loc)
+                for q in range(ng)
+                if rbound[q + 1] > rbound[q]
+            ]
+        for robots, rq, loc in groups:
+            nq = len(robots)
+            glob = involved.take(robots)
+            cols = self._cols.take(glob, axis=0).reshape(-1)
+            kt = int(np.searchsorted(rq, kw))  # the component's two-robot rows come first
+            a_i = loc.take(li.take(rq))
+            a_j = loc.take(lj.take(rq[:kt]))
+            if nq <= DAQP_MAX_ROBOTS:
+                x, flag, it = self._daqp(
+                    nq, a_i, a_j, gi.take(rq, axis=0), gj.take(rq[:kt], axis=0), b.take(rq),
+                    cols, c, sub.take(rq),
+                )  # fmt: skip
+                iters += it
+                if flag == 1:
+                    u[glob] = x.reshape(-1, 2)
+                    continue
+                if flag == DAQP_INFEASIBLE:
+                    return u, False, iters  # a component infeasible: the whole QP is
+            # A big component, or daqp did not finish: sparse PIQP on it, polished.
+            x, ok, it = self._piqp_component(rows, sub.take(rq), kt, glob, c)
+            iters += it
+            if not ok:
+                return u, False, iters
+            u[glob] = x.reshape(-1, 2)
+        return u, True, iters
+
+    def _daqp(self, nq, a_i, a_j, gi, gj, b, cols, c, pos) -> tuple[np.ndarray, int, int]:
+        """min sum w |u - u_ref|^2 s.t. rows (local robots a_i, a_j) and the box, by daqp.
+
+        ``pos``: the rows' positions in this tick's rows. The multipliers of the previous round
+        (``_lam_box``, ``_lam_row``) warm-start daqp: its active set is then nearly right.
+        """
+        kq = len(b)
+        nv = 2 * nq
+        A = np.zeros((kq, nv))
+        Af = A.reshape(-1)
+        base = np.arange(0, kq * nv, nv)
+        ix = base + 2 * a_i
+        Af[ix] = gi[:, 0]
+        Af[ix + 1] = gi[:, 1]
+        kt = len(a_j)
+        if kt:
+            jx = base[:kt] + 2 * a_j
+            Af[jx] = gj[:, 0]
+            Af[jx + 1] = gj[:, 1]
+        H = np.diag(self._P_diag.take(cols))
+        f = c.take(cols)
+        if self.vmax is None:
+            bu, bl = np.full(kq, DAQP_INF), -b
+        else:
+            bu = np.full(nv + kq, DAQP_INF)
+            bu[:nv] = self.vmax
+            bl = np.empty(nv + kq)
+            bl[:nv] = -self.vmax
+            np.negative(b, out=bl[nv:])
+        lr, lb = self._lam_row, self._lam_box
+        warm = {}
+        if lr is not None:
+            lam0 = lr.take(pos)
+            if self.vmax is not None:
+                lam0 = np.concatenate([lb.take(cols), lam0])
+            if lam0.any():
+                warm["dual_start"] = lam0
+        x, _, flag, info = daqp.solve(H, f, A, bu, bl, **DAQP_SETTINGS, **warm)
+        if warm and flag != 1 and flag != DAQP_INFEASIBLE:  # a bad warm start: start cold
+            x, _, flag, info = daqp.solve(H, f, A, bu, bl, **DAQP_SETTINGS)
+        x = np.asarray(x)
+        if self.vmax is not None:  # daqp may overshoot a face by an ulp
+            np.clip(x, -self.vmax, self.vmax, out=x)
+        if flag == 1:
+            if not math.isfinite(x.dot(x)):
+                flag = 0
+            elif lr is not None:
+                lam = np.asarray(info["lam"])
+                if self.vmax is None:
+                    lr.put(pos, lam)
+                else:
+                    lb.put(cols, lam[:nv])
+                    lr.put(pos, lam[nv:])
+        return x, int(flag), int(info["iterations"])
+
+    def _piqp_component(
+        self, rows: Rows, sub: np.ndarray, kw: int, glob: np.ndarray, c: np.ndarray
+    ) -> tuple[np.ndarray, bool, int]:
+        """Sparse PIQP on one component (rows ``sub``, robots ``glob``), to be polished."""
+        ni = len(glob)
+        cols = self._cols.take(glob, axis=0).reshape(-1)
+        c_loc = c.take(cols)
+        rs = rows.take(sub)
+        xl, xu = self._box(2 * ni)
+        solver = piqp.SparseSolver()
+        configure(solver.settings)
+        P = sp.diags(self._P_diag.take(cols), format="csc")
+        solver.setup(P, c_loc, G=self._G(rs, glob, True), h_u=rs.b, x_l=xl, x_u=xu)
+        st = solver.solve()
+        x = solver.result.x.copy()
+        iters = int(solver.result.info.iter)
+        ok = st == piqp.PIQP_SOLVED and math.isfinite(x.dot(x))
+        if ok:
+            self._unpolished.append((sub, kw, glob))
+        return x, ok, iters
+
+    def _polish_all(self, rows: Rows, u: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """Polish every interior-point answer of the last round (see :meth:`_polish`)."""
+        u = u.copy()
+        for sub, kw, glob in self._unpolished:
+            ni = len(glob)
+            pos = np.empty(self.n, dtype=np.int64)
+            pos[glob] = self._ar[:ni]
+            li, lj = pos.take(rows.i.take(sub)), pos.take(rows.j.take(sub[:kw]))
+            cols = self._cols.take(glob, axis=0).reshape(-1)
+            x = u[glob].reshape(-1)
+            u[glob] = self._polish(rows, sub, kw, li, lj, ni, cols, c.take(cols), x).reshape(-1, 2)
+        self._unpolished = []
+        return u
+
+    def _polish(self, rows, sub, kw, li, lj, ni, cols, c_loc, x) -> np.ndarray:
+        """The exact solution on the active set of an interior-point answer ``x``, if it checks.
+
+        An interior-point answer is within ~1e-6 of the exact one when a bound is tight but
+        carries no force (a reference exactly on a face of the speed box). Rows with
+        ``A x + b <= POLISH_ACTIVE`` and box faces within ``POLISH_ACTIVE`` of ``x`` are taken as
+        active, and the equality-constrained QP on them is solved exactly: x_F = x_ref_F +
+        D A_F^T lam with (A_F D A_F^T) lam = -b - A_B x_B - A_F x_ref_F, D = (2 w)^-1. The
+        result replaces ``x`` only if it is a KKT point of the QP (every row and the box hold,
+        lam >= 0, box multipliers >= 0), which for a convex QP makes it the optimum;
+        otherwise ``x`` is kept as it is.
+        """
+        from scipy.sparse.linalg import splu
+
+        k = len(sub)
+        nv = 2 * ni
+        # A (k, nv) in CSR from the local indices (4 entries per two-robot row, 2 otherwise).
+        gi = rows.gi.take(sub, axis=0)
+        gj = rows.gj.take(sub[:kw], axis=0)
+        r_i = np.repeat(np.arange(k), 2)
+        c_i = (2 * li[:, None] + np.arange(2)).reshape(-1)
+        r_j = np.repeat(np.arange(kw), 2)
+        c_j = (2 * lj[:, None] + np.arange(2)).reshape(-1)
+        A = sp.csr_matrix(
+            (np.concatenate([gi.reshape(-1), gj.reshape(-1)]),
+             (np.concatenate([r_i, r_j]), np.concatenate([c_i, c_j]))),
+            shape=(k, nv),
+        )  # fmt: skip
+        b = rows.b.take(sub)
+        w2 = 0.5 * self._P_diag.take(cols)
+        xr = -c_loc / (2.0 * w2)
+        act = (A @ x + b) <= POLISH_ACTIVE
+        vmax = self.vmax
+        xn = x.copy()
+        if vmax is not None:
+            up = x >= vmax - POLISH_ACTIVE
+            lo = x <= -vmax + POLISH_ACTIVE
+            fixed = up | lo
+            xn[up] = vmax
+            xn[lo] = -vmax
+        else:
+            up = lo = fixed = np.zeros(nv, dtype=bool)
+        free = ~fixed
+        As = A[act]
+        lam = np.zeros(As.shape[0])
+        if As.shape[0]:
+            AsF = As[:, free]
+            dF = 1.0 / (2.0 * w2[free])
+            rhs = -b[act] - As[:, fixed] @ xn[fixed] - AsF @ xr[free]
+            M = (AsF @ sp.diags(dF) @ AsF.T).tocsc()
+            try:
+                lam = splu(M).solve(rhs)
+            except RuntimeError:  # singular: dependent active rows; keep the interior answer
+                return x
+            xn[free] = xr[free] + dF * (AsF.T @ lam)
+        else:
+            xn[free] = xr[free]
+        if not np.isfinite(lam).all() or (len(lam) and lam.min() < -POLISH_DUAL_TOL):
+            return x
+        grad = 2.0 * w2 * (xn - xr) - As.T @ lam  # = box multipliers: mu_lo - mu_up
+        if (grad[up] > POLISH_DUAL_TOL).any() or (grad[lo] < -POLISH_DUAL_TOL).any():
+            return x
+        if vmax is not None and np.abs(xn).max(initial=0.0) > vmax:
+            return x
+        if (A @ xn + b).min(initial=0.0) < -ADD_TOL:
+            return x
+        return xn
 
     def _solve_relaxed(
         self, rows: Rows, u_ref: np.ndarray, involved: np.ndarray

@@ -234,6 +234,145 @@ def test_human_priority_makes_the_others_yield():
     assert res.u[0, 0] < -0.5, "the other robot gets out of the way"
 
 
+# ----------------------------------------------------------------- crowded, saturated references
+
+CROWD_R, CROWD_VMAX = 0.5, 0.5
+
+
+def crowded_team(n, seed, r=CROWD_R, vmax=CROWD_VMAX):
+    """Crowded all-pairs team as in benchmarks/bench_filter.py's crowded family: dart-throwing
+    positions with every pair at least 1.02 r apart in a box of side 1.5 r sqrt(n), references
+    uniform in +-1.5 vmax clipped to the speed box (a third of them exactly on a face)."""
+    rng = np.random.default_rng(seed)
+    side = 1.5 * r * np.sqrt(n)
+    p = np.empty((n, 2))
+    k = 0
+    while k < n:
+        c = rng.uniform(0.0, side, 2)
+        if k == 0 or ((p[:k] - c) ** 2).sum(axis=1).min() >= (1.02 * r) ** 2:
+            p[k] = c
+            k += 1
+    u_ref = rng.uniform(-1.5 * vmax, 1.5 * vmax, (n, 2)).clip(-vmax, vmax)
+    d = base_dict(n, collision={"radius": r, "pairs": "all"}, max_speed=vmax)
+    d["robots"]["start"] = p.tolist()
+    d["formation"] = {"shape": p.tolist(), "edges": []}
+    return parse_scenario(d), p, u_ref
+
+
+def brute_force_qp(A, b, u_ref, vmax):
+    """min |u - u_ref|^2 s.t. A u + b >= 0, |u| <= vmax by enumerating every active set.
+
+    Each row is active or not, each coordinate at its lower face, upper face or free; the
+    equality-constrained QP of every combination is solved by least squares and the feasible
+    KKT point is the answer (the QP is strictly convex: exactly one). Tiny problems only.
+    """
+    import itertools
+
+    m, nv = A.shape
+    xr = u_ref.ravel()
+    best = None
+    for rows in itertools.product((False, True), repeat=m):
+        S = np.flatnonzero(rows)
+        for faces in itertools.product((-1, 0, 1), repeat=nv):
+            fz = np.array(faces)
+            fixed = fz != 0
+            x = np.where(fixed, fz * vmax, xr)
+            free = ~fixed
+            AF = A[S][:, free]
+            rhs = -b[S] - A[S][:, fixed] @ x[fixed] - AF @ xr[free]
+            if len(S):
+                M = AF @ AF.T / 2.0
+                if np.linalg.matrix_rank(M) < len(S):
+                    continue
+                lam = np.linalg.solve(M, rhs)
+                x[free] = xr[free] + AF.T @ lam / 2.0
+            else:
+                lam = np.zeros(0)
+            if (A @ x + b).min(initial=0.0) < -1e-12 or np.abs(x).max() > vmax + 1e-12:
+                continue
+            if len(lam) and lam.min() < -1e-12:
+                continue
+            mu = 2.0 * (x - xr) - A[S].T @ lam  # box multipliers: mu_lo - mu_up
+            if (mu[fz > 0] > 1e-12).any() or (mu[fz < 0] < -1e-12).any():
+                continue
+            best = x
+            break
+        if best is not None:
+            break
+    return best.reshape(-1, 2)
+
+
+def kkt_error_bound(A, b, u, u_ref, w, vmax, tol=1e-9):
+    """A bound on |u - u*| from u alone (no solver's duals): nonnegative multipliers of the
+    rows and box faces within ``tol`` of active, fitted by NNLS, leave a stationarity residual
+    g; for a feasible u, |u - u*| <= (|g| + sqrt(|g|^2 + 4 mu lam.eps)) / (2 mu), mu = 2 min w,
+    eps the slacks of the rows and faces taken as active."""
+    x = u.ravel()
+    W = np.repeat(w, 2)
+    lhs = A @ x + b
+    act = lhs <= tol
+    up, lo = x >= vmax - tol, x <= -vmax + tol
+    eye = np.eye(len(x))
+    M = np.hstack([A[act].T, -eye[:, up], eye[:, lo]])
+    eps = np.concatenate([lhs[act], vmax - x[up], x[lo] + vmax])
+    grad = 2.0 * W * (x - u_ref.ravel())
+    if M.shape[1]:
+        lam, res = nnls(M, grad)
+    else:
+        lam, res = np.zeros(0), float(np.linalg.norm(grad))
+    mu = 2.0 * W.min()
+    return (res + np.sqrt(res * res + 4.0 * mu * float(lam @ np.maximum(eps, 0.0)))) / (2 * mu)
+
+
+def test_tiny_crowded_teams_on_the_box_faces_match_a_brute_force_kkt_enumeration():
+    """3 robots (3 rows, 6 coordinates): every active set enumerated, references on the faces.
+    An interior-point answer was 1e-6 off on such states; the filter must be within 1e-9."""
+    worst = 0.0
+    saturated = 0
+    for seed in range(12):
+        scn, p, u_ref = crowded_team(3, seed)
+        saturated += int((np.abs(u_ref) == CROWD_VMAX).sum())
+        f = CentralizedFilter(scn)
+        rows = f.builder.build(p, None)
+        res = f.step(p, None, u_ref)
+        assert (res.status == Status.OK).all()
+        u_bf = brute_force_qp(rows.dense_A(3), rows.b, u_ref, CROWD_VMAX)
+        worst = max(worst, float(np.abs(res.u - u_bf).max()))
+    assert saturated > 0
+    assert worst <= 1e-9, worst
+
+
+@pytest.mark.parametrize("sparse", [None, True, False])  # daqp components; PIQP sparse, dense
+@pytest.mark.parametrize("n", [30, 60])
+def test_crowded_teams_on_the_box_faces_are_exact_to_1e_8(n, sparse):
+    """Working set, components and (for PIQP) the active-set polish, against daqp on every row
+    of the full QP and a solver-independent KKT bound."""
+    import daqp
+
+    for seed in range(3):
+        scn, p, u_ref = crowded_team(n, 100 + seed)
+        assert (np.abs(u_ref) == CROWD_VMAX).any()
+        f = CentralizedFilter(scn, sparse=sparse)
+        res = f.step(p, None, u_ref)
+        assert (res.status == Status.OK).all() and not res.relaxed
+        rows = f.builder.build(p, None)
+        A = rows.dense_A(n)
+        big = np.full(len(rows), 1e30)
+        bu = np.concatenate([np.full(2 * n, CROWD_VMAX), big])
+        bl = np.concatenate([np.full(2 * n, -CROWD_VMAX), -rows.b])
+        x, _, flag, _ = daqp.solve(
+            np.eye(2 * n) * 2.0, -2.0 * u_ref.ravel(), np.ascontiguousarray(A), bu, bl,
+            primal_tol=1e-12,
+        )  # fmt: skip
+        assert flag == 1
+        assert np.abs(res.u - np.asarray(x).reshape(n, 2)).max() <= 1e-8
+        assert rows.lhs(res.u).min() >= -1e-12
+        assert np.abs(res.u).max() <= CROWD_VMAX
+        # The bound is loose at rounding level: slacks of 1e-16 on the active rows alone allow
+        # sqrt(1e-16) = 1e-8 in it; an answer 1e-6 off (as before the polish) fails it.
+        assert kkt_error_bound(A, rows.b, res.u, u_ref, scn.weights(), CROWD_VMAX) <= 5e-8
+
+
 # ----------------------------------------------------------------- fallbacks
 
 
@@ -308,6 +447,14 @@ class _BrokenSolver:
         return piqp.PIQP_MAX_ITER_REACHED
 
 
+class _BrokenDaqp:
+    """Stands in for daqp when it stops at its iteration limit (exit flag -4)."""
+
+    @staticmethod
+    def solve(H, f, A, bu, bl=None, **kw):
+        return np.full(len(f), np.nan), 0.0, -4, {"iterations": 10000, "lam": np.zeros(len(bu))}
+
+
 def test_solver_failure_never_applies_the_nominal(monkeypatch):
     import cbfmix.core.centralized as cen
 
@@ -317,9 +464,23 @@ def test_solver_failure_never_applies_the_nominal(monkeypatch):
         PIQP_SOLVED = __import__("piqp").PIQP_SOLVED
 
     monkeypatch.setattr(cen, "piqp", FakePiqp)
+    monkeypatch.setattr(cen, "daqp", _BrokenDaqp)
     scn = family_scenario("oa")
     p = np.array(scn.start, float)
     u_bad = np.array(FAMILY_CASES["oa"][3], float)
     res = CentralizedFilter(scn).step(p, None, u_bad)
     np.testing.assert_array_equal(res.u, 0.0)
     assert (res.status == Status.STOPPED).all()
+
+
+@pytest.mark.parametrize("n", [3, 30])  # the small-team path and the component path
+def test_daqp_failure_falls_back_to_piqp_on_the_same_qp(monkeypatch, n):
+    """daqp stopping without an answer (not infeasibility) hands the QP to PIQP: same optimum."""
+    import cbfmix.core.centralized as cen
+
+    scn, p, u_ref = crowded_team(n, seed=5)
+    want = CentralizedFilter(scn).step(p, None, u_ref)
+    monkeypatch.setattr(cen, "daqp", _BrokenDaqp)
+    got = CentralizedFilter(scn).step(p, None, u_ref)
+    assert (got.status == Status.OK).all() and not got.relaxed
+    np.testing.assert_allclose(got.u, want.u, atol=1e-8)
