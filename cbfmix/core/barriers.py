@@ -70,13 +70,15 @@ def sampled_data_b(b, x, rate_hz: float, q_bound: float):
     ``x = h - margin`` and ``a = min(alpha, rate_hz)``; ``q_bound`` bounds the loss of the
     zero-order hold's second-order term over one period, h(t + dt) >= h + dt grad(h).u -
     dt^2 q_bound (0 for barriers convex or linear in the positions, which need no change).
-    Returns ``min(b, max(x / dt, b) - dt q_bound)`` elementwise (scalars or arrays): the same
-    as ``b`` wherever ``x >= dt^2 q_bound / (1 - a dt)``. Under any held command in the box
-    satisfying the row, h(t + dt) - margin >= max(0, (1 - a dt) x - dt^2 q_bound) when x >= 0
-    and >= (1 - a dt) x when x < 0 (derivation in docs/safety-filter.md). Pure floating-point
-    operations in a fixed order: both endpoints of an edge get the same bits from the same h.
+    Returns ``min(b, max(x, 0) / dt - dt q_bound)`` elementwise (scalars or arrays): the same
+    as ``b`` wherever ``x >= dt^2 q_bound / (1 - a dt)`` or ``x <= -dt q_bound / a``. Under any
+    held command in the box satisfying the row,
+    h(t + dt) - margin >= max(min(x, 0), (1 - a dt) x - dt^2 q_bound): never below zero from
+    inside, never lower than before from outside (derivation in docs/safety-filter.md). Pure
+    floating-point operations in a fixed order: both endpoints of an edge get the same bits
+    from the same h.
     """
-    return np.minimum(b, np.maximum(x * rate_hz, b) - q_bound / rate_hz)
+    return np.minimum(b, np.maximum(x, 0.0) * rate_hz - q_bound / rate_hz)
 
 
 def extra_robust_term(p: np.ndarray, pe: np.ndarray, max_speed: np.ndarray) -> np.ndarray:

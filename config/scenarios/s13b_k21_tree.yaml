@@ -34,9 +34,14 @@
 #     ticks, all with certified commands: a pure sampled-data dip). 0.1 is the smallest power
 #     of ten with zero violations for the centralized filter, admm at K = 1, 3, 10 and dual at
 #     K = 10 (dual at K = 1 and 3 still fails certification here: docs/distributed.md).
-#   - max_speed 10 m/s: the thesis simulators clipped each component to 10 after the filter
-#     (which breaks the CBF guarantee); here the same bound is inside the QP. It never binds
-#     in this run (peak 3.5 m/s).
+#     Reason (2) was measured with continuous-time rows (safety.sampled_data: off); the default
+#     sampled-data rows do not dip under the hold.
+#   - max_speed 4 m/s: the thesis simulators clipped each component to 10 after the filter
+#     (which breaks the CBF guarantee); here the bound is inside the QP. It never binds in this
+#     run (peak 3.5 m/s; with safety.sampled_data: off the run is the same with 4 and with 10).
+#     It also sizes the sampled-data rows' bound of the hold on CM rows, 8 max_speed^2
+#     (docs/safety-filter.md): with 10 m/s the CM pairs entering their disc are asked to close
+#     at up to 4 m/s and the start transient is infeasible (222 ticks with RELAXED robots).
 #   - No arena: the thesis simulator drew a +-15 m arena but did not enforce it.
 #   - Method: centralized (the reference filter), integrated at 200 Hz.
 name: s13b_k21_tree
@@ -50,7 +55,7 @@ safety:
   alpha: 1.0
   communication: {radius: 2.0}
   collision: {radius: 1.1, pairs: edges}
-  max_speed: 10.0
+  max_speed: 4.0
   tolerance: 0.01
   margin: 0.1
 human:

@@ -136,7 +136,7 @@ def test_one_step_prediction_is_exact_for_every_family(seed):
 
 def _row_bound(x, a, dt, q):
     """What the sampled-data rows promise for h(t + dt) - margin (docs/safety-filter.md)."""
-    return np.where(x >= 0, np.maximum(0.0, (1 - a * dt) * x - dt * dt * q), (1 - a * dt) * x)
+    return np.maximum(np.minimum(x, 0.0), (1 - a * dt) * x - dt * dt * q)
 
 
 def _check_guarantee(scn, p, ep, u, de, taus=(1.0,)):
@@ -165,8 +165,9 @@ def _check_guarantee(scn, p, ep, u, de, taus=(1.0,)):
 @given(seed=st.integers(0, 10_000), n=st.integers(2, 6), corner=st.booleans())
 def test_every_row_that_holds_keeps_its_promise_after_one_hold(seed, n, corner):
     """For any command in the box, each sampled-data row that holds at t gives
-    h(t + dt) - m >= max(0, (1 - a dt) x - dt^2 Q) (x = h - m >= 0) or (1 - a dt) x (x < 0),
-    with the extra agent moving anywhere inside its speed bound (here towards the robot)."""
+    h(t + dt) - m >= max(min(x, 0), (1 - a dt) x - dt^2 Q) (x = h - m): never below zero from
+    inside, never lower from outside, with the extra agent moving anywhere inside its speed
+    bound (here towards the robot)."""
     scn = team(seed, n, all_families=True)
     rng = np.random.default_rng(seed)
     dt = 1.0 / scn.control.rate_hz
@@ -205,9 +206,10 @@ def test_cm_boundary_layer_all_corner_commands(x_frac):
 
 def test_tightening_is_only_where_the_hold_can_break_a_row():
     """exact vs off: the same gradients; b differs only on CM rows in the layer
-    x < dt^2 Q / (1 - a dt) or outside the safe set; every other family is unchanged."""
+    -dt Q / a < x < dt^2 Q / (1 - a dt) around their boundary; every other family is unchanged."""
+    hit = 0  # seeds with a CM row in the layer
     for seed in range(20):
-        ex, off = team(seed, 2 + seed % 5, all_families=True), None
+        ex = team(seed, 2 + seed % 5, all_families=True)
         off = team(seed, 2 + seed % 5, all_families=True, sampled="off")
         rng = np.random.default_rng(seed)
         p = np.array(ex.start, float) + rng.normal(0, 0.7, size=(ex.n, 2))
@@ -219,11 +221,13 @@ def test_tightening_is_only_where_the_hold_can_break_a_row():
         cm = re.family == bar.CM
         if s.alpha <= rate:
             np.testing.assert_array_equal(re.b[~cm], ro.b[~cm])
-        layer = (s.max_speed**2 * 8 / rate**2) / (1 - min(s.alpha, rate) / rate)
+        a, q = min(s.alpha, rate), 8 * s.max_speed**2
         x = re.h - s.margin
-        same = cm & (x >= layer * (1 + 1e-9))
+        same = cm & ((x >= q / rate**2 / (1 - a / rate) * (1 + 1e-9)) | (x <= -q / rate / a))
+        hit += int((cm & ~same).any())
         np.testing.assert_allclose(re.b[same], ro.b[same], rtol=1e-12, atol=1e-12)
         assert (re.b[cm] <= ro.b[cm] + 1e-12).all()  # the tightening only ever tightens
+    assert hit
 
 
 # ------------------------------------------------------------------ off is today's rows
