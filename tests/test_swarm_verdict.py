@@ -189,3 +189,12 @@ def test_truth_check_without_a_nonce_still_checks_order(scn):
     m = msgpack.unpackb(truth(scn, 5, 5, nonce="anything"))
     assert tc.check(m, time.time(), None) is None
     assert tc.check(m, time.time(), None) == "sequence regress"
+
+
+def test_the_swarm_summary_reports_a_human_who_left():
+    from cbfmix.swarm import format_swarm
+
+    base = {"processes": {"router": 1, "agent": [2]}, "steps": 10}
+    assert "left" not in format_swarm({**base, "human": {"left": False}})
+    out = format_swarm({**base, "human": {"left": True, "left_after_s": 1.25, "last_t": 1.2}})
+    assert "human operator left after 1.2 s (last command at t = 1.20 s); not a failure" in out
