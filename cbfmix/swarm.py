@@ -862,6 +862,16 @@ def format_swarm(s: dict) -> str:
             " machine is too slow for\n        this many message rounds per tick: fewer"
             " --iterations or more cores help\n        (README, 'Swarm scale')"
         )
+    hu = s.get("human") or {}
+    if hu.get("left"):
+        after = hu.get("left_after_s")
+        when = f" after {after:.1f} s" if after is not None else ""
+        last = hu.get("last_t")
+        lines.append(
+            f"  human operator left{when} (last command at t = "
+            f"{'n/a' if last is None else f'{last:.2f} s'}); not a failure: its input decays"
+            " to zero and the robot holds formation"
+        )
     if s.get("failure"):
         lines.append(f"  FAILURE: {s['failure']['message']}")
     return "\n".join(lines)
