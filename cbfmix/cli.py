@@ -1,4 +1,7 @@
-"""The ``cbfmix`` command: one subcommand per job (check, simulate, plot, and the processes)."""
+"""The ``cbfmix`` command: one subcommand per job (check, simulate, plot, and the processes).
+
+The help text is plain text (``DESCRIPTION``, ``EPILOG``): argparse prints it as it is.
+"""
 
 from __future__ import annotations
 
