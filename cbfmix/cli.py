@@ -99,7 +99,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_plot(args: argparse.Namespace) -> int:
     from cbfmix.plot import plot_record
 
-    paths = plot_record(args.record, out=args.out)
+    paths = plot_record(args.record, out=args.out, fmt=args.format)
     for p in paths:
         print(p)
     return EXIT_OK
@@ -208,6 +208,12 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         help="a record directory (simulate --record DIR or swarm --record DIR)",
     )
     p.add_argument("--out", type=Path, default=None, help="default: the record directory")
+    p.add_argument(
+        "--format",
+        choices=("png", "pdf", "svg"),
+        default="png",
+        help="file format of the figures (pdf and svg are vector graphics, for papers)",
+    )
     p.set_defaults(func=_cmd_plot)
 
     p = sub.add_parser(
