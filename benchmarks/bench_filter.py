@@ -1,7 +1,9 @@
 """Benchmark of the centralized safety filter: step time (build + solve) p50/p99 per case.
 
-    python benchmarks/bench_filter.py             # full run, prints one markdown table
-    python benchmarks/bench_filter.py --quick     # smoke run (few states, one repeat)
+    python benchmarks/bench_filter.py                      # both tables (formations, crowded)
+    python benchmarks/bench_filter.py --family formations  # the formation table only
+    python benchmarks/bench_filter.py --family crowded     # the crowded table only
+    python benchmarks/bench_filter.py --quick              # smoke run (few states, one repeat)
 
 Cases (every state set is seeded, so runs are comparable):
 
@@ -9,10 +11,30 @@ Cases (every state set is seeded, so runs are comparable):
 - ``tree21``: the 21-robot tree (K21 formation, E21 edges, as s13b_k21_tree.yaml) with
   CM 2, OA 1.1, arena +-15, max_speed 2, a human on robot 21 driving a rectangle; states
   along a closed-loop run from a shrunken, jittered formation;
-- ``grid100`` / ``grid1000``: a 4-neighbour grid (degree <= 4), CM + OA on the edges, arena,
-  max_speed; jittered formations with u_ref = nominal + a random push;
+- ``grid100`` / ``grid1000`` / ``grid10000``: a 4-neighbour grid (degree <= 4), CM + OA on the
+  edges, arena, max_speed; jittered formations with u_ref = nominal + a random push;
 - ``allpairs50`` / ``allpairs100`` / ``allpairs1000``: OA between all pairs, robots on a
   jittered grid, references pointing at the centre at full speed, max_speed set.
+
+Crowded family (``--family crowded``; ``crowded5`` ... ``crowded1000``), the case a safety
+filter exists for: N = 5, 21, 50, 100, 200, 1000 robots thrown like darts (every pair at least
+1.02 r apart) into a box of side 1.5 r sqrt(N), r = 0.5 m, a collision row for every pair,
+alpha = 1, max_speed 0.5 m/s, references uniform in +-1.5 max_speed and clipped to the speed
+box (a third of the coordinates lie exactly on a face). Every state is independent (no warm
+start from the previous tick). Each state is solved by the filter and by an exact dense
+active-set QP on every row (``daqp``, all rows, no pruning, primal tolerance 1e-12), timed
+in turns in the same run (build plus solve for both), so the ratio is immune to the machine's
+load drifting between cases. Reported: p50/p90 of both, the ratio of the p50s, max
+abs(u - u_exact), the worst row violation, and a least-squares fit of log(p50) against log(N).
+At N = 1000 the dense QP needs 8 GB (499,500 rows x 2000 columns) and is not run; accuracy
+there is measured against the filter's other back end (``sparse=True``: sparse PIQP on the
+whole working set, then the KKT polish). At every N the first three states also get a
+solver-independent KKT bound on max abs(u - u*) (NNLS multipliers on the active rows and faces
+of each component; see ``kkt_bound``; loose at rounding level, ~1e-8 to 1e-7).
+
+Why the filter has two solvers (see ``cbfmix/core/centralized.py``): daqp (dense, exact active
+set, no interior-point overhead) for small teams and small components, PIQP (sparse) for big
+components such as the degree-4 grid's; PIQP answers are polished on their active set.
 
 For k5 and tree21 the same QP (all rows, box bounds) is also solved the way the thesis code
 does it: ``scipy.optimize.minimize`` with a callable objective, no gradient and a
@@ -171,6 +193,58 @@ def allpairs_scenario(n: int) -> Scenario:
     )
 
 
+CROWDED_R, CROWDED_VMAX, CROWDED_GAP = 0.5, 0.5, 1.02  # [m], [m/s], min pair distance / r
+CROWDED_SIZES = (5, 21, 50, 100, 200, 1000)
+EXACT_MAX_ROBOTS = 200  # the dense all-rows QP of N = 1000 would need 8 GB
+
+
+def crowded_scenario(n: int) -> Scenario:
+    """All-pairs collision avoidance only (no arena, no edges), alpha 1, the speed box."""
+    pts = [[CROWDED_GAP * CROWDED_R * k, 0.0] for k in range(n)]  # placeholder start
+    return parse_scenario(
+        {
+            "name": f"bench_crowded{n}",
+            "robots": {"start": pts},
+            "formation": {"shape": pts, "edges": []},
+            "safety": {
+                "alpha": 1.0,
+                "collision": {"radius": CROWDED_R, "pairs": "all"},
+                "max_speed": CROWDED_VMAX,
+            },
+            "control": {"rate_hz": 50},
+            "sim": {"rate_hz": 50, "duration_s": 1},
+        },
+        source=f"bench:crowded{n}",
+    )
+
+
+def dart_positions(n: int, rng: np.random.Generator) -> np.ndarray:
+    """n points uniform in a box of side 1.5 r sqrt(n), each at least 1.02 r from the others
+    (a candidate too close to an accepted point is thrown again)."""
+    side = 1.5 * CROWDED_R * np.sqrt(n)
+    d2 = (CROWDED_GAP * CROWDED_R) ** 2
+    p = np.empty((n, 2))
+    k = 0
+    while k < n:
+        c = rng.uniform(0.0, side, 2)
+        if k == 0 or ((p[:k] - c) ** 2).sum(axis=1).min() >= d2:
+            p[k] = c
+            k += 1
+    return p
+
+
+def crowded_states(n: int, count: int, seed: int) -> StateSet:
+    """Independent crowded states; references uniform in +-1.5 vmax, clipped to the box."""
+    rng = np.random.default_rng(seed)
+    out = StateSet([], [], [])
+    v = CROWDED_VMAX
+    for _ in range(count):
+        out.p.append(dart_positions(n, rng))
+        out.extra_p.append(None)
+        out.u_ref.append(rng.uniform(-1.5 * v, 1.5 * v, (n, 2)).clip(-v, v))
+    return out
+
+
 # --------------------------------------------------------------------------- states
 
 
@@ -267,8 +341,12 @@ def slsqp_step(builder: RowBuilder, weights: np.ndarray, vmax: float | None, p, 
     return res.x.reshape(n, 2)
 
 
-def exact_step(builder: RowBuilder, weights: np.ndarray, vmax: float | None, p, extra_p, u_ref):
-    """The exact QP solution (daqp, an active-set solver) over all rows; None if unavailable."""
+def exact_step(
+    builder: RowBuilder, weights: np.ndarray, vmax: float | None, p, extra_p, u_ref, **settings
+):
+    """The exact QP solution (daqp, an active-set solver) over all rows; None if unavailable.
+
+    ``settings`` go to ``daqp.solve`` (the crowded family uses ``primal_tol=1e-12``)."""
     try:
         import daqp
     except ImportError:  # pragma: no cover - daqp is a dev dependency
@@ -285,10 +363,59 @@ def exact_step(builder: RowBuilder, weights: np.ndarray, vmax: float | None, p, 
         bl = np.concatenate([np.full(2 * n, -vmax), -rows.b])
     else:
         bu, bl = big, -rows.b
-    x, _, flag, _ = daqp.solve(H, f, A, bu, bl)
+    x, _, flag, _ = daqp.solve(H, f, A, bu, bl, **settings)
     if flag < 1:
         return None
     return np.asarray(x).reshape(n, 2)
+
+
+def kkt_bound(builder: RowBuilder, weights: np.ndarray, vmax: float, p, u, u_ref, tol=1e-9):
+    """A bound on max abs(u - u*) from u alone, independent of any QP solver.
+
+    For a feasible u, nonnegative multipliers lam of the rows and box faces within ``tol`` of
+    active (slacks eps), fitted to the cost gradient by NNLS, leave a residual g, and
+    |u - u*| <= (|g| + sqrt(|g|^2 + 4 mu lam.eps)) / (2 mu) with mu = 2 min w (the cost's
+    strong convexity). The fit separates into the components of the active rows' robot graph
+    (the cost is separable), which keeps it small at N = 1000. The bound is loose at rounding
+    level: slacks of 1e-16 alone allow ~1e-8.
+    """
+    import scipy.sparse as sp
+    from scipy.optimize import nnls
+    from scipy.sparse.csgraph import connected_components
+
+    rows = builder.build_active(p, None)
+    n = builder.n
+    lhs = rows.lhs(u)
+    act = lhs <= tol
+    two = act & (rows.j >= 0)
+    g = sp.coo_matrix((np.ones(int(two.sum())), (rows.i[two], rows.j[two])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    x = u.reshape(-1)
+    w2 = np.repeat(weights, 2)
+    grad = 2.0 * w2 * (x - np.asarray(u_ref, dtype=float).reshape(-1))
+    res2 = lam_eps = 0.0
+    A_act = rows.take(act.nonzero()[0])
+    rlab = lab[A_act.i]
+    for q in np.unique(lab):
+        robots = (lab == q).nonzero()[0]
+        cols = np.stack([2 * robots, 2 * robots + 1], axis=1).reshape(-1)
+        sel = (rlab == q).nonzero()[0]
+        sub = A_act.take(sel)
+        M = sub.dense_A(n)[:, cols].T  # (vars, rows)
+        xq = x[cols]
+        up, lo = xq >= vmax - tol, xq <= -vmax + tol
+        eye = np.eye(len(cols))
+        M = np.hstack([M, -eye[:, up], eye[:, lo]])
+        eps = np.concatenate([lhs[act][sel], vmax - xq[up], xq[lo] + vmax])
+        if M.shape[1]:
+            lam, r = nnls(M, grad[cols])
+        else:
+            lam, r = np.zeros(0), float(np.linalg.norm(grad[cols]))
+        res2 += r * r
+        lam_eps += float(lam @ np.maximum(eps, 0.0))
+    mu = 2.0 * float(np.min(weights))
+    res = np.sqrt(res2)
+    return (res + np.sqrt(res * res + 4.0 * mu * lam_eps)) / (2.0 * mu)
 
 
 # --------------------------------------------------------------------------- runner
@@ -365,6 +492,7 @@ def cases(quick: bool, filter_cls) -> list[CaseSpec]:
         CaseSpec("tree21", 21, tree21, ("auto", "sparse"), slsqp=True),
         CaseSpec("grid100", 100, grid(100, jit), ("auto", "dense", "sparse")),
         CaseSpec("grid1000", 1000, grid(1000, big), ("auto", "sparse"), exact_check=False),
+        CaseSpec("grid10000", 10000, grid(10000, 4 if quick else 12), ("auto",), exact_check=False),
         CaseSpec("allpairs50", 50, allpairs(50, jit), ("auto", "dense", "sparse")),
         CaseSpec("allpairs100", 100, allpairs(100, jit), ("auto", "dense", "sparse")),
         CaseSpec("allpairs1000", 1000, allpairs(1000, big), ("auto", "sparse"), exact_check=False),
@@ -455,6 +583,151 @@ def run_case(
     return out
 
 
+@dataclass
+class CrowdedResult:
+    n: int
+    states: int
+    rows_total: int
+    rows_pruned_mean: float
+    qp_rows_mean: float
+    rounds_mean: float
+    p50_us: float
+    p90_us: float
+    exact_p50_us: float | None
+    exact_p90_us: float | None
+    ratio: float | None  # filter p50 / exact p50, same run
+    max_du: float  # max abs(u - u_exact) (N <= EXACT_MAX_ROBOTS), else vs sparse PIQP + polish
+    du_kind: str  # "exact" or "PIQP+polish"
+    kkt_bound: float  # max over the first kkt_states states of the solver-independent bound
+    worst_violation: float  # max over states of -min(A u + b), 0 when every row holds
+    nonzero_status: int
+
+
+def crowded_counts(quick: bool) -> dict[int, int]:
+    """States per N (the exact dense QP takes ~2 s a state at N = 200)."""
+    if quick:
+        return {5: 20, 21: 10, 50: 6, 100: 4, 200: 2, 1000: 2}
+    return {5: 300, 21: 200, 50: 100, 100: 50, 200: 12, 1000: 12}
+
+
+def run_crowded(
+    n: int, count: int, *, repeats: int = 3, filter_cls=None, kkt_states: int = 3
+) -> CrowdedResult:
+    """The filter and the exact dense QP on the same states, timed in turns (filter first on
+    even states, the exact QP first on odd ones); the filter repeats each state ``repeats``
+    times (the exact QP once at N >= 100, where it is slow)."""
+    filter_cls = filter_cls or load_filter_cls("cbfmix.core.centralized")
+    sc = crowded_scenario(n)
+    states = crowded_states(n, count, seed=1000 + n)
+    builder = RowBuilder(sc)
+    weights = sc.weights()
+    vmax = float(sc.safety.max_speed)
+    filt = filter_cls(sc)
+    exact = n <= EXACT_MAX_ROBOTS
+    ex_rep = repeats if n < 100 else 1
+    for k in range(min(3, len(states))):  # warm-up (imports, first solver set-up)
+        filt.step(states.p[k], None, states.u_ref[k])
+        if exact and n < 100:
+            exact_step(builder, weights, vmax, states.p[k], None, states.u_ref[k], **EXACT_TOL)
+    tf, te, du, viol, pruned, qp, rounds, nonzero, kkt = [], [], [], [], [], [], [], 0, []
+    other = None if exact else filter_cls(sc, sparse=True)
+
+    def run_filter(p, ur):
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = filt.step(p, None, ur)
+            tf.append(time.perf_counter() - t0)
+        return res
+
+    def run_exact(p, ur):
+        x = None
+        for _ in range(ex_rep):
+            t0 = time.perf_counter()
+            x = exact_step(builder, weights, vmax, p, None, ur, **EXACT_TOL)
+            te.append(time.perf_counter() - t0)
+        return x
+
+    for k in range(len(states)):
+        p, ur = states.p[k], states.u_ref[k]
+        if k % 2 == 0 or not exact:
+            res = run_filter(p, ur)
+            x = run_exact(p, ur) if exact else None
+        else:
+            x = run_exact(p, ur)
+            res = run_filter(p, ur)
+        nonzero += int(np.count_nonzero(res.status))
+        pruned.append(len(res.rows))
+        qp.append(res.info.get("qp_rows", 0))
+        rounds.append(res.info.get("rounds", 0))
+        lhs = builder.build_active(p, None).lhs(res.u)  # pruned rows hold for any u in the box
+        viol.append(max(0.0, -float(lhs.min(initial=0.0))))
+        viol.append(max(0.0, float(np.abs(res.u).max()) - vmax))
+        if exact:
+            if x is None:
+                raise RuntimeError(f"crowded{n}: the exact QP failed on state {k}")
+            du.append(float(np.abs(res.u - x).max()))
+        elif k < kkt_states:  # N = 1000: against the other back end (sparse PIQP, polished)
+            du.append(float(np.abs(res.u - other.step(p, None, ur).u).max()))
+        if k < kkt_states:
+            kkt.append(kkt_bound(builder, weights, vmax, p, res.u, ur))
+    tf = np.array(tf) * 1e6
+    te = np.array(te) * 1e6 if te else None
+    p50 = float(np.percentile(tf, 50))
+    e50 = None if te is None else float(np.percentile(te, 50))
+    return CrowdedResult(
+        n=n, states=len(states), rows_total=builder.m, rows_pruned_mean=float(np.mean(pruned)),
+        qp_rows_mean=float(np.mean(qp)), rounds_mean=float(np.mean(rounds)),
+        p50_us=p50, p90_us=float(np.percentile(tf, 90)),
+        exact_p50_us=e50, exact_p90_us=None if te is None else float(np.percentile(te, 90)),
+        ratio=None if e50 is None else p50 / e50, max_du=max(du),
+        du_kind="exact" if exact else "PIQP+polish", kkt_bound=max(kkt), worst_violation=max(viol),
+        nonzero_status=nonzero,
+    )  # fmt: skip
+
+
+EXACT_TOL = {"primal_tol": 1e-12}
+
+
+def loglog_fit(ns, ts) -> float:
+    """Slope k of the least-squares fit log t = a + k log N."""
+    return float(np.polyfit(np.log(np.asarray(ns, float)), np.log(np.asarray(ts, float)), 1)[0])
+
+
+def crowded_table(results: list[CrowdedResult]) -> list[str]:
+    head = (
+        "| N | rows (all pairs) | after pruning (mean) | in the last QP (mean) | rounds (mean) "
+        "| cbfmix p50 [us] | cbfmix p90 [us] | exact dense p50 [us] | exact dense p90 [us] "
+        "| cbfmix / exact (p50) | max abs(u - u_exact) | KKT bound | worst row violation "
+        "| status != 0 |"
+    )
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in results:
+        du = f"{r.max_du:.1e}" + (f" (vs {r.du_kind})" if r.du_kind != "exact" else "")
+        lines.append(
+            f"| {r.n} | {r.rows_total} | {r.rows_pruned_mean:.0f} | {r.qp_rows_mean:.0f} "
+            f"| {r.rounds_mean:.2f} | {r.p50_us:.0f} | {r.p90_us:.0f} | {fmt(r.exact_p50_us)} "
+            f"| {fmt(r.exact_p90_us)} | {fmt(r.ratio, '.3f')} | {du} | {r.kkt_bound:.0e} "
+            f"| {r.worst_violation:.1e} | {r.nonzero_status} |"
+        )
+    ours = [(r.n, r.p50_us) for r in results]
+    theirs = [(r.n, r.exact_p50_us) for r in results if r.exact_p50_us is not None]
+    lines.append("")
+    fit = []
+    if len(ours) >= 2:
+        fit.append(
+            f"cbfmix p50 ~ N^{loglog_fit(*zip(*ours, strict=True)):.2f} "
+            f"(N = {ours[0][0]}..{ours[-1][0]})"
+        )
+    if len(theirs) >= 2:
+        fit.append(
+            f"exact dense p50 ~ N^{loglog_fit(*zip(*theirs, strict=True)):.2f} "
+            f"(N = {theirs[0][0]}..{theirs[-1][0]})"
+        )
+    if fit:
+        lines.append("Log-log fit of cost against N: " + "; ".join(fit) + ".")
+    return lines
+
+
 def _spread(total: int, count: int) -> np.ndarray:
     if total <= count:
         return np.arange(total)
@@ -501,7 +774,7 @@ def fmt(x, spec: str = ".0f") -> str:
 def table(results: list[Result]) -> list[str]:
     head = (
         "| case | N | back end | rows total | after pruning (mean / max) | in the QP (mean) "
-        "| p50 [us] | p99 [us] | mean [us] | PIQP iters | status != 0 | max abs(u - u_exact) "
+        "| p50 [us] | p99 [us] | mean [us] | solver iters | status != 0 | max abs(u - u_exact) "
         "| SLSQP p50 [us] | SLSQP / PIQP p50 (mean) | max abs(u_slsqp - u) |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
@@ -532,8 +805,18 @@ def main(argv: list[str] | None = None) -> int:
         "--impl", default="cbfmix.core.centralized",
         help="module to import CentralizedFilter from (to compare against another copy)",
     )  # fmt: skip
+    ap.add_argument(
+        "--family", choices=("all", "formations", "crowded"), default="all",
+        help="which table: the formation cases, the crowded all-pairs family, or both",
+    )  # fmt: skip
+    ap.add_argument(
+        "--sizes", nargs="*", type=int, default=None,
+        help=f"crowded family: only these N (of {' '.join(map(str, CROWDED_SIZES))})",
+    )  # fmt: skip
     ap.add_argument("--json", metavar="FILE", help="also write the raw results to FILE (JSON)")
     args = ap.parse_args(argv)
+    if args.sizes and set(args.sizes) - set(CROWDED_SIZES):
+        ap.error(f"--sizes: N must be among {' '.join(map(str, CROWDED_SIZES))}")
     repeats = args.repeats if args.repeats is not None else (1 if args.quick else 3)
     filter_cls = load_filter_cls(args.impl)
     specs = cases(args.quick, filter_cls)
@@ -549,14 +832,30 @@ def main(argv: list[str] | None = None) -> int:
     print(f"- filter: {args.impl}.CentralizedFilter; repeats: {repeats}")
     print()
     results: list[Result] = []
-    for spec in specs:
-        print(f"running {spec.name} ...", file=sys.stderr, flush=True)
-        results += run_case(
-            spec, repeats=repeats, filter_cls=filter_cls,
-            slsqp_states=60 if args.quick else 300, exact_states=20 if args.quick else 100,
-        )  # fmt: skip
-    for line in table(results):
-        print(line)
+    crowded: list[CrowdedResult] = []
+    if args.family in ("all", "formations"):
+        for spec in specs:
+            print(f"running {spec.name} ...", file=sys.stderr, flush=True)
+            results += run_case(
+                spec, repeats=repeats, filter_cls=filter_cls,
+                slsqp_states=60 if args.quick else 300, exact_states=20 if args.quick else 100,
+            )  # fmt: skip
+        print("## Formations")
+        print()
+        for line in table(results):
+            print(line)
+        print()
+    if args.family in ("all", "crowded"):
+        counts = crowded_counts(args.quick)
+        for n in args.sizes or CROWDED_SIZES:
+            print(f"running crowded{n} ...", file=sys.stderr, flush=True)
+            crowded.append(run_crowded(n, counts[n], repeats=repeats, filter_cls=filter_cls))
+        print("## Crowded all-pairs teams (filter and exact dense QP timed in turns)")
+        print()
+        print(f"- load average at the end: {', '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        print()
+        for line in crowded_table(crowded):
+            print(line)
     if args.json:
         import dataclasses
         import json
@@ -564,6 +863,7 @@ def main(argv: list[str] | None = None) -> int:
         raw = {
             "machine": machine_info(), "impl": args.impl, "quick": args.quick,
             "repeats": repeats, "results": [dataclasses.asdict(r) for r in results],
+            "crowded": [dataclasses.asdict(r) for r in crowded],
         }  # fmt: skip
         with open(args.json, "w") as fh:
             json.dump(raw, fh, indent=1)

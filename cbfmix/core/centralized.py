@@ -101,6 +101,7 @@ POLISH_ACTIVE = 1e-6  # polish: rows with A x + b below this, box faces closer t
 POLISH_DUAL_TOL = 1e-9  # polish: multipliers above -this count as nonnegative
 MAX_ROUNDS = 25  # working-set rounds before the full row set is solved at once
 ADD_TOL = 1e-10  # a row outside the working set violated by more than this joins it
+NEAR_TOL = 1e-2  # ... and, when one does, so do the rows with A u + b below this
 BINDING_TOL = 1e-7  # rows with A u + b below this at the solution seed the next working set
 
 
@@ -336,9 +337,9 @@ class CentralizedFilter:
                     lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL:
                     break
-                new = lhs < -ADD_TOL
-                new &= ~work
-                if not new.any():
+                new = lhs < NEAR_TOL  # the violated rows, and the nearly violated ones, which
+                new &= ~work  # the next solution tends to violate (fewer rounds; still exact)
+                if not (new & (lhs < -ADD_TOL)).any():
                     break  # only working-set rows below -ADD_TOL: judged by the check below
                 work = work | new
                 fresh = new
