@@ -43,9 +43,10 @@ from cbfmix.agent.node import (
     AgentNode,
 )
 
-from cbfmix import signals, transport
+from cbfmix import cliargs, signals, transport
+from cbfmix.core.distributed.registry import MAX_ITERATIONS, names
 from cbfmix.protocol import Keys
-from cbfmix.scenario import load_scenario
+from cbfmix.scenario import MAX_ROBOTS, load_scenario
 
 IDLE_WAIT = 0.1  # [s] the timer thread re-checks the stop flag at least this often
 QUEUE_MAX = 100_000  # inbox capacity; when full, Zenoh's receive thread waits (nothing is lost)
@@ -54,17 +55,21 @@ QUEUE_MAX = 100_000  # inbox capacity; when full, Zenoh's receive thread waits (
 # costs about 80 us more (measured: the loop woke 210 us p50 after its deadline without this)
 WAKE_EARLY = 0.00015  # [s]
 PR_SET_TIMERSLACK = 29
-METHOD_CHOICES = ("half", "consensus", "dual", "admm")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path)
     p.add_argument(
-        "--id", type=int, required=True, dest="robot", metavar="I", help="robot number, 1..N"
+        "--id",
+        type=cliargs.count(1, MAX_ROBOTS),
+        required=True,
+        dest="robot",
+        metavar="I",
+        help="robot number, 1..N",
     )
     p.add_argument(
         "--method",
-        choices=METHOD_CHOICES,
+        choices=names(),
         default=None,
         help="distributed method (default: the scenario's if distributed, else admm)",
     )
@@ -77,11 +82,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " with --iterations, else pipelined)",
     )
     p.add_argument(
-        "--iterations", type=int, default=None, help="dual/admm, lockstep: rounds per tick (K)"
+        "--iterations",
+        type=cliargs.count(1, MAX_ITERATIONS),
+        default=None,
+        help="dual/admm, lockstep: rounds per tick (K)",
     )
     p.add_argument(
         "--round-timeout",
-        type=float,
+        type=cliargs.seconds(60.0, zero=True),
         default=None,
         metavar="S",
         help="[s] slot per solver step; step s is due s slots after the rounds start "
@@ -89,7 +97,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--pose-timeout",
-        type=float,
+        type=cliargs.seconds(60.0),
         default=DEFAULT_POSE_TIMEOUT,
         metavar="S",
         help=f"[s] own pose older than this (clock stamp - pose stamp) means stop "
@@ -97,14 +105,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--state-timeout",
-        type=float,
+        type=cliargs.seconds(60.0, zero=True),
         default=None,
         metavar="S",
         help="[s] wait for the neighbours' states of a tick (default: 25%% of a period)",
     )
     p.add_argument(
         "--human-timeout",
-        type=float,
+        type=cliargs.seconds(3600.0),
         default=DEFAULT_HUMAN_TIMEOUT,
         metavar="S",
         help=f"[s] an older human command counts as zero (default {DEFAULT_HUMAN_TIMEOUT})",
@@ -119,7 +127,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " logging to Rerun; the launcher computes them from the simulator's truth)",
     )
     p.add_argument(
-        "--rerun-hz", type=float, default=10.0, metavar="HZ",
+        "--rerun-hz", type=cliargs.rate(), default=10.0, metavar="HZ",
         help="with --rerun: at most this many tick reports per second (default 10)",
     )  # fmt: skip
     transport.add_common_arguments(p)

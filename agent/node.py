@@ -128,24 +128,18 @@ class AgentNode:
         clock: Callable[[], float] = time.perf_counter,
         **options: object,
     ):
-        from cbfmix.team import (
-            SOLVERS,
-            _load_methods,
-            build_pipelined,
-            build_solver,
-            resolve_schedule,
-        )
+        from cbfmix.core.distributed import registry
+        from cbfmix.team import plan_for
 
         if not 1 <= robot <= scenario.n:
             raise CbfmixError(
                 f"--id {robot}: scenario {scenario.name!r} has robots 1..{scenario.n}"
             )
         method = method or default_method(scenario)
-        _load_methods()
-        if method not in SOLVERS:
+        if method not in registry.METHODS:
             raise CbfmixError(
                 f"agent: unknown distributed method {method!r} "
-                f"(available: {', '.join(sorted(SOLVERS))})"
+                f"(available: {', '.join(registry.METHODS)})"
             )
         self.scenario = scenario
         self.rid = int(robot)
@@ -154,28 +148,17 @@ class AgentNode:
         self.keys = keys or Keys()
         self.valid_ids = range(1, scenario.n + 1)
         self.period = 1.0 / float(scenario.control.rate_hz)
-        # solver options exactly as DistributedController builds them
-        opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
-        asked = iterations if iterations is not None else opts.get("iterations")
-        self.schedule = resolve_schedule(scenario, method, schedule, iterations=asked)
-        self.pipelined = self.schedule == "pipelined"
-        self.iterations = int(iterations if iterations is not None else opts.pop("iterations", 10))
-        opts.pop("iterations", None)
-        opts.pop("tol", None)  # a global residual test needs the whole team: not in an agent
-        if self.iterations < 0:
-            raise CbfmixError(f"agent: --iterations must be >= 0, got {self.iterations}")
-        self.view = robot_view(scenario, self.i, **opts)
-        if self.pipelined:
-            self.iterations = 1
-            self.solver = build_pipelined(scenario, method, self.view, opts)
-            self.plan = ["step"]
-        else:
-            self.solver = build_solver(scenario, method, self.view, opts)
-            phases = int(getattr(self.solver, "phases", 0))
-            closings = int(getattr(self.solver, "closings", 1))
-            self.plan = (["round"] * (phases * self.iterations) if phases else []) + (
-                ["closing"] * closings + ["finish"]
-            )
+        # the same tick plan as DistributedController's; a residual tolerance needs the whole
+        # team's residuals, so an agent ignores it (its K bounds the rounds)
+        options.pop("tol", None)
+        plan = plan_for(scenario, method, schedule=schedule, iterations=iterations, **options)
+        self.tick_plan = plan
+        self.schedule = plan.schedule
+        self.pipelined = plan.pipelined
+        self.iterations = plan.iterations
+        self.view = robot_view(scenario, self.i)
+        self.solver = plan.build(self.view)
+        self.plan = plan.calls(self.solver)
         self._expected_fn = getattr(self.solver, "expected_senders", None)
         # a solver that declares it handles a missing coupling neighbour conservatively itself
         # gets the observation without it; every other one makes the robot stop (DEGRADED)

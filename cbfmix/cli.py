@@ -10,6 +10,8 @@ import json
 import sys
 from pathlib import Path
 
+from cbfmix import cliargs
+from cbfmix.core.distributed.registry import MAX_ITERATIONS
 from cbfmix.errors import CbfmixError, UsageError
 from cbfmix.scenario import METHODS, SCHEDULES, ScenarioError, load_scenario
 
@@ -150,8 +152,10 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     )
     p.add_argument("scenario", type=Path, metavar="SCENARIO", help="a scenario YAML file")
     p.add_argument("--method", choices=METHODS, default=None, help="default: the scenario's")
-    p.add_argument("--duration", type=float, default=None, help="[s], default: sim.duration_s")
-    p.add_argument("--seed", type=int, default=None, help="default: sim.seed")
+    p.add_argument(
+        "--duration", type=cliargs.seconds(), default=None, help="[s], default: sim.duration_s"
+    )
+    p.add_argument("--seed", type=cliargs.seed, default=None, help="default: sim.seed")
     p.add_argument(
         "--record", type=Path, default=None, help="write summary.json and trace.npz here"
     )
@@ -165,13 +169,13 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--iterations",
-        type=int,
+        type=cliargs.count(1, MAX_ITERATIONS),
         default=None,
         help="dual/admm, lockstep schedule: rounds per tick at most (K)",
     )
     p.add_argument(
         "--tol",
-        type=float,
+        type=cliargs.positive,
         default=None,
         help="dual/admm: end a tick's rounds once the largest residual is below EPS",
     )
@@ -184,10 +188,16 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         help="also solve the centralized QP at every state (not applied) and record the gap",
     )
     p.add_argument(
-        "--drop", type=float, default=0.0, help="bus: probability a solver message is lost"
+        "--drop",
+        type=cliargs.probability,
+        default=0.0,
+        help="bus: probability a solver message is lost",
     )
     p.add_argument(
-        "--delay", type=float, default=0.0, help="bus: probability a message is one round late"
+        "--delay",
+        type=cliargs.probability,
+        default=0.0,
+        help="bus: probability a message is one round late",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.add_argument("--json", action="store_true", help="with --quiet: print the summary as JSON")
@@ -282,9 +292,6 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     selected = next((a for a in argv if not a.startswith("-")), None)
     args = build_parser(selected).parse_args(argv)
-    if getattr(args, "duration", None) is not None and args.duration <= 0:
-        print("cbfmix: --duration must be > 0", file=sys.stderr)
-        return EXIT_USAGE
     try:
         return int(args.func(args))
     except ScenarioError as exc:

@@ -85,7 +85,8 @@ from cbfmix.protocol import Keys, ProtocolError, decode, encode
 from cbfmix.scenario import load_scenario
 
 EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, EXIT_PROCESS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-METHODS = ("half", "consensus", "dual", "admm")
+from cbfmix import cliargs
+from cbfmix.core.distributed.registry import MAX_ITERATIONS, names
 DEFAULT_STARTUP_TIMEOUT = 90.0  # [s] wall: 50 agents importing numpy/scipy/piqp on 2 cores
 ROUTER_TIMEOUT = 30.0  # [s] wall: the router alone (it imports little)
 TERM_GRACE = 1.2  # [s] SIGTERM -> SIGKILL; with the router's own 0.5 s the total stays < 2 s
@@ -146,7 +147,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path)
     p.add_argument(
         "--method",
-        choices=METHODS,
+        choices=names(),
         default=None,
         help="distributed method of the agents (default: the scenario's if distributed, else admm)",
     )
@@ -158,10 +159,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " per tick); default: the scenario's, else lockstep with --iterations, else pipelined",
     )
     p.add_argument(
-        "--iterations", type=int, default=None, help="dual/admm, lockstep: rounds per tick (K)"
+        "--iterations",
+        type=cliargs.count(1, MAX_ITERATIONS),
+        default=None,
+        help="dual/admm, lockstep: rounds per tick (K)",
     )
     p.add_argument(
-        "--duration", type=float, default=None, help="[s] sim time (default sim.duration_s)"
+        "--duration",
+        type=cliargs.seconds(),
+        default=None,
+        help="[s] sim time (default sim.duration_s)",
     )
     p.add_argument(
         "--record",
@@ -175,7 +182,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--rerun-hz",
-        type=float,
+        type=cliargs.rate(),
         default=DEFAULT_HZ,
         metavar="HZ",
         help=f"world-view frames per second of wall time (default {DEFAULT_HZ:g})",
@@ -183,7 +190,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recording-id", default=None, help="Rerun recording id (default: a new one)")
     p.add_argument(
         "--zenoh-port",
-        type=int,
+        type=cliargs.count(1, 65535),
         default=None,
         metavar="P",
         help="router port on 127.0.0.1 (default: a free port)",
@@ -206,7 +213,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--startup-timeout",
-        type=float,
+        type=cliargs.seconds(3600.0, zero=True),
         default=DEFAULT_STARTUP_TIMEOUT,
         metavar="S",
         help=f"[s] wall for the processes to come up once the router listens"
@@ -214,21 +221,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--round-timeout",
-        type=float,
+        type=cliargs.seconds(3600.0),
         default=None,
         metavar="S",
         help="passed to every agent (solver step slot)",
     )
     p.add_argument(
         "--state-timeout",
-        type=float,
+        type=cliargs.seconds(60.0, zero=True),
         default=None,
         metavar="S",
         help="passed to every agent (neighbours' state wait)",
     )
     p.add_argument(
         "--cmd-timeout",
-        type=float,
+        type=cliargs.seconds(60.0, zero=True),
         default=None,
         metavar="S",
         help="[s] wall: the simulator stops a robot whose latest command is older"
@@ -236,7 +243,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--after-failure",
-        type=float,
+        type=cliargs.seconds(60.0),
         default=0.0,
         metavar="S",
         help="[s] wall: keep the others running (and recording) this long after a"
@@ -945,15 +952,13 @@ class Launcher:
         self.ticks = int(round(duration * self.scn.control.rate_hz))
         self.end_step = self.ticks * self.scn.substeps  # the run ends once truth reaches it
         self.duration = duration
-        from cbfmix.team import resolve_schedule
+        from cbfmix.team import plan_for
 
-        asked = args.iterations if args.iterations is not None else None
-        asked = asked if asked is not None else self.scn.control.options.get("iterations")
-        # the agents resolve it the same way; it is passed explicitly all the same
-        self.schedule = resolve_schedule(self.scn, self.method, args.schedule, iterations=asked)
-        self.iterations = None  # K as the agents use it (dual/admm, lockstep only)
-        if self.method in ("dual", "admm") and self.schedule == "lockstep":
-            self.iterations = int(asked if asked is not None else 10)
+        # the agents resolve the same plan from the same scenario; it is passed explicitly
+        plan = plan_for(self.scn, self.method, schedule=args.schedule, iterations=args.iterations)
+        self.schedule = plan.schedule
+        # K as the agents use it (lockstep methods with rounds only)
+        self.iterations = plan.iterations if (not plan.pipelined and plan.spec.rounds) else None
         period = 1.0 / self.scn.control.rate_hz
         self.cmd_timeout = float(
             args.cmd_timeout if args.cmd_timeout is not None else CMD_TIMEOUT_PERIODS * period
@@ -1057,12 +1062,9 @@ class Launcher:
         if not hasattr(self, "_nbrs"):
             from cbfmix.core.distributed.view import robot_view
 
-            opts = dict(self.scn.control.options)
-            opts.pop("iterations", None)
-            opts.pop("tol", None)
             self._nbrs = {}
             for r in range(self.scn.n):  # the agent's own peers (AgentNode.peers)
-                v = robot_view(self.scn, r, **opts)
+                v = robot_view(self.scn, r)
                 ids = set(v.neighbours) | set(v.formation_neighbours)
                 self._nbrs[r + 1] = {j + 1 for j in ids}
         return self._nbrs[i]

@@ -9,31 +9,46 @@ through :class:`~cbfmix.bus.InMemoryBus` round by round.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 
 import numpy as np
 
 from cbfmix.bus import InMemoryBus
 from cbfmix.core.centralized import CentralizedFilter
-from cbfmix.core.distributed.half import HalfSolver
+from cbfmix.core.distributed import registry
+from cbfmix.core.distributed.registry import TickPlan
 from cbfmix.core.distributed.view import Observation, robot_view
 from cbfmix.errors import CbfmixError, UsageError
-from cbfmix.scenario import SCHEDULES, Scenario, ScenarioError
-
-SOLVERS: dict[str, Callable[..., object]] = {"half": HalfSolver}
+from cbfmix.scenario import Scenario
 
 
-def register(name: str, factory: Callable[..., object]) -> None:
-    SOLVERS[name] = factory
-
-
-def build_solver(scenario: Scenario, method: str, view, opts: dict):
-    """One robot's solver; a bad method parameter (from the scenario's ``control`` section or
-    its ``options``) is a scenario error that names the file and the parameter."""
+def plan_for(
+    scenario: Scenario, method: str, *, schedule: str | None = None, iterations: object = None,
+    tol: object = None, **options: object,
+) -> TickPlan:  # fmt: skip
+    """The run's tick plan (:func:`cbfmix.core.distributed.registry.resolve`) from the
+    scenario's ``control`` section and the command line's overrides; a combination that
+    cannot run or a bad option is a usage error (exit 2) that names it."""
     try:
-        return SOLVERS[method](view, **opts)
-    except (ValueError, TypeError) as exc:
-        raise ScenarioError(scenario.source, [("control", f"{method}: {exc}")]) from None
+        return registry.resolve(
+            method,
+            scenario_schedule=scenario.control.schedule,
+            scenario_options=scenario.control.options,
+            schedule=schedule,
+            iterations=iterations,
+            tol=tol,
+            **options,
+        )
+    except registry.OptionError as exc:
+        raise UsageError(f"{method} option {exc}") from None
+    except registry.UsageConflict as exc:
+        raise UsageError(str(exc)) from None
+
+
+def resolve_schedule(
+    scenario: Scenario, method: str, requested: str | None = None, *, iterations: object = None
+) -> str:
+    """The schedule :func:`plan_for` picks (the rule is in ``registry.resolve``)."""
+    return plan_for(scenario, method, schedule=requested, iterations=iterations).schedule
 
 
 class DistributedController:
@@ -53,27 +68,20 @@ class DistributedController:
         schedule: str | None = None,
         **options: object,
     ):
-        _load_methods()
-        if method not in SOLVERS:
+        if method not in registry.METHODS:
             raise CbfmixError(
-                f"unknown distributed method {method!r} (available: {', '.join(sorted(SOLVERS))})"
+                f"unknown distributed method {method!r} (available: {', '.join(registry.METHODS)})"
             )
         self.scenario = scenario
         self.name = method
-        opts = {**scenario.control.options, **{k: v for k, v in options.items() if v is not None}}
-        rounds = (iterations, opts.get("iterations"), tol, opts.get("tol"))
-        asked = next((v for v in rounds if v is not None), None)
-        self.schedule = resolve_schedule(scenario, method, schedule, iterations=asked)
-        self.iterations = int(iterations if iterations is not None else opts.pop("iterations", 10))
-        opts.pop("iterations", None)
-        self.tol = tol if tol is not None else opts.pop("tol", None)
-        opts.pop("tol", None)
-        self.views = [robot_view(scenario, i, **opts) for i in range(scenario.n)]
-        if self.schedule == "pipelined":
-            self.iterations = 1
-            self.solvers = [build_pipelined(scenario, method, v, opts) for v in self.views]
-        else:
-            self.solvers = [build_solver(scenario, method, v, opts) for v in self.views]
+        self.plan = plan_for(
+            scenario, method, schedule=schedule, iterations=iterations, tol=tol, **options
+        )
+        self.schedule = self.plan.schedule
+        self.iterations = self.plan.iterations
+        self.tol = self.plan.tol
+        self.views = [robot_view(scenario, i) for i in range(scenario.n)]
+        self.solvers = [self.plan.build(v) for v in self.views]
         seed = scenario.sim.seed if bus_seed is None else bus_seed
         self.bus = InMemoryBus(scenario.n, drop=drop, delay=delay, seed=seed)
         self._inbox: list[list] = [[] for _ in range(scenario.n)]  # pipelined: for the next tick
@@ -156,106 +164,23 @@ class DistributedController:
             return out
 
         outs = each(lambda i, s: s.begin(obs[i]))
-        phases = getattr(self.solvers[0], "phases", 0)
-        done = 0
-        if phases:
-            for _ in range(self.iterations):
-                for _ in range(phases):
-                    inb = bus.deliver([m for o in outs for m in o])
-                    outs = each(lambda i, s, inb=inb: s.round(inb[i]))
-                done += 1
-                if self.tol is not None and max(s.residual() for s in self.solvers) < self.tol:
-                    break
-        for _ in range(int(getattr(self.solvers[0], "closings", 1))):
+        calls = self.plan.calls(self.solvers[0])
+        phases = max(int(getattr(self.solvers[0], "phases", 0)), 1)
+        rounds = calls.count("round")
+        for r in range(rounds):
             inb = bus.deliver([m for o in outs for m in o])
-            outs = each(lambda i, s, inb=inb: s.closing(inb[i]))
-        inb = bus.deliver([m for o in outs for m in o])
-        res = each(lambda i, s, inb=inb: s.finish(inb[i]))
+            outs = each(lambda i, s, inb=inb: s.round(inb[i]))
+            # the team-wide residual test (in-process only: it needs every robot's residual)
+            if self.tol is not None and (r + 1) % phases == 0 and r + 1 < rounds:
+                if max(s.residual() for s in self.solvers) < self.tol:
+                    break
+        res = []
+        for call in calls[rounds:]:
+            inb = bus.deliver([m for o in outs for m in o])
+            if call == "finish":
+                res = each(lambda i, s, inb=inb: s.finish(inb[i]))
+            else:
+                outs = each(lambda i, s, inb=inb: s.closing(inb[i]))
         wall = time.perf_counter() - t0
         u, status, solve, extras = self._output(res, compute, p, extra_p, u_ref)
         return TickOutput(u, status, solve if n else wall, extras)
-
-
-PIPELINED: dict[str, Callable[..., object]] = {}
-# methods whose pipelined form is the default (all of them; tests/core/test_pipelined.py runs
-# each certified one on every shipped scenario and lists the known failures)
-PIPELINED_BY_DEFAULT = ("half", "consensus", "dual", "admm")
-
-
-def resolve_schedule(
-    scenario: Scenario, method: str, requested: str | None = None, *, iterations: object = None
-) -> str:
-    """The one rule for a distributed method's schedule: the request (``--schedule``), else
-    the scenario's ``control.schedule``, else lockstep when K iterations were asked for (they
-    are the lockstep schedule's rounds per tick), else pipelined for the methods in
-    ``PIPELINED_BY_DEFAULT``, else lockstep."""
-    _load_methods()
-    schedule = requested or scenario.control.schedule
-    if schedule is not None and schedule not in SCHEDULES:
-        raise UsageError(f"unknown schedule {schedule!r} (available: {', '.join(SCHEDULES)})")
-    if schedule is None:
-        by_default = method in PIPELINED_BY_DEFAULT and iterations is None
-        schedule = "pipelined" if by_default else "lockstep"
-    if schedule == "pipelined":
-        if method not in PIPELINED:
-            raise UsageError(
-                f"method {method!r} has no pipelined schedule (pipelined: "
-                f"{', '.join(sorted(PIPELINED))}); use --schedule lockstep"
-            )
-        if iterations is not None:
-            raise UsageError(
-                "--iterations/--tol (control.iterations, control.tol) bound the lockstep"
-                " schedule's rounds per tick; the pipelined schedule runs one iteration per"
-                " tick (use --schedule lockstep)"
-            )
-    return schedule
-
-
-class RoundFree:
-    """A method without solver messages (half) on the pipelined schedule: begin, then finish."""
-
-    schedule = "pipelined"
-
-    def __init__(self, solver):
-        self.solver = solver
-
-    def step(self, obs, inbox):
-        self.solver.begin(obs)
-        return self.solver.finish([]), []
-
-
-def build_pipelined(scenario: Scenario, method: str, view, opts: dict):
-    """One robot's solver on the pipelined schedule (a scenario error for a bad parameter)."""
-    try:
-        return PIPELINED[method](view, **opts)
-    except (ValueError, TypeError) as exc:
-        raise ScenarioError(scenario.source, [("control", f"{method}: {exc}")]) from None
-
-
-def _load_methods() -> None:
-    """Register the iterative methods (imported lazily: each lives in its own module)."""
-    import importlib
-
-    for name, mod, cls in (
-        ("consensus", "cbfmix.core.distributed.consensus", "ConsensusSolver"),
-        ("dual", "cbfmix.core.distributed.dual", "DualSolver"),
-        ("admm", "cbfmix.core.distributed.admm", "AdmmSolver"),
-    ):
-        if name in SOLVERS:
-            continue
-        try:
-            module = importlib.import_module(mod)
-        except ModuleNotFoundError as exc:
-            if exc.name != mod:
-                raise
-            continue
-        SOLVERS[name] = getattr(module, cls)
-    if not PIPELINED:
-        from cbfmix.core.distributed.pipelined import PipelinedAdmm
-
-        PIPELINED["half"] = lambda view, **o: RoundFree(HalfSolver(view, **o))
-        PIPELINED["admm"] = PipelinedAdmm
-        from cbfmix.core.distributed.pipelined_dual import PipelinedDual
-
-        PIPELINED["dual"] = PipelinedDual
-        PIPELINED["consensus"] = SOLVERS["consensus"]  # step(): one update per tick by nature

@@ -44,6 +44,7 @@ from pathlib import Path
 import numpy as np
 from cbfmix.sim.plant import Plant
 
+from cbfmix import cliargs
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
 from cbfmix.scenario import Scenario, load_scenario
 from cbfmix.signals import stop_on_signals
@@ -218,7 +219,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path)
     p.add_argument(
         "--cmd-timeout",
-        type=float,
+        type=cliargs.seconds(60.0),
         default=DEFAULT_CMD_TIMEOUT,
         metavar="S",
         help="a robot whose latest command is older than S seconds (wall) gets zero"
@@ -226,7 +227,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--cmd-max-age",
-        type=float,
+        type=cliargs.seconds(60.0),
         default=None,
         metavar="S",
         help="[s] source time: a command whose stamp is more than S from sim time is not"
@@ -239,12 +240,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--realtime-factor",
-        type=float,
+        type=cliargs.number(0.0, 1000.0, open_lo=True),
         default=1.0,
         metavar="F",
         help="sim seconds per wall second (default 1)",
     )
-    p.add_argument("--seed", type=int, default=None, help="actuator noise seed (default sim.seed)")
+    p.add_argument(
+        "--seed", type=cliargs.seed, default=None, help="actuator noise seed (default sim.seed)"
+    )
     p.add_argument(
         "--run-nonce",
         default="",
@@ -253,7 +256,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--duration",
-        type=float,
+        type=cliargs.seconds(),
         default=None,
         metavar="S",
         help="stop (exit 0) once sim time reaches S seconds (default: run until stopped)",

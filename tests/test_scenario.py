@@ -982,7 +982,7 @@ def test_duplicate_keys_are_rejected(tmp_path):
     replace the first."""
     text = BASE_YAML.replace(
         "  collision: {radius: 0.9, pairs: edges}\n",
-        "  collision: {radius: 0.9, pairs: edges}\n  collision: {radius: 0.1}\n",
+        "  collision: {radius: 0.9, pairs: edges}\n  collision: {radius: 0.5}\n",
     ).replace("control: {rate_hz: 50,", "control: {rate_hz: 50, rate_hz: 25,")
     p = write(tmp_path, text)
     with pytest.raises(ScenarioError) as info:

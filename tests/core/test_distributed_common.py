@@ -10,11 +10,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfmix.bus import InMemoryBus
-from cbfmix.core.distributed import budgets
+from cbfmix.core.distributed import budgets, registry
 from cbfmix.core.distributed.view import Message, robot_view
 from cbfmix.core.rows import RowBuilder
 from cbfmix.scenario import Scenario, load_scenario, parse_scenario
-from cbfmix.team import SOLVERS, DistributedController
+from cbfmix.team import DistributedController
 from tests.helpers import random_team
 
 K5 = Path(__file__).resolve().parents[2] / "config" / "scenarios" / "k5_huil.yaml"
@@ -152,7 +152,7 @@ def test_a_solver_is_a_function_of_its_view_observation_and_inbox(method):
         outs.append(out)
         p = p + out.u / 50
     for i in (0, 1, 4):
-        solo = SOLVERS[method](robot_view(scn, i, **{}), **{})
+        solo = registry.spec(method).solver_class("lockstep")(robot_view(scn, i))
         for k, (obs, rounds) in enumerate(logs):
             solo.begin(obs[i])
             nc = int(getattr(solo, "closings", 1))

@@ -1,7 +1,7 @@
 """Edge dual ascent on the pipelined schedule: closed loop on shipped scenarios, convergence to
 the centralized QP at a frozen state, and malformed messages.
 
-The method is registered here (``team.PIPELINED``) in case cbfmix.team does not list it yet.
+
 Bounds are the measured values (8 s runs, gap after the first second) with margin.
 """
 
@@ -20,17 +20,12 @@ from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.distributed.pipelined_dual import PipelinedDual
 from cbfmix.core.distributed.view import Message, Observation, robot_view
 from cbfmix.core.mixer import Mixer
+from cbfmix.errors import UsageError
 from cbfmix.scenario import load_scenario
 from cbfmix.simulate import simulate
 
 SCENARIOS = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 RATE = 50  # control ticks per second of the shipped scenarios
-
-
-@pytest.fixture(autouse=True)
-def _registered():
-    team._load_methods()
-    team.PIPELINED.setdefault("dual", PipelinedDual)
 
 
 def _scenario(name: str):
@@ -158,4 +153,5 @@ def test_malformed_messages_are_ignored(msgs):
 def test_bad_options_name_the_option(opts, name):
     with pytest.raises(ValueError, match=name):
         PipelinedDual(VIEWS[0], **opts)
-    PipelinedDual(VIEWS[0], unknown_option=3)  # ignored, as the other methods do
+    with pytest.raises(UsageError, match="unknown_option"):  # the registry refuses junk
+        team.plan_for(SC, "dual", unknown_option=3)

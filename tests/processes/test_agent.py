@@ -24,19 +24,19 @@ import numpy as np
 import pytest
 from cbfmix.agent.node import SKIP_ROUND, AgentNode
 
+from cbfmix.core.distributed import registry
 from cbfmix.core.distributed.view import Observation
 from cbfmix.core.status import Status
 from cbfmix.errors import CbfmixError
 from cbfmix.protocol import Keys, decode, encode
 from cbfmix.scenario import load_scenario, parse_scenario
-from cbfmix.team import SOLVERS, DistributedController, _load_methods
+from cbfmix.team import DistributedController
 
 ROOT = Path(__file__).resolve().parents[2]
 K5 = ROOT / "config" / "scenarios" / "k5_huil.yaml"
 KEYS = Keys()
 RATE = 50.0
-_load_methods()
-METHODS = [m for m in ("half", "dual", "admm", "consensus") if m in SOLVERS]
+METHODS = list(registry.names())
 ITER = 3
 
 
@@ -558,7 +558,9 @@ class _Broken:
 def test_node_a_misbehaving_solver_stops_the_robot_for_the_tick_and_the_node_goes_on(
     k5, monkeypatch, how
 ):
-    monkeypatch.setitem(SOLVERS, "broken", type("B", (_Broken,), {"how": how}))
+    broken = type("B", (_Broken,), {"how": how})
+    spec = registry.MethodSpec("broken", "misbehaves", registry.NoOptions, broken, rounds=False)
+    monkeypatch.setitem(registry.METHODS, "broken", spec)
     node = AgentNode(k5, 2, method="broken")
     for k in range(2):
         p = team_positions(k5, k)

@@ -66,6 +66,19 @@ class HalfSolver:
         return LocalResult(sol.u, u_ref=u_ref, u_nom=u_nom, status=sol.status)
 
 
+class RoundFree:
+    """Half on the pipelined schedule: no solver messages, so one step is begin then finish."""
+
+    schedule = "pipelined"
+
+    def __init__(self, view: RobotView, **options: object):
+        self.solver = HalfSolver(view, **options)
+
+    def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
+        self.solver.begin(obs)
+        return self.solver.finish([]), []
+
+
 def robust_half_command(
     view: RobotView,
     obs: Observation,
