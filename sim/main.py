@@ -219,7 +219,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path)
     p.add_argument(
         "--cmd-timeout",
-        type=cliargs.seconds(60.0),
+        type=cliargs.seconds(3600.0),
         default=DEFAULT_CMD_TIMEOUT,
         metavar="S",
         help="a robot whose latest command is older than S seconds (wall) gets zero"
@@ -227,7 +227,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--cmd-max-age",
-        type=cliargs.seconds(60.0),
+        type=cliargs.seconds(1e6),
         default=None,
         metavar="S",
         help="[s] source time: a command whose stamp is more than S from sim time is not"
