@@ -2,8 +2,8 @@
 
 Writes a new certificate authority and one identity (certificate and private key) per process
 of the lab: the router, the launcher, the simulator, the mocap bridge, the operator and one
-agent per robot, each in ``DIR/<role>/`` (``ca.pem``, ``cert.pem``, ``key.pem`` with mode
-0600; the router's directory also holds ``acl.json``, the access policy for these robots).
+agent per robot, each in ``DIR/<role>/`` (``ca.pem``, ``cert.pem``, ``key.pem`` and
+``acl.json``, the access policy for these robots that every process enforces; mode 0600).
 Copy ``DIR/<role>`` to the machine that runs that process and start it with
 ``--security DIR/<role>`` (or ``--security DIR`` on a machine that holds the whole set). The
 CA's private key is not kept: to rotate identities, create a new set and replace every

@@ -92,10 +92,10 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.zenoh_config is not None:
         listen = configured_endpoints(conf)
-    from cbfmix.security import SecurityError, secure_router
+    from cbfmix.security import SecurityError, mode_line, secure_router
 
     try:
-        listen = secure_router(conf, args, listen)
+        listen, identity = secure_router(conf, args, listen)
     except SecurityError as exc:
         print(f"cbfmix router: {exc}", file=sys.stderr)
         return 2
@@ -108,7 +108,11 @@ def run(args: argparse.Namespace) -> int:
         ):
             token = session.liveliness().declare_token(Keys(args.namespace).alive("router", 0))
             actual = listening_on(session) or listen
-            print(f"cbfmix router: listening on {', '.join(actual)}", file=sys.stderr, flush=True)
+            print(
+                f"cbfmix router: listening on {', '.join(actual)}; {mode_line(identity)}",
+                file=sys.stderr,
+                flush=True,
+            )
             try:
                 while not stop.wait(0.5):
                     pass

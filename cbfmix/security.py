@@ -2,20 +2,28 @@
 
 Every process of a secured run holds one *identity*: an X.509 certificate whose common name is
 its role (``agent-3``, ``sim``, ``mocap``, ``operator``, ``launcher``, ``router``), signed by
-the run's (or the lab's) certificate authority, with its private key. Links are ``tls/``
-endpoints with mutual TLS: each end proves it holds a key the CA certified, so a session
-without such an identity cannot open a link at all, and a client also checks that the router
-it reached is the run's router. The router then filters every message by the certified common
-name of the link it came on or goes to (Zenoh's ``access_control``, default deny): agent i may
-publish only ``robot/i/cmd`` and ``agent/i/**`` and declare only its own liveliness token, the
-simulator only ``sim/truth``, and so on (:func:`grants`). Only the router enforces the policy,
-so a secured run puts every process behind it (client mode): a direct peer link would bypass it.
+the run's (or the lab's) certificate authority, with its private key. Every link is a ``tls/``
+endpoint with mutual TLS (``transport/link/protocols`` allows nothing else): each end proves it
+holds a key the CA certified, so a session without such an identity cannot open a link at all,
+and a process that connects checks it reached the run's router or peer, not an impostor.
+
+Every process (the router and each peer alike) then filters the messages on its own links by
+the certified common name of the other end (Zenoh's ``access_control``, default deny; the same
+policy, ``acl.json``, beside every identity): agent i may publish only ``robot/i/cmd`` and
+``agent/i/**`` and declare only its own liveliness token, the simulator only ``sim/truth``, and
+so on (:func:`grants`). A message is checked where it is received (``ingress``) and where it is
+sent (``egress``: a process sends a subscriber only what that subscriber is granted), so a
+direct peer link (the swarm's default neighbours mode) is checked by the receiving process like
+a link to the router; a compromised process that enforces nothing can still only send what its
+receivers accept from its identity. Messages the router forwards arrive with the router's
+identity, which is granted everything: the router checked them against their sender's grant.
 
 Why mutual TLS and not user/password: a password is a shared secret the verifying side must
-hold (the router's dictionary holds every process's password), a client cannot check that its
-router is genuine, and peers would need each other's passwords; with certificates each machine
-holds only its own private key and the CA certificate (public). The cost per message is
-measured in ``benchmarks/bench_transport_floor.py`` (secured and unsecured side by side).
+hold (the router's dictionary holds every process's password, and peers checking each other
+would need each other's), and a client cannot check that its router is genuine; with
+certificates each machine holds only its own private key and the CA certificate (public). The
+cost per message is measured in ``benchmarks/bench_transport_floor.py`` (secured and unsecured
+side by side).
 
 Layouts:
 
@@ -23,7 +31,7 @@ Layouts:
   process into a private temporary directory (mode 0700, files 0600); the CA's private key is
   never written; the directory is removed when the run ends (:class:`RunSecrets`).
 - a lab (``cbfmix identities DIR``): ``DIR/<role>/`` holds ``ca.pem``, ``cert.pem``,
-  ``key.pem`` (and, for the router, ``acl.json``: the policy for the lab's robots); each
+  ``key.pem`` and ``acl.json`` (the policy for the lab's robots, not secret); each
   machine gets only its own ``DIR/<role>`` directory. ``--security PATH`` takes either that
   directory or the lab directory itself (the process then uses ``PATH/<its role>``).
 """
@@ -55,6 +63,7 @@ MODULE_ROLES = {
     "cbfmix.operator.main": "operator",
     "cbfmix.router": "router",
     "cbfmix.driver": "driver",  # the lab's ROS 2 command output (grants: see docs/lab.md)
+    "cbfmix.monitor": "monitor",  # a lab run's observer (subscribes only)
     "cbfmix.swarm": "launcher",
 }
 
@@ -103,7 +112,7 @@ def create_identities(
     (host names or IP addresses: a client checks the router's name against them) and is
     valid for both ends of a link. The CA's private key exists only in memory here: adding an
     identity later means creating a new set (see docs/security.md, rotation). ``acl`` (the
-    router's policy) is written to ``router/acl.json``.
+    run's policy) is written beside every identity (``<role>/acl.json``).
     """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
@@ -188,7 +197,7 @@ def create_identities(
                 serialization.NoEncryption(),
             ),
         )
-        if role == "router" and acl is not None:
+        if acl is not None:  # every process enforces it on its own links
             _write_private(d / ACL_FILE, (json.dumps(acl, indent=1) + "\n").encode())
     return root
 
@@ -336,23 +345,35 @@ def grants(roles: list[str], keys: Keys) -> dict[str, Grant]:
                 subscribe=(f"{k.ns}/**",),
                 watch=(f"{k.ns}/alive/**",),
             )
-        # the router's own session is local to it: the policy does not apply to it
+        elif role == "router":
+            # the router forwards the others' messages (checked against their own grants when
+            # they reached it), so the peers that link to it accept from it what they accept
+            # from anyone; its identity is as powerful as the CA (docs/security.md)
+            every = (f"{k.ns}/**",)
+            alive = (f"{k.ns}/alive/**",)
+            out[role] = Grant(publish=every, subscribe=every, tokens=alive, watch=alive)
     return out
 
 
 def acl_config(roles: list[str], keys: Keys) -> dict:
     """Zenoh's ``access_control`` section for the router: default deny, one subject per role
-    (the certificate's common name) and the rules of :func:`grants`.
+    (the certificate's common name) and the rules of :func:`grants`."""
+    return acl_from_grants(grants(roles, keys), keys.ns)
+
+
+def acl_from_grants(granted: dict[str, Grant], namespace: str) -> dict:
+    """The ``access_control`` section for any grants (roles are certificates' common names).
 
     At the router, ``ingress`` is what a session sends (puts, declarations) and ``egress`` what
     it is sent: a publisher's puts are checked on ingress, a subscriber's deliveries on egress.
-    Every authenticated session may be told of any subscription of the run (its publishers'
-    matching status needs it; it carries no data).
+    Every authenticated session may be told of any subscription (and liveliness subscription
+    or query) of the run: its publishers' matching status needs it, and a peer's own interests
+    must reach the router; a declaration carries no data.
     """
     rules: list[dict] = []
     subjects: list[dict] = []
     policies: list[dict] = []
-    everything = [f"{keys.ns}/**"]
+    everything = [f"{namespace}/**"]
 
     def rule(rid: str, flows, messages, key_exprs) -> str:
         rules.append(
@@ -366,8 +387,13 @@ def acl_config(roles: list[str], keys: Keys) -> dict:
         )
         return rid
 
-    learn = rule("learn subscriptions", ["egress"], ["declare_subscriber"], everything)
-    for role, g in grants(roles, keys).items():
+    learn = rule(
+        "learn interests",
+        ["egress"],
+        ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+        everything,
+    )
+    for role, g in granted.items():
         ids = [learn]
         if g.publish:
             ids.append(rule(f"{role} publishes", ["ingress"], ["put", "delete"], g.publish))
@@ -375,7 +401,9 @@ def acl_config(roles: list[str], keys: Keys) -> dict:
             ids.append(rule(f"{role} subscribes", ["ingress"], ["declare_subscriber"], g.subscribe))
             ids.append(rule(f"{role} receives", ["egress"], ["put", "delete"], g.subscribe))
         if g.tokens:
-            ids.append(rule(f"{role} is alive", ["ingress"], ["liveliness_token"], g.tokens))
+            ids.append(
+                rule(f"{role} is alive", ["ingress"], ["liveliness_token", "reply"], g.tokens)
+            )
         if g.watch:
             ids.append(
                 rule(
@@ -436,24 +464,22 @@ def role_of(args) -> str:
         return agent_role(rid if rid is not None else args.id)
     if module in MODULE_ROLES:
         return MODULE_ROLES[module]
-    raise SecurityError(f"no identity role for {module!r}")
+    raise SecurityError(f"--security: {module} has no identity role yet (run it with --insecure)")
+
+
+def mode_line(identity: Identity | None) -> str:
+    """Which mode a process runs in, for its start-up line (nothing secret in it)."""
+    if identity is None:
+        return (
+            "INSECURE: unauthenticated Zenoh links, no access control; anyone who reaches its"
+            " endpoints can publish on any key (use --security DIR)"
+        )
+    return f"secured: mutual TLS as {identity.role!r} (CA {identity.ca})"
 
 
 def announce(name: str, identity: Identity | None) -> None:
-    """The start-up line that says which mode the process runs in (nothing secret in it)."""
-    if identity is None:
-        print(
-            f"{name}: INSECURE: unauthenticated Zenoh links, no access control; anyone who"
-            " reaches its endpoints can publish on any key (use --security DIR)",
-            file=sys.stderr,
-            flush=True,
-        )
-    else:
-        print(
-            f"{name}: secured: mutual TLS as {identity.role!r} (CA {identity.ca})",
-            file=sys.stderr,
-            flush=True,
-        )
+    """The start-up line that says which mode the process runs in."""
+    print(f"{name}: {mode_line(identity)}", file=sys.stderr, flush=True)
 
 
 def add_security_arguments(p, *, default_secure: bool = False) -> None:
@@ -476,65 +502,82 @@ def add_security_arguments(p, *, default_secure: bool = False) -> None:
 
 
 DEFAULT_TLS_HUB = "tls/127.0.0.1:7447"
+DEFAULT_TLS_ANY = "tls/127.0.0.1:0"  # a peer's own listener: an ephemeral port
 
 
-def secure_session(conf, args, *, name: str | None = None):
-    """The security hook of :func:`cbfmix.transport.session_config`: with ``--security`` the
-    process becomes a mutual-TLS client of the router (no listener of its own: a direct link
-    would bypass the router's access control; default router ``tls/127.0.0.1:7447``), else it
-    stays as it was and says loudly that it is insecure. Prints the mode line; returns conf."""
-    path = getattr(args, "security", None)
-    role = role_of(args)
-    label = name or f"cbfmix {role}"
-    if path is None:
-        announce(label, None)
-        return conf
-    ident = load_identity(path, role)
-    if getattr(args, "zenoh_config", None) is not None:
-        connect = json.loads(conf.get_json("connect/endpoints") or "[]")
-        if isinstance(connect, dict):
-            connect = connect.get("client", [])
-    else:
-        connect = args.connect or [DEFAULT_TLS_HUB]
-    connect = require_tls(connect, "--connect")
-    if not connect:
-        raise SecurityError("--security: no router endpoint to connect to (--connect tls/...)")
-    conf.insert_json5("mode", '"client"')
-    conf.insert_json5("connect/endpoints", json.dumps(connect))
-    conf.insert_json5("listen/endpoints", "[]")
-    conf.insert_json5("scouting/gossip/enabled", "false")
-    if getattr(args, "zenoh_config", None) is None and not getattr(args, "no_lowlatency", False):
-        conf.insert_json5("transport/unicast/lowlatency", "true")  # as the router's link end
-        conf.insert_json5("transport/unicast/qos/enabled", "false")
-    apply(conf, ident)
-    announce(label, ident)
-    return conf
-
-
-def secure_router(conf, args, listen: list[str]) -> list[str]:
-    """The router's side of :func:`secure_session`: with ``--security`` its identity, tls/
-    listen endpoints only (default ``tls/127.0.0.1:7447``) and the access-control policy from
-    ``acl.json`` beside its identity (written by ``cbfmix identities`` or the launcher).
-    Returns the listen endpoints; prints the mode line."""
-    path = getattr(args, "security", None)
-    if path is None:
-        announce("cbfmix router", None)
-        return listen
-    ident = load_identity(path, "router")
+def load_policy(ident: Identity) -> dict:
+    """The run's access policy beside an identity (``acl.json``): default deny, or an error."""
     if not ident.acl.is_file():
-        raise SecurityError(f"--security: {ident.acl} is missing (the router's access policy)")
+        raise SecurityError(f"--security: {ident.acl} is missing (the run's access policy)")
     try:
         acl = json.loads(ident.acl.read_text())
     except (OSError, ValueError) as exc:
         raise SecurityError(f"--security: cannot read {ident.acl}: {exc}") from exc
-    if not isinstance(acl, dict) or acl.get("default_permission") != "deny":
-        raise SecurityError(f"--security: {ident.acl} is not a default-deny access policy")
-    if getattr(args, "zenoh_config", None) is None:
-        listen = require_tls(args.listen or [DEFAULT_TLS_HUB], "--listen")
-        conf.insert_json5("listen/endpoints", json.dumps(listen))
-        conf.insert_json5("connect/endpoints", json.dumps(require_tls(args.connect, "--connect")))
+    if (
+        not isinstance(acl, dict)
+        or acl.get("default_permission") != "deny"
+        or not acl.get("enabled")
+    ):
+        raise SecurityError(f"--security: {ident.acl} is not an enabled default-deny policy")
+    return acl
+
+
+def _endpoints(conf, field: str, mode: str) -> list[str]:
+    value = json.loads(conf.get_json(f"{field}/endpoints") or "[]")
+    if isinstance(value, dict):  # per-mode form: {router: [...], peer: [...], client: [...]}
+        value = value.get(mode, [])
+    return [str(e) for e in value or []]
+
+
+def _secure(conf, args, ident: Identity, *, default_connect, default_listen) -> list[str]:
+    """TLS endpoints only (explicit tcp/ ones are refused, the defaults become tls/), the
+    identity and the policy merged into conf; returns the listen endpoints."""
+    mode = json.loads(conf.get_json("mode"))
+    if getattr(args, "zenoh_config", None) is not None:
+        connect = require_tls(
+            _endpoints(conf, "connect", mode), "connect endpoint in --zenoh-config"
+        )
+        listen = require_tls(_endpoints(conf, "listen", mode), "listen endpoint in --zenoh-config")
     else:
-        require_tls(listen, "listen endpoint in --zenoh-config")
-    apply(conf, ident, acl=acl)
-    announce("cbfmix router", ident)
+        connect = require_tls(args.connect or default_connect, "--connect")
+        listen = [] if mode == "client" else require_tls(args.listen or default_listen, "--listen")
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+        if mode != "client":
+            conf.insert_json5("listen/endpoints", json.dumps(listen))
+    apply(conf, ident, acl=load_policy(ident))
     return listen
+
+
+def secure_session(conf, args, *, name: str | None = None):
+    """The security hook of :func:`cbfmix.transport.session_config`: with ``--security`` every
+    link of the process is mutual TLS as its role (default router ``tls/127.0.0.1:7447``, a
+    peer's own listener ``tls/127.0.0.1:0``) and the process enforces the run's policy on its
+    own links (so a direct peer link is checked by the receiving end like a link to the
+    router); without, it stays as it was and says loudly that it is insecure. Prints the mode
+    line; returns conf."""
+    path = getattr(args, "security", None)
+    if path is None:
+        try:
+            label = name or f"cbfmix {role_of(args)}"
+        except SecurityError:  # a command without a role of its own: its module's name
+            label = name or f"cbfmix {str(getattr(args, 'module', '')).rsplit('.', 1)[-1]}"
+        announce(label, None)
+        return conf
+    role = role_of(args)
+    label = name or f"cbfmix {role}"
+    ident = load_identity(path, role)
+    _secure(conf, args, ident, default_connect=[DEFAULT_TLS_HUB], default_listen=[DEFAULT_TLS_ANY])
+    announce(label, ident)
+    return conf
+
+
+def secure_router(conf, args, listen: list[str]) -> tuple[list[str], Identity | None]:
+    """The router's side of :func:`secure_session` (default listener ``tls/127.0.0.1:7447``).
+    Returns the listen endpoints and the identity (None: insecure); the router's "listening
+    on" line says the mode (:func:`mode_line`)."""
+    path = getattr(args, "security", None)
+    if path is None:
+        return listen, None
+    ident = load_identity(path, "router")
+    listen = _secure(conf, args, ident, default_connect=[], default_listen=[DEFAULT_TLS_HUB])
+    return listen, ident

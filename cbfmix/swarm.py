@@ -1,7 +1,7 @@
 """``cbfmix swarm SCENARIO``: the whole swarm on this machine as separate OS processes.
 
 Starts, each with :mod:`subprocess` (``python -m cbfmix ...``, its own process group, stdout
-and stderr into a log file, never a pipe), a router on ``tcp/127.0.0.1:P``, the simulator,
+and stderr into a log file, never a pipe), a router on ``tls/127.0.0.1:P``, the simulator,
 the operator (if the scenario has a human), one agent per robot and last the mocap bridge,
 all connecting to the router. By default (``--zenoh-mode neighbours``) each agent is a peer
 linked directly to its graph neighbours and the simulator, the mocap bridge (started last)
@@ -11,6 +11,11 @@ not peer to peer);
 ``client`` puts every process behind the router, ``peer`` meshes everything through gossip
 (clients get a generated JSON5 config: the processes have no mode flag). Every child gets
 the single-worker Zenoh runtime (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`).
+A run is secured by default (:mod:`cbfmix.security`, docs/security.md): a fresh CA and one
+identity per process in a private temporary directory (outside the logs and the record,
+removed at the end), every link mutual TLS, every process and the router enforcing the run's
+access policy on their own links; ``--security DIR`` uses a lab's identities instead, and
+``--insecure`` runs plain TCP without either (and says so).
 It opens its own Zenoh session first (as described), waits on
 liveliness tokens until every process has come up (the startup timeout names who is
 missing), waits for tick 0's commands (the mocap bridge is started last so that every agent
@@ -946,7 +951,8 @@ class Launcher:
         # secured (the default): mutual TLS through the router only (cbfmix.security)
         self.secured = not getattr(args, "insecure", False)
         self.secrets = None  # the run's identities (RunSecrets), made in run()
-        self.endpoint = f"{'tls' if self.secured else 'tcp'}/127.0.0.1:{self.port}"
+        self.scheme = "tls" if self.secured else "tcp"  # of every endpoint of the run
+        self.endpoint = f"{self.scheme}/127.0.0.1:{self.port}"
         self.recording_id = args.recording_id or f"cbfmix-{self.scn.name}-{uuid.uuid4().hex[:12]}"
         duration = args.duration if args.duration is not None else self.scn.sim.duration_s
         self.ticks = int(round(duration * self.scn.control.rate_hz))
@@ -990,15 +996,7 @@ class Launcher:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.zenoh_mode = args.zenoh_mode
         if self.zenoh_mode == "auto":
-            self.zenoh_mode = "client" if self.secured else "neighbours"
-        if self.secured and self.zenoh_mode != "client":
-            from cbfmix.errors import UsageError
-
-            raise UsageError(
-                f"swarm: --zenoh-mode {self.zenoh_mode} links processes directly, where the"
-                " router's access control cannot see them; a secured run is client mode"
-                " (or pass --insecure)"
-            )
+            self.zenoh_mode = "neighbours"
         self.zenoh_file = self._zenoh_config()
         self.agent_ports: dict[int, int] = {}  # neighbours mode: agent id -> listen port
         self.hub_ports: dict[str, int] = {}  # neighbours mode: sim, mocap -> listen port
@@ -1019,16 +1017,16 @@ class Launcher:
         url = self.server.grpc_url if self.server is not None else None
         out = [*self._parent(), "--connect", self.endpoint, *self._security_args()]
         if self.hub_ports and name != "operator":  # the launcher listens before any child
-            out += ["--connect", f"tcp/127.0.0.1:{self.hub_ports['launcher']}"]
+            out += ["--connect", f"{self.scheme}/127.0.0.1:{self.hub_ports['launcher']}"]
         if agent is not None and self.zenoh_mode == "neighbours":
             out += self._agent_links(agent)
         elif name in self.hub_ports:  # sim, mocap: a peer every agent links to
-            out += ["--listen", f"tcp/127.0.0.1:{self.hub_ports[name]}", "--no-gossip"]
+            out += ["--listen", f"{self.scheme}/127.0.0.1:{self.hub_ports[name]}", "--no-gossip"]
             if name == "mocap":  # started last: it links to the simulator (its truth source;
                 # the router does not forward peer to peer) and to every agent, all listening
-                out += ["--connect", f"tcp/127.0.0.1:{self.hub_ports['sim']}"]
+                out += ["--connect", f"{self.scheme}/127.0.0.1:{self.hub_ports['sim']}"]
                 for _, port in sorted(self.agent_ports.items()):
-                    out += ["--connect", f"tcp/127.0.0.1:{port}"]
+                    out += ["--connect", f"{self.scheme}/127.0.0.1:{port}"]
         elif self.zenoh_file is not None:
             out += ["--zenoh-config", str(self.zenoh_file)]
         out += [
@@ -1048,13 +1046,13 @@ class Launcher:
         The router does not forward between two peers (measured: a peer mocap bridge got no
         truth from a peer simulator through it), so every pair of peers that exchanges
         messages is linked directly; clients (operator, launcher) reach peers through it."""
-        out = ["--listen", f"tcp/127.0.0.1:{self.agent_ports[i]}", "--no-gossip"]
+        out = ["--listen", f"{self.scheme}/127.0.0.1:{self.agent_ports[i]}", "--no-gossip"]
         for j in sorted(self._graph_neighbours(i)):
             if j < i:
-                out += ["--connect", f"tcp/127.0.0.1:{self.agent_ports[j]}"]
+                out += ["--connect", f"{self.scheme}/127.0.0.1:{self.agent_ports[j]}"]
         # the commands go to the simulator (started before the agents) over a direct link;
         # the mocap bridge (started last) links to every agent itself
-        out += ["--connect", f"tcp/127.0.0.1:{self.hub_ports['sim']}"]
+        out += ["--connect", f"{self.scheme}/127.0.0.1:{self.hub_ports['sim']}"]
         return out
 
     def _graph_neighbours(self, i: int) -> set[int]:
@@ -1102,7 +1100,7 @@ class Launcher:
             what = f"the identities in {self.args.security}"
         self.launcher_identity = security.load_identity(self._security_dir(), "launcher")
         self.say(
-            f"secured: mutual TLS ({what}); the router denies whatever a role is not granted"
+            f"secured: mutual TLS ({what}); each process enforces the run's access policy"
         )
 
     def _remove_secrets(self) -> None:
@@ -1345,18 +1343,21 @@ class Launcher:
             self._start_router(env)
             if self.zenoh_mode == "neighbours":  # a peer the simulator, mocap, agents link to
                 conf = transport.make_config(
-                    listen=[f"tcp/127.0.0.1:{self.hub_ports['launcher']}"],
+                    listen=[f"{self.scheme}/127.0.0.1:{self.hub_ports['launcher']}"],
                     connect=[self.endpoint],
                     gossip=False,
                 )
             elif self.zenoh_mode == "client":
                 conf = transport.make_config(mode="client", connect=[self.endpoint])
             else:
-                conf = transport.make_config(listen=["tcp/127.0.0.1:0"], connect=[self.endpoint])
+                conf = transport.make_config(
+                    listen=[f"{self.scheme}/127.0.0.1:0"], connect=[self.endpoint]
+                )
             if self.secured:
                 from cbfmix import security
 
-                security.apply(conf, self.launcher_identity)
+                ident = self.launcher_identity
+                security.apply(conf, ident, acl=security.load_policy(ident))
             with transport.open_session(conf) as session:
                 col.subscribe(session)
                 ctl = session.declare_publisher(

@@ -46,7 +46,9 @@ def test_router_with_a_config_file_prints_the_file_endpoints_not_the_default(tmp
     try:
         line = _first_line(p)
         assert line.startswith("cbfmix router: listening on "), line
-        listed = line.split("listening on ", 1)[1].strip().split(", ")
+        where, mode = line.split("listening on ", 1)[1].split("; ", 1)
+        assert mode.startswith("INSECURE"), line  # no --security: it says so in the same line
+        listed = where.strip().split(", ")
         assert f"tcp/127.0.0.1:{port}" in listed
         assert "tcp/127.0.0.1:7447" not in listed
         # the port-0 endpoint is printed with the port it got, and a client reaches it there

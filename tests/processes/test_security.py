@@ -10,11 +10,15 @@ still on its way.
 from __future__ import annotations
 
 import json
+import os
+import re
 import select
+import signal
 import stat
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -126,6 +130,7 @@ def test_identities_are_private_files_one_directory_per_role(lab):
         for f in d.iterdir():
             assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
         assert security.common_name(d / "cert.pem") == role
+        assert security.load_policy(security.Identity(role, d))["default_permission"] == "deny"
     assert not list(lab.rglob("*ca*key*")), "the CA's private key must not be kept"
     acl = json.loads((lab / "router" / "acl.json").read_text())
     assert acl["default_permission"] == "deny"
@@ -218,13 +223,14 @@ def test_robot_2s_identity_publishes_only_within_its_grant(sessions):
     launcher.wait(K.state(2))
     s_sim.put(K.truth(), b"\x80")  # the simulator's own truth reaches the mocap bridge
     mocap.wait(K.truth())
+    launcher.wait(K.truth())
 
     assert sim.count(K.cmd(3)) == 0 and sim.count(K.control()) == 0
     assert mocap.count(K.truth()) == 1
     assert a3.count(K.clock()) == 0 and a3.count(K.control()) == 0
     assert a3.count(K.solver(3, 1)) == 0
-    for key in forbidden:
-        assert launcher.count(key) == 0, key
+    for key in forbidden:  # the launcher hears everything: only the simulator's truth
+        assert launcher.count(key) == (1 if key == K.truth() else 0), key
 
 
 def test_robot_2s_identity_cannot_declare_another_process_liveliness(sessions):
@@ -254,3 +260,95 @@ def test_robot_2s_identity_cannot_declare_another_process_liveliness(sessions):
         assert k not in live and (k, True) not in seen, k
     for t in [*fakes, own]:
         t.undeclare()
+
+
+# ------------------------------------------------------------------ direct peer links
+
+
+def test_a_direct_peer_link_is_checked_by_the_receiving_process(lab):
+    """Peers link directly (the swarm's neighbours mode): the receiving end enforces the
+    run's policy itself; an attacker's node enforcing nothing gains nothing by skipping the
+    router."""
+    port = free_port()
+    ident = security.load_identity(lab, "sim")
+    conf = make_config(mode="peer", listen=[f"tls/127.0.0.1:{port}"], gossip=False)
+    security.apply(conf, ident, acl=security.load_policy(ident))
+    opened = []
+    try:
+        sim = track(zenoh.open(conf))
+        opened.append(sim)
+        seen = Seen()
+        sim.declare_subscriber(K.cmd("*"), seen.handler())
+        sim.declare_subscriber(K.control(), seen.handler())
+        for plain in (f"tcp/127.0.0.1:{port}", f"tls/127.0.0.1:{port}"):
+            c = make_config(mode="client", connect=[plain])  # no identity at all
+            if plain.startswith("tls/"):
+                c.insert_json5("transport/link/tls/root_ca_certificate", json.dumps(str(ident.ca)))
+            with pytest.raises(zenoh.ZError):
+                track(zenoh.open(c))
+        # robot 2's identity, but a node that enforces no policy of its own
+        c = make_config(mode="peer", listen=[], connect=[f"tls/127.0.0.1:{port}"], gossip=False)
+        security.apply(c, security.load_identity(lab, "agent-2"))
+        attacker = track(zenoh.open(c))
+        opened.append(attacker)
+        assert wait_until(lambda: bool(attacker.info.peers_zid()))
+        cmd2 = attacker.declare_publisher(K.cmd(2))
+        assert wait_until(lambda: cmd2.matching_status.matching)
+        for _ in range(5):
+            attacker.put(K.cmd(3), b"\x80")
+            attacker.put(K.control(), b"\x80")
+        cmd2.put(b"\x80")
+        seen.wait(K.cmd(2))
+        assert seen.count(K.cmd(3)) == 0 and seen.count(K.control()) == 0
+    finally:
+        for s in opened:
+            close(s)
+
+
+# ------------------------------------------------------------------ a secured swarm run
+
+ROOT = Path(__file__).resolve().parents[2]
+SWARM_TIMEOUT = 180.0  # [s] wall: start-up on a loaded 2-core machine is the slow part
+
+
+def test_a_default_swarm_run_is_secured_safe_refuses_outsiders_and_leaves_no_secret(tmp_path):
+    logs = tmp_path / "logs"
+    err = tmp_path / "launcher.err"
+    cmd = [sys.executable, "-m", "cbfmix", "swarm", str(ROOT / "config/scenarios/k5_huil.yaml"),
+           "--duration", "3", "--log-dir", str(logs)]  # fmt: skip
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp_path), "XDG_DATA_HOME": str(tmp_path)}
+    with open(err, "wb") as e:
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=e, env=env,
+                             start_new_session=True)  # fmt: skip
+    try:
+        end = time.monotonic() + SWARM_TIMEOUT
+        while "running" not in err.read_text() and p.poll() is None and time.monotonic() < end:
+            time.sleep(0.1)
+        text = err.read_text()
+        assert "running" in text, text
+        assert "secured: mutual TLS" in text and "INSECURE" not in text
+        endpoint = re.search(r"processes on (tls/127\.0\.0\.1:\d+)", text).group(1)
+        port = endpoint.rsplit(":", 1)[1]
+        for outsider in (f"tcp/127.0.0.1:{port}", endpoint):  # mid-run, without an identity
+            with pytest.raises(zenoh.ZError):
+                track(zenoh.open(make_config(mode="client", connect=[outsider])))
+        out, _ = p.communicate(timeout=SWARM_TIMEOUT)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+    text = err.read_text()
+    assert p.returncode == 0, text
+    assert "-> SAFE" in out.decode() + text
+    child_logs = sorted(logs.glob("*.log"))
+    assert len(child_logs) >= 8
+    secrets = set()
+    for f in child_logs:
+        first = f.read_text().splitlines()[0]
+        assert "secured: mutual TLS as" in first, (f.name, first)
+        secrets |= set(re.findall(r"(/\S*cbfmix-secrets-[^/\s]+)/", first))
+    assert len(secrets) == 1
+    assert not Path(secrets.pop()).exists(), "the run's identities outlived the run"
+    for f in logs.rglob("*"):
+        if f.is_file():
+            assert b"PRIVATE KEY" not in f.read_bytes(), f

@@ -77,9 +77,13 @@ def test_peer_mode_keeps_the_gossip_mesh_and_an_explicit_runtime_wins(tmp_path, 
     assert la._env()[RUNTIME_ENV] == "(app: (worker_threads: 2))"
 
 
-def test_the_default_is_secured_every_process_a_tls_client_of_the_router(tmp_path):
-    la = make_launcher(tmp_path)
-    assert la.secured and la.zenoh_mode == "client" and la.endpoint.startswith("tls/")
+@pytest.mark.parametrize("mode", ["auto", "client", "peer"])
+def test_the_default_is_secured_every_link_is_tls_and_every_process_holds_the_policy(
+    tmp_path, mode
+):
+    la = make_launcher(tmp_path, "--zenoh-mode", mode)
+    assert la.secured and la.endpoint.startswith("tls/")
+    assert la.zenoh_mode == ("neighbours" if mode == "auto" else mode)
     la._make_secrets()
     try:
         secrets = la.secrets.directory
@@ -87,20 +91,15 @@ def test_the_default_is_secured_every_process_a_tls_client_of_the_router(tmp_pat
         for name, c in kids.items():
             assert _values(c.argv, "--security") == [str(secrets)], name
             assert "--insecure" not in c.argv
-            if name != "router":  # clients: no listener a direct link could reach
-                assert "--listen" not in c.argv
-                assert _values(c.argv, "--connect") == [la.endpoint]
-        assert _values(kids["router"].argv, "--listen") == [la.endpoint]
-        assert (secrets / "router" / "acl.json").is_file()
+            ends = _values(c.argv, "--connect") + _values(c.argv, "--listen")
+            assert ends and all(e.startswith("tls/127.0.0.1:") for e in ends), (name, ends)
+            role = "router" if name == "router" else name
+            assert (secrets / role / "acl.json").is_file() and (
+                secrets / role / "key.pem"
+            ).is_file()
+        if la.zenoh_mode == "client":  # behind the router: no listener but the router's
+            assert [n for n, c in kids.items() if "--listen" in c.argv] == ["router"]
         assert not any(secrets.is_relative_to(p) for p in (tmp_path, la.log_dir))
     finally:
         la._remove_secrets()
     assert not secrets.exists()
-
-
-@pytest.mark.parametrize("mode", ["neighbours", "peer"])
-def test_direct_peer_links_are_refused_in_a_secured_run(tmp_path, mode):
-    from cbfmix.errors import UsageError
-
-    with pytest.raises(UsageError, match="--insecure"):
-        make_launcher(tmp_path, "--zenoh-mode", mode)
