@@ -37,6 +37,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
+from cbfmix.agent.gate import ClockGate, JumpGate
 
 from cbfmix.core import barriers as bar
 from cbfmix.core.distributed.half import robust_half_command
@@ -54,6 +55,7 @@ DEFAULT_HUMAN_TIMEOUT = 0.5  # [s] (receive time) a human command older than thi
 MIN_SLOT = 0.25  # a solver step always gets at least this fraction of --round-timeout
 MAX_SLOTS = 2.0  # ... and at most this many
 EARLY_TICKS = 50  # messages for ticks further ahead of the newest clock are refused ("early")
+CLOCK_JUMP_S = 1.0  # a clock tick more than this (or EARLY_TICKS) from the last one is refused
 FRAMES_KEPT = 8  # pipelined: poses kept per robot, by stamp
 PIPE_KEEP = 8  # pipelined: solver messages of ticks older than k - PIPE_KEEP are "late"
 SKIP = "skip"  # solver-key notice "I run no (more) rounds this tick", sent with round SKIP_ROUND
@@ -187,6 +189,13 @@ class AgentNode:
         # newest inputs
         self.pose: dict | None = None
         self.clock: dict | None = None
+        # plausibility (cbfmix.agent.gate): a pose that jumps, a clock far from the last one
+        self.pose_gate = JumpGate(
+            scenario.safety.max_speed,
+            noise_std=float(scenario.mocap.get("noise_std", 0.0) or 0.0),
+            actuator_noise=float(scenario.sim.actuator.noise_std),
+        )
+        self.clock_gate = ClockGate(max(EARLY_TICKS, int(round(CLOCK_JUMP_S / self.period))))
         self.clock_recv: float | None = None
         self.human: tuple[float, float, float] | None = None  # (vx, vy, receive time)
         self.extra: dict[int, tuple[float, float, float]] = {}  # 0-based k -> (x, y, stamp)
@@ -294,6 +303,8 @@ class AgentNode:
             if j not in self._peer_set:
                 return  # a wildcard subscription sees every robot: not an error, not ours
             stamp = float(msg["stamp"])
+            if not self.pose_gate.admit(j, float(msg["x"]), float(msg["y"]), stamp):
+                raise ProtocolError("pose jump")
             old = self.last_state.get(j)
             if old is None or stamp > old[3]:
                 self.last_state[j] = (-1, float(msg["x"]), float(msg["y"]), stamp)
@@ -302,6 +313,8 @@ class AgentNode:
             while len(hist) > FRAMES_KEPT:
                 del hist[min(hist)]
             return
+        if not self.pose_gate.admit(self.i, float(msg["x"]), float(msg["y"]), float(msg["stamp"])):
+            raise ProtocolError("pose jump")
         wall = msg.get("wall")
         ok_wall = (
             isinstance(wall, (int, float)) and not isinstance(wall, bool) and math.isfinite(wall)
@@ -324,12 +337,18 @@ class AgentNode:
         if not self.pipelined:
             raise ProtocolError("unexpected key", "frame")
         ps = float(msg["pose_stamp"])
+        self._admit_tick(int(msg["tick"]))  # a refused tick refuses the whole frame
         wall = msg.get("wall")
         ok_wall = (
             isinstance(wall, (int, float)) and not isinstance(wall, bool) and math.isfinite(wall)
         )
         for r, x, y, yaw in zip(msg["robots"], msg["x"], msg["y"], msg["yaw"], strict=True):
             r = int(r)
+            if (r == self.rid or r - 1 in self._peer_set) and not self.pose_gate.admit(
+                r - 1, float(x), float(y), ps
+            ):
+                self.drops.drop("pose jump")  # this robot's pose only; the frame goes on
+                continue
             if r == self.rid:
                 self.pose = {
                     "x": float(x), "y": float(y), "yaw": float(yaw), "stamp": ps,
@@ -354,9 +373,22 @@ class AgentNode:
                 self.extra[k] = (float(ex[n + 1]), float(ex[n + 2]), ps)
         self._on_clock(msg, ids, now)
 
-    def _on_clock(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
-        if msg["tick"] < 0:
+    def _admit_tick(self, tick: int) -> None:
+        """The clock gate; a re-acquired clock behind the current one restarts the count."""
+        if tick < 0:
             raise ProtocolError("bad field", "tick")
+        if not self.clock_gate.admit(tick):
+            raise ProtocolError("clock jump")
+        if self.clock is not None and tick < self.clock["tick"] - self.clock_gate.jump:
+            self.clock = None  # re-acquired behind a refused-then-accepted jump: start over
+            self.k = self.last_tick = tick - 1
+            for store in (self.states, self.msgs):
+                for t in [t for t in store if t >= tick]:
+                    del store[t]
+
+    def _on_clock(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
+        if msg.get("robots") is None:  # a frame has been through the gate already
+            self._admit_tick(int(msg["tick"]))
         if self.clock is None or msg["tick"] > self.clock["tick"]:
             ps = msg.get("pose_stamp")  # the frame of this tick (extra field, mocap bridge)
             ok = isinstance(ps, (int, float)) and not isinstance(ps, bool) and math.isfinite(ps)
@@ -391,6 +423,8 @@ class AgentNode:
         if j not in self._peer_set:
             return  # a wildcard subscription sees every robot (and itself): not an error, not ours
         tick = int(msg["tick"])
+        if not self.pose_gate.admit(j, float(msg["x"]), float(msg["y"]), float(msg["stamp"])):
+            raise ProtocolError("state jump")
         old = self.last_state.get(j)
         if old is None or tick > old[0]:
             self.last_state[j] = (tick, float(msg["x"]), float(msg["y"]), float(msg["stamp"]))

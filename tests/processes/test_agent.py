@@ -300,12 +300,12 @@ def test_node_stale_or_missing_own_pose_commands_zero_with_status_stale(k5):
     assert tel["status"] == Status.STALE and tel["u"] == [0.0, 0.0]
     # a pose 0.3 s older than the clock: stale
     node.ingest(*pose_msg(2, 1, 0.0, 0.0, stamp=1.0), 1.3)
-    node.ingest(*clock_msg(65, stamp=1.3), 1.3)
+    node.ingest(*clock_msg(45, stamp=1.3), 1.3)  # (45 ticks on: within the clock gate)
     (cmd,) = of(drain(node, 1.3), "/cmd")
     assert cmd["status"] == Status.STALE and cmd["vx"] == cmd["vy"] == 0.0
     # 0.1 s old: fresh again, the tick runs
     node.ingest(*pose_msg(2, 2, 0.0, 0.0, stamp=1.3), 1.4)
-    node.ingest(*clock_msg(70, stamp=1.4), 1.4)
+    node.ingest(*clock_msg(50, stamp=1.4), 1.4)
     assert of(drain(node, 1.4), "/state")
 
 
