@@ -614,8 +614,10 @@ def run_crowded(
     n: int, count: int, *, repeats: int = 3, filter_cls=None, kkt_states: int = 3
 ) -> CrowdedResult:
     """The filter and the exact dense QP on the same states, timed in turns (filter first on
-    even states, the exact QP first on odd ones); the filter repeats each state ``repeats``
-    times (the exact QP once at N >= 100, where it is slow)."""
+    even states, the exact QP first on odd ones), ``repeats`` passes over the states (the
+    exact QP in the first pass only from N = 100, where it is slow). Passes, not repeated
+    calls: the filter seeds each working set with the rows binding at its previous call, which
+    must be another state, as at a real tick."""
     filter_cls = filter_cls or load_filter_cls("cbfmix.core.centralized")
     sc = crowded_scenario(n)
     states = crowded_states(n, count, seed=1000 + n)
@@ -624,7 +626,6 @@ def run_crowded(
     vmax = float(sc.safety.max_speed)
     filt = filter_cls(sc)
     exact = n <= EXACT_MAX_ROBOTS
-    ex_rep = repeats if n < 100 else 1
     for k in range(min(3, len(states))):  # warm-up (imports, first solver set-up)
         filt.step(states.p[k], None, states.u_ref[k])
         if exact and n < 100:
@@ -632,44 +633,48 @@ def run_crowded(
     tf, te, du, viol, pruned, qp, rounds, nonzero, kkt = [], [], [], [], [], [], [], 0, []
     other = None if exact else filter_cls(sc, sparse=True)
 
-    def run_filter(p, ur):
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            res = filt.step(p, None, ur)
-            tf.append(time.perf_counter() - t0)
-        return res
+    def timed(fn, out):
+        t0 = time.perf_counter()
+        r = fn()
+        out.append(time.perf_counter() - t0)
+        return r
 
-    def run_exact(p, ur):
-        x = None
-        for _ in range(ex_rep):
-            t0 = time.perf_counter()
-            x = exact_step(builder, weights, vmax, p, None, ur, **EXACT_TOL)
-            te.append(time.perf_counter() - t0)
-        return x
+    for rep in range(repeats):  # whole passes: consecutive calls never see the same state
+        for k in range(len(states)):
+            p, ur = states.p[k], states.u_ref[k]
 
-    for k in range(len(states)):
-        p, ur = states.p[k], states.u_ref[k]
-        if k % 2 == 0 or not exact:
-            res = run_filter(p, ur)
-            x = run_exact(p, ur) if exact else None
-        else:
-            x = run_exact(p, ur)
-            res = run_filter(p, ur)
-        nonzero += int(np.count_nonzero(res.status))
-        pruned.append(len(res.rows))
-        qp.append(res.info.get("qp_rows", 0))
-        rounds.append(res.info.get("rounds", 0))
-        lhs = builder.build_active(p, None).lhs(res.u)  # pruned rows hold for any u in the box
-        viol.append(max(0.0, -float(lhs.min(initial=0.0))))
-        viol.append(max(0.0, float(np.abs(res.u).max()) - vmax))
-        if exact:
-            if x is None:
-                raise RuntimeError(f"crowded{n}: the exact QP failed on state {k}")
-            du.append(float(np.abs(res.u - x).max()))
-        elif k < kkt_states:  # N = 1000: against the other back end (sparse PIQP, polished)
-            du.append(float(np.abs(res.u - other.step(p, None, ur).u).max()))
-        if k < kkt_states:
-            kkt.append(kkt_bound(builder, weights, vmax, p, res.u, ur))
+            def run_filter(p=p, ur=ur):
+                return timed(lambda: filt.step(p, None, ur), tf)
+
+            def run_exact(p=p, ur=ur):
+                return timed(
+                    lambda: exact_step(builder, weights, vmax, p, None, ur, **EXACT_TOL), te
+                )
+
+            with_exact = exact and (rep == 0 or n < 100)
+            if k % 2 == 0 or not with_exact:
+                res = run_filter()
+                x = run_exact() if with_exact else None
+            else:
+                x = run_exact()
+                res = run_filter()
+            if rep:
+                continue
+            nonzero += int(np.count_nonzero(res.status))
+            pruned.append(len(res.rows))
+            qp.append(res.info.get("qp_rows", 0))
+            rounds.append(res.info.get("rounds", 0))
+            lhs = builder.build_active(p, None).lhs(res.u)  # pruned rows hold in the whole box
+            viol.append(max(0.0, -float(lhs.min(initial=0.0))))
+            viol.append(max(0.0, float(np.abs(res.u).max()) - vmax))
+            if exact:
+                if x is None:
+                    raise RuntimeError(f"crowded{n}: the exact QP failed on state {k}")
+                du.append(float(np.abs(res.u - x).max()))
+            elif k < kkt_states:  # N = 1000: against the other back end (sparse PIQP, polished)
+                du.append(float(np.abs(res.u - other.step(p, None, ur).u).max()))
+            if k < kkt_states:
+                kkt.append(kkt_bound(builder, weights, vmax, p, res.u, ur))
     tf = np.array(tf) * 1e6
     te = np.array(te) * 1e6 if te else None
     p50 = float(np.percentile(tf, 50))
