@@ -226,6 +226,7 @@ class CentralizedFilter:
         self._uniform_w = bool(np.all(self.weights == self.weights[0])) if n else True
         self._mark = np.zeros(max(self.builder.m, 1), dtype=bool)
         self._binding = np.zeros(0, dtype=np.int64)  # row indices binding at the last solution
+        self._binding_lam: np.ndarray | None = None  # their daqp multipliers (0: from PIQP)
         self._cols = np.arange(2 * n).reshape(n, 2)  # robot -> its two variables
         self._ar = np.arange(n)
         self._boxes: dict[int, tuple] = {}
@@ -315,11 +316,22 @@ class CentralizedFilter:
                 return FilterResult(u, status, out_rows, info={"qp_rows": 0, "rounds": 0})
             c = self._c_scale * u_ref.reshape(-1)
             work = lhs < -ADD_TOL
-            if len(self._binding):
-                work |= self._warm(rows)
-            fresh = work
-            self._lam_row = np.zeros(m)  # daqp's multipliers, warm starts for the next round
+            # daqp's multipliers: warm starts for the next round, seeded with the last tick's
+            self._lam_row = np.zeros(m)
+            box = self._lam_box
             self._lam_box = np.zeros(2 * n)
+            if len(self._binding):
+                warm = self._warm(rows)
+                work |= warm
+                if self._binding_lam is not None and warm.any():
+                    at = warm.nonzero()[0]
+                    k = np.searchsorted(self._binding, rows.index.take(at))
+                    k = np.minimum(k, len(self._binding) - 1)
+                    hit = self._binding.take(k) == rows.index.take(at)
+                    self._lam_row[at[hit]] = self._binding_lam.take(k[hit])
+                    if hit.any() and box is not None:  # the rows carried over: their faces too
+                        self._lam_box = box
+            fresh = work
             while rounds < MAX_ROUNDS:
                 sub = work.nonzero()[0]
                 kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
@@ -348,7 +360,7 @@ class CentralizedFilter:
         if sub is None:
             c = self._c_scale * u_ref.reshape(-1)
             sub = np.arange(m)
-            self._lam_row, self._lam_box = np.zeros(m), np.zeros(2 * n)
+            self._lam_row, self._lam_box = np.zeros(m), np.zeros(2 * n)  # no warm start
             self._unpolished = []
             x, ok, it = self._solve_exact(rows, sub, kp, u, c, use_sparse, None)
             iters += it
@@ -357,7 +369,9 @@ class CentralizedFilter:
                 x = self._polish_all(rows, x, c)
                 lhs = self._lhs(rows, kp, antisym, x)
         if ok and lhs.min() >= -FEASIBILITY_TOL:
-            self._binding = rows.index.take(sub[lhs.take(sub) < BINDING_TOL])
+            bind = sub[lhs.take(sub) < BINDING_TOL]
+            self._binding = rows.index.take(bind)  # sorted: rows keep the scenario's order
+            self._binding_lam = self._lam_row.take(bind) if self._lam_row is not None else None
             return FilterResult(
                 x, status, out_rows, iterations=iters, info={"qp_rows": len(sub), "rounds": rounds}
             )

@@ -373,6 +373,20 @@ def test_crowded_teams_on_the_box_faces_are_exact_to_1e_8(n, sparse):
         assert kkt_error_bound(A, rows.b, res.u, u_ref, scn.weights(), CROWD_VMAX) <= 5e-8
 
 
+def test_warm_starts_across_ticks_change_no_answer_in_a_crowd():
+    """The working set and daqp's multipliers carried from tick to tick are only guesses: a
+    filter kept alive over correlated ticks answers exactly as a fresh one at every tick."""
+    scn, p, u_ref = crowded_team(40, seed=9)
+    rng = np.random.default_rng(1)
+    f = CentralizedFilter(scn)
+    for _ in range(8):
+        kept, fresh = f.step(p, None, u_ref), CentralizedFilter(scn).step(p, None, u_ref)
+        np.testing.assert_allclose(kept.u, fresh.u, atol=1e-12)
+        assert (kept.status == Status.OK).all()
+        p = p + 0.02 * kept.u
+        u_ref = (u_ref + rng.normal(0.0, 0.05, u_ref.shape)).clip(-CROWD_VMAX, CROWD_VMAX)
+
+
 # ----------------------------------------------------------------- fallbacks
 
 
