@@ -64,6 +64,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import cbfmix.scenario as scenario_mod  # noqa: E402
 from cbfmix.core.mixer import Mixer  # noqa: E402
 from cbfmix.core.rows import RowBuilder  # noqa: E402
 from cbfmix.scenario import Scenario, load_scenario, parse_scenario  # noqa: E402
@@ -148,6 +149,14 @@ ALLPAIRS_SPACING, ALLPAIRS_OA, ALLPAIRS_VMAX = 1.0, 0.5, 0.5  # [m], [m], [m/s]
 def grid_scenario(n: int) -> Scenario:
     pts, cols, rows = grid_points(n, GRID_SPACING)
     lo = -1.0
+    if n > scenario_mod.MAX_ROBOTS:
+        # The loader caps hand-written files at MAX_ROBOTS; the filter itself has no such limit
+        # and the N = 10 000 grid is a scaling case: raise the cap for this build only.
+        cap, scenario_mod.MAX_ROBOTS = scenario_mod.MAX_ROBOTS, n
+        try:
+            return grid_scenario(n)
+        finally:
+            scenario_mod.MAX_ROBOTS = cap
     return parse_scenario(
         {
             "name": f"bench_grid{n}",
