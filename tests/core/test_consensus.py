@@ -23,6 +23,7 @@ from cbfmix.core.distributed.view import Message, Observation, robot_view
 from cbfmix.core.mixer import Mixer
 from cbfmix.core.rows import RowBuilder
 from cbfmix.core.status import Status
+from cbfmix.errors import UsageError
 from cbfmix.scenario import load_scenario, parse_scenario
 from cbfmix.simulate import simulate
 from cbfmix.team import DistributedController
@@ -514,8 +515,11 @@ def test_messages_of_another_tick_are_ignored():
 
 
 def test_message_payloads_are_plain_floats_and_options_are_read():
-    scn = with_options(load_scenario(K5), p=12.0, k0=2.0, w=0.25, unknown_option="ignored")
+    scn = with_options(load_scenario(K5), p=12.0, k0=2.0, w=0.25)
     ctl = DistributedController(scn, "consensus", schedule="lockstep")
+    junk = with_options(load_scenario(K5), unknown_option=1)
+    with pytest.raises(UsageError, match="unknown_option: is not an option"):
+        DistributedController(junk, "consensus")
     assert (
         ctl.solvers[0].prm.p == 12.0
         and ctl.solvers[0].prm.k0 == 2.0

@@ -262,10 +262,9 @@ def test_a_bad_method_option_names_the_file_and_the_parameter(method, options, s
     d = base_dict(3)
     d["control"]["method"] = method
     d["control"]["options"] = options
-    scn = parse_scenario(d, source="bad.yaml")
-    with pytest.raises(ScenarioError) as err:
-        DistributedController(scn, method)
-    assert str(err.value).startswith("bad.yaml: control: ") and says in str(err.value)
+    with pytest.raises(ScenarioError) as err:  # refused at load, before anything runs
+        parse_scenario(d, source="bad.yaml")
+    assert str(err.value).startswith(f"bad.yaml: control.options.{says}: ")
 
 
 def _pair_scenario():

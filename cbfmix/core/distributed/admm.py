@@ -287,8 +287,9 @@ class AdmmSolver(EdgeSolver):
         b = [self.b_ind] + [np.array([0.5 * r.b for r in self.edges[j]]) for j in js]
         fam = [self.f_ind] + [np.array([r.family for r in self.edges[j]]) for j in js]
         sol = self.qp.solve(
-            self.u_ref, np.vstack(G), np.concatenate(b), np.concatenate(fam).astype(int), self.w
-        )
+            self.u_ref, np.vstack(G), np.concatenate(b), np.concatenate(fam).astype(int), self.w,
+            duals=True,
+        )  # fmt: skip
         if sol.status != Status.OK or sol.duals is None or not np.isfinite(sol.duals).all():
             return False
         uh = (float(sol.u[0]), float(sol.u[1]))

@@ -18,7 +18,7 @@ import numpy as np
 
 from cbfmix.core import barriers as bar
 from cbfmix.core.centralized import FEASIBILITY_TOL
-from cbfmix.core.distributed import budgets
+from cbfmix.core.distributed import budgets, planar
 from cbfmix.core.distributed.localqp import LocalQP
 from cbfmix.core.distributed.view import (
     EdgeRow,
@@ -34,7 +34,7 @@ from cbfmix.core.status import Status
 
 # settle step: price per unit of budget shortfall per |g| (individual rows: 1e8)
 HANDOVER_PRICE = 1e3
-EXACT_TOL = 1e-9  # exact_2d: absolute feasibility tolerance of a candidate (plus 1e-12 relative)
+EXACT_TOL = planar.EXACT_TOL  # exact_2d: absolute tolerance of a candidate (+1e-12 relative)
 INF = float("inf")
 
 
@@ -604,7 +604,13 @@ class EdgeSolver:
             if all(gx * mx + gy * my + b >= 0.0 for gx, gy, b in self._ind):
                 self.inner_status = int(Status.OK)
                 return mx, my
-        if len(self._ind) <= SMALL_ROWS:
+        if self.vmax is not None:
+            x = planar.project(mx, my, self._ind, self.vmax)
+            if x is not None:
+                self.inner_status = int(Status.OK)
+                self.max_slack = 0.0
+                return x
+        elif len(self._ind) <= SMALL_ROWS:
             x = project_small(mx, my, self._ind, self.vmax)
             if x is not None:
                 self.inner_status = int(Status.OK)

@@ -15,6 +15,7 @@ import numpy as np
 import piqp
 
 from cbfmix.core.centralized import FEASIBILITY_TOL, SLACK_PRICE, configure
+from cbfmix.core.distributed import planar
 from cbfmix.core.status import Status
 
 
@@ -50,8 +51,14 @@ class LocalQP:
         b: np.ndarray,
         family: np.ndarray,
         weight: float = 1.0,
+        *,
+        duals: bool = False,
     ) -> LocalSolution:
-        """Closest command to ``u_ref`` (weighted) satisfying ``G u + b >= 0`` and the box."""
+        """Closest command to ``u_ref`` (weighted) satisfying ``G u + b >= 0`` and the box.
+
+        With a speed box and no ``duals`` asked for, the exact polygon projection
+        (:mod:`~cbfmix.core.distributed.planar`) answers whenever the set is not empty; PIQP
+        solves otherwise (and always when the rows' multipliers are wanted)."""
         u_ref = np.asarray(u_ref, dtype=float)
         m = len(b)
         if not (np.isfinite(u_ref).all() and np.isfinite(G).all() and np.isfinite(b).all()):
@@ -59,6 +66,12 @@ class LocalQP:
         if m == 0:
             u = u_ref.copy() if self.vmax is None else np.clip(u_ref, -self.vmax, self.vmax)
             return LocalSolution(u, int(Status.OK))
+        if self.vmax is not None and not duals:
+            rows = list(zip(G[:, 0].tolist(), G[:, 1].tolist(), np.asarray(b).tolist(),
+                            strict=True))  # fmt: skip
+            x = planar.project(float(u_ref[0]), float(u_ref[1]), rows, float(self.vmax))
+            if x is not None:
+                return LocalSolution(np.array(x), int(Status.OK))
         P = np.diag([2.0 * weight, 2.0 * weight])
         c = -2.0 * weight * u_ref
         if self._solver is None or m > self._cap:
