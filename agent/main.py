@@ -43,7 +43,7 @@ from cbfmix.agent.node import (
     AgentNode,
 )
 
-from cbfmix import cliargs, signals, transport
+from cbfmix import cliargs, realtime, signals, transport
 from cbfmix.core.distributed.registry import MAX_ITERATIONS, names
 from cbfmix.protocol import Keys
 from cbfmix.scenario import MAX_ROBOTS, load_scenario
@@ -277,6 +277,7 @@ class ZenohAgent:
                         s.declare_subscriber(key, _inline(forward))
                 self._waker = _Waker(wake, lambda: self._stop)
                 token = s.liveliness().declare_token(self.node.keys.alive("agent", self.node.rid))
+                realtime.freeze_heap()  # no full collection walks the imported modules mid-run
                 self.ready.set()
                 self._loop(inbox)
             finally:

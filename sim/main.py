@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 from cbfmix.sim.plant import Plant
 
-from cbfmix import cliargs
+from cbfmix import cliargs, realtime
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
 from cbfmix.scenario import Scenario, load_scenario
 from cbfmix.signals import stop_on_signals
@@ -296,6 +296,7 @@ def run(args: argparse.Namespace) -> int:
         pub = session.declare_publisher(keys.truth())
         token = session.liveliness().declare_token(keys.alive("sim", 0))
         seq = 0
+        realtime.freeze_heap()  # no full collection of the imported modules mid-run
         t_next = time.monotonic()
         try:
             while not stop.is_set():
