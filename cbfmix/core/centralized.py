@@ -231,6 +231,7 @@ class CentralizedFilter:
         self._ar = np.arange(n)
         self._boxes: dict[int, tuple] = {}
         self._lam_row = self._lam_box = None  # daqp multipliers of this tick's last round
+        self._H_cache: dict[int, np.ndarray] = {}  # daqp's Hessian per size (uniform weights)
         self._unpolished: list = []  # (rows, two-robot rows, robots) solved by PIQP this round
         # Small-team path (daqp, dense, every candidate row): buffers sized for every row.
         # A small team's QP goes to daqp whole: pruning its rows costs more than it saves.
@@ -733,7 +734,12 @@ class CentralizedFilter:
             jx = base[:kt] + 2 * a_j
             Af[jx] = gj[:, 0]
             Af[jx + 1] = gj[:, 1]
-        H = np.diag(self._P_diag.take(cols))
+        if self._uniform_w:  # H = 2 w I whichever robots: one per size, kept (daqp copies it)
+            H = self._H_cache.get(nv)
+            if H is None:
+                H = self._H_cache[nv] = np.diag(self._P_diag[:nv])
+        else:
+            H = np.diag(self._P_diag.take(cols))
         f = c.take(cols)
         if self.vmax is None:
             bu, bl = np.full(kq, DAQP_INF), -b
