@@ -6,10 +6,15 @@
     python benchmarks/bench_swarm.py --cases k5 tree21 --methods admm --duration 10
     python benchmarks/bench_swarm.py --json out.json   # also keep the raw summaries
     python benchmarks/bench_swarm.py --zenoh-mode peer # the processes' Zenoh topology
+    python benchmarks/bench_swarm.py --security both   # secured and --insecure side by side
 
 Each row is one ``cbfmix swarm SCENARIO --method M [--iterations 5] --duration D --record
 TMP`` run as a subprocess (router, simulator, mocap bridge, operator, N agents, all separate
-processes on tcp/127.0.0.1), read back from its ``summary.json``:
+processes on 127.0.0.1), read back from its ``summary.json``. ``--security`` picks the runs:
+``secured`` (the swarm's default: mutual TLS, router access control, every process a client of
+the router), ``insecure`` (``--insecure``: plain TCP, ``--zenoh-mode`` as given, by default
+agents linked to their graph neighbours) or ``both`` (the default: each case twice, secured
+row first):
 
 - ``rate``: commanded ticks per second of wall time per agent (min / median over agents);
   50 Hz nominal. An agent that falls behind jumps to the newest clock, so its rate drops.
@@ -146,8 +151,11 @@ def run_case(
     env: dict,
     timeout: float,
     zenoh_mode: str = "auto",
+    secured: bool = True,
 ) -> dict:
-    rec = tmp / f"{scen.stem}-{method}-{zenoh_mode}"
+    if secured and zenoh_mode != "client":
+        zenoh_mode = "auto"  # a secured swarm runs in client mode (direct links are refused)
+    rec = tmp / f"{scen.stem}-{method}-{zenoh_mode}-{'tls' if secured else 'tcp'}"
     cmd = [
         sys.executable,
         "-m",
@@ -164,6 +172,7 @@ def run_case(
         str(timeout),
         "--zenoh-mode",
         zenoh_mode,
+        *([] if secured else ["--insecure"]),
     ]
     t0 = time.monotonic()
     load0 = os.getloadavg()[0]
@@ -249,9 +258,17 @@ def main(argv: list[str] | None = None) -> int:
         "--zenoh-mode",
         choices=("auto", "neighbours", "client", "peer"),
         default="auto",
-        help="passed to cbfmix swarm (default auto: agents linked to their graph neighbours)",
+        help="passed to cbfmix swarm's insecure runs (default auto: agents linked to their"
+        " graph neighbours); secured runs are client mode",
+    )
+    ap.add_argument(
+        "--security",
+        choices=("both", "secured", "insecure"),
+        default="both",
+        help="secured runs (the default of cbfmix swarm), --insecure runs, or both side by side",
     )
     args = ap.parse_args(argv)
+    modes = {"both": (True, False), "secured": (True,), "insecure": (False,)}[args.security]
     cases = args.cases or (["k5"] if args.quick else list(CASES))
     duration = args.duration or (5.0 if args.quick else 10.0)
     env = dict(os.environ)
@@ -281,13 +298,16 @@ def main(argv: list[str] | None = None) -> int:
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for case in cases:
             for method in args.methods:
-                s = run_case(
-                    paths[case], method, duration, tmp, env, args.startup_timeout, args.zenoh_mode
-                )
-                print(row(case, method, s), flush=True)
-                if s.get("_error"):
-                    print(f"<!-- {case} {method} failed: {s['_error'][-400:]!r} -->")
-                results.append({"case": case, "method": method, "summary": s})
+                for secured in modes:
+                    s = run_case(paths[case], method, duration, tmp, env, args.startup_timeout,
+                                 args.zenoh_mode, secured)  # fmt: skip
+                    label = f"{LABELS.get(method, method)}, {'secured' if secured else 'insecure'}"
+                    print(row(case, label, s), flush=True)
+                    if s.get("_error"):
+                        print(f"<!-- {case} {method} failed: {s['_error'][-400:]!r} -->")
+                    results.append(
+                        {"case": case, "method": method, "secured": secured, "summary": s}
+                    )
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     return 0

@@ -26,6 +26,10 @@ Variants, side by side in one run (every session on 127.0.0.1, multicast scoutin
   ``cbfmix.transport`` therefore never combines the two).
 - ``new-nbrs``: the same, gossip off, each peer linked to its graph neighbours (and the router).
 - ``new-client``: the same, every process a client of the router (router also lowlatency).
+- ``new-nbrs-tls``, ``new-client-tls``: ``new-nbrs`` and ``new-client`` secured as
+  ``cbfmix swarm`` secures them (cbfmix.security): ``tls/`` links with mutual TLS (a per-run
+  CA, one certificate per process) and, in every process and the router, Zenoh's access
+  control, default deny, each process granted its own publication and its inbox.
 
 Per row: ``tick`` (first publication to the last message of the last exchange, p50 / p99 over all
 processes' ticks), ``exchange`` p50, the share of ticks that missed their 20 ms, CPU per process
@@ -56,7 +60,8 @@ SINGLE_WORKER = (
     "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app),"
     " rx: (handover: app), net: (handover: app))"
 )
-VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-client")
+VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-nbrs-tls", "new-client",
+            "new-client-tls")  # fmt: skip
 
 
 def graphs() -> dict[str, list[tuple[int, int]]]:
@@ -70,7 +75,7 @@ def graphs() -> dict[str, list[tuple[int, int]]]:
     return out
 
 
-def config(variant: str, *, mode: str, listen: list[str], connect: list[str]):
+def config(variant: str, *, mode: str, listen: list[str], connect: list[str], a=None, role=""):
     import zenoh
 
     c = zenoh.Config()
@@ -79,12 +84,32 @@ def config(variant: str, *, mode: str, listen: list[str], connect: list[str]):
         c.insert_json5("listen/endpoints", json.dumps(listen))
     c.insert_json5("connect/endpoints", json.dumps(connect))
     c.insert_json5("scouting/multicast/enabled", "false")
-    c.insert_json5("scouting/gossip/enabled", json.dumps(variant not in ("new-nbrs",)))
+    c.insert_json5("scouting/gossip/enabled", json.dumps(not variant.startswith("new-nbrs")))
     c.insert_json5("transport/link/tx/lease", "1000")
     if variant.startswith("new"):
         c.insert_json5("transport/unicast/lowlatency", "true")
         c.insert_json5("transport/unicast/qos/enabled", "false")
+    if variant.endswith("-tls"):  # the run's identities and, at the router, its policy
+        from cbfmix import security
+
+        ident = security.Identity(role, Path(a["secdir"]) / role)
+        security.apply(c, ident, acl=_floor_acl(a))  # every process enforces it
     return c
+
+
+def _scheme(variant: str) -> str:
+    return "tls" if variant.endswith("-tls") else "tcp"
+
+
+def _floor_acl(a: dict) -> dict:
+    """Default deny; process i publishes ``floor/{i}/**`` and reads its inbox; the router
+    forwards (as in cbfmix.security.grants)."""
+    from cbfmix.security import Grant, acl_from_grants
+
+    grants = {f"agent-{i}": Grant(publish=(f"floor/{i}/**",), subscribe=(f"floor/*/to/**/{i}/**",))
+              for i in map(int, a["ports"])}  # fmt: skip
+    grants["router"] = Grant(publish=("floor/**",), subscribe=("floor/**",))
+    return acl_from_grants(grants, "floor")
 
 
 def _wait_tick(t_due: float) -> None:
@@ -106,13 +131,14 @@ def child(a: dict) -> None:
 
     sys.setswitchinterval(0.0005)
     i, nbrs, variant = a["i"], a["nbrs"], a["variant"]
-    router = f"tcp/127.0.0.1:{a['router']}"
-    if variant == "new-client":
-        cfg = config(variant, mode="client", listen=[], connect=[router])
-    elif variant == "new-nbrs":  # one link per edge: the larger id connects to the smaller
-        conn = [router] + [f"tcp/127.0.0.1:{a['ports'][str(j)]}" for j in nbrs if j < i]
-        cfg = config(variant, mode="peer", listen=[f"tcp/127.0.0.1:{a['ports'][str(i)]}"],
-                     connect=conn)  # fmt: skip
+    router = f"{_scheme(variant)}/127.0.0.1:{a['router']}"
+    if variant.startswith("new-client"):
+        cfg = config(variant, mode="client", listen=[], connect=[router], a=a, role=f"agent-{i}")
+    elif variant.startswith("new-nbrs"):  # one link per edge: the larger id connects to the smaller
+        sch = _scheme(variant)
+        conn = [router] + [f"{sch}/127.0.0.1:{a['ports'][str(j)]}" for j in nbrs if j < i]
+        cfg = config(variant, mode="peer", listen=[f"{sch}/127.0.0.1:{a['ports'][str(i)]}"],
+                     connect=conn, a=a, role=f"agent-{i}")  # fmt: skip
     else:
         cfg = config(variant, mode="peer", listen=["tcp/127.0.0.1:0"], connect=[router])
     ticks, exchanges, t_start = a["ticks"], a["exchanges"], a["t_start"]
@@ -231,7 +257,8 @@ def router(a: dict) -> None:
     """The hub: a router-mode session; CPU time measured over the run's ticks."""
     import zenoh
 
-    cfg = config(a["variant"], mode="router", listen=[f"tcp/127.0.0.1:{a['router']}"], connect=[])
+    listen = [f"{_scheme(a['variant'])}/127.0.0.1:{a['router']}"]
+    cfg = config(a["variant"], mode="router", listen=listen, connect=[], a=a, role="router")
     with zenoh.open(cfg):
         print("ready", flush=True)
         _wait_tick(a["t_start"])
@@ -273,6 +300,13 @@ def run_case(name: str, edges, exchanges: int, seconds: float, variant: str = "n
     # the processes start after the router is up; tick 0 once all had time to link and declare
     t_start = time.time() + 2.5 + 0.12 * n
     base["t_start"] = t_start
+    secrets = None
+    if variant.endswith("-tls"):
+        sys.path.insert(0, str(ROOT))
+        from cbfmix.security import RunSecrets
+
+        secrets = RunSecrets(["router"] + [f"agent-{i}" for i in range(1, n + 1)])
+        base["secdir"] = str(secrets.directory)
     r = subprocess.Popen(
         [sys.executable, __file__, "--router", json.dumps(base)], stdin=subprocess.PIPE,
         stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env,
@@ -302,6 +336,8 @@ def run_case(name: str, edges, exchanges: int, seconds: float, variant: str = "n
                 p.kill()
                 p.wait()
         r_out = json.loads(r.communicate("", timeout=30)[0].strip().splitlines()[-1])
+        if secrets is not None:
+            secrets.remove()
     if not outs:
         raise RuntimeError(f"{name} {variant}: every process was stuck")
     tk = np.concatenate([o["ticks_ms"] for o in outs])

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_filter.py"
 
@@ -51,9 +52,12 @@ def test_benchmark_scenarios_are_valid_and_sized_as_documented():
     assert allp.safety.oa_pairs == "all" and allp.safety.max_speed is not None
 
 
-def test_transport_floor_benchmark_runs_its_smallest_case():
-    """bench_transport_floor.py: five processes really exchange their messages (no timings
-    asserted: the machine is shared)."""
+@pytest.mark.parametrize("variant", ["new-nbrs", "new-nbrs-tls"])
+def test_transport_floor_benchmark_runs_its_smallest_case(variant):
+    """bench_transport_floor.py: five processes really exchange their messages, also over
+    mutual TLS with the access policy (no timings asserted: the machine is shared; under load
+    the processes can start after the first deadlines and deliver nothing, so neither is the
+    delivered count)."""
     spec = importlib.util.spec_from_file_location(
         "cbfmix_bench_floor", BENCH.with_name("bench_transport_floor.py")
     )
@@ -61,7 +65,7 @@ def test_transport_floor_benchmark_runs_its_smallest_case():
     spec.loader.exec_module(mod)
     edges = mod.graphs()["k5"]
     assert sorted(edges) == [(1, 2), (2, 3), (2, 4), (2, 5)]
-    r = mod.run_case("k5", edges, exchanges=2, seconds=1.0)
-    assert r["n"] == 5 and r["exchanges"] == 2
+    r = mod.run_case("k5", edges, exchanges=2, seconds=1.0, variant=variant)
+    assert r["n"] == 5 and r["exchanges"] == 2 and r["variant"] == variant
     assert np.isfinite([r["tick_p50"], r["tick_p99"], r["ex_p50"], r["cpu"]]).all()
     assert 0.0 <= r["missed"] <= 1.0 and r["tick_p50"] > 0.0

@@ -158,6 +158,10 @@ def test_a_process_refuses_another_roles_identity_and_a_readable_key(lab, tmp_pa
     (d / "key.pem").chmod(0o644)
     with pytest.raises(security.SecurityError, match="readable by others"):
         security.load_identity(d, "sim")
+    (d / "key.pem").chmod(0o600)
+    (d / "cert.pem").write_text("not a certificate")
+    with pytest.raises(security.SecurityError, match="cannot read the certificate"):
+        security.load_identity(d, "sim")
 
 
 def test_run_secrets_are_private_and_removed():
@@ -253,11 +257,22 @@ def test_robot_2s_identity_cannot_declare_another_process_liveliness(sessions):
     own = attacker.liveliness().declare_token(K.alive("agent", 2))
     with cv:
         assert cv.wait_for(lambda: (K.alive("agent", 2), True) in seen, WAIT), seen
-    live = {str(r.ok.key_expr) for r in watcher.liveliness().get(K.alive("*", "*"), timeout=2.0)
-            if r.ok is not None}  # fmt: skip
-    assert K.alive("agent", 2) in live and K.alive("router", 0) in live
+    # a late watcher gets the tokens present now (history): the real ones, none of the fakes
+    late: list[tuple[str, bool]] = []
+
+    def on_late(sample):
+        with cv:
+            late.append((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
+            cv.notify_all()
+
+    sessions("launcher").liveliness().declare_subscriber(
+        K.alive("*", "*"), zenoh.handlers.Callback(on_late, indirect=False), history=True
+    )
+    with cv:
+        want = [(K.alive("agent", 2), True), (K.alive("router", 0), True)]
+        assert cv.wait_for(lambda: all(w in late for w in want), WAIT), late
     for k in (K.alive("agent", 3), K.alive("sim", 0), K.alive("mocap", 0), K.alive("router", 1)):
-        assert k not in live and (k, True) not in seen, k
+        assert (k, True) not in seen and (k, True) not in late, k
     for t in [*fakes, own]:
         t.undeclare()
 
