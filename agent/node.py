@@ -258,7 +258,7 @@ class AgentNode:
         """Key expressions to subscribe to (states per neighbour, or one wildcard for many)."""
         k = self.keys
         if self.pipelined:  # one message a tick: every pose of the frame, extras, the tick
-            subs = [k.frame(), k.solver("*", self.rid)]
+            subs = [k.frame(), k.inbox(self.rid)]  # the inbox: single and bundled messages
             if self.view.is_human:
                 subs.append(k.human(self.rid))
             return subs
@@ -278,6 +278,9 @@ class AgentNode:
     def publications(self) -> list[str]:
         k = self.keys
         own = [self._k_cmd, self._k_tel] + ([] if self.pipelined else [self._k_state])
+        if self.pipelined:  # the usual bundle: every coupling neighbour (others on first use)
+            peers = sorted(j + 1 for j in self.coupling)
+            return own + ([k.solvers(self.rid, peers)] if peers else [])
         return own + [k.solver(self.rid, j + 1) for j in self.peers]
 
     # ------------------------------------------------------------------ inputs
@@ -286,7 +289,8 @@ class AgentNode:
         """Validate and store one received sample; anything refused is counted, never raised."""
         try:
             kind, ids = self.keys.parse(key)
-            if kind not in ("pose", "clock", "state", "solver", "human", "extra", "frame"):
+            if kind not in ("pose", "clock", "state", "solver", "solvers", "human", "extra",
+                            "frame"):  # fmt: skip
                 raise ProtocolError("unexpected key", key)
             msg = decode(kind, payload, key_ids=ids, valid_ids=self.valid_ids)
             getattr(self, "_on_" + kind)(msg, ids, now)
@@ -433,6 +437,14 @@ class AgentNode:
         if j in slot:
             raise ProtocolError("duplicate")
         slot[j] = (float(msg["x"]), float(msg["y"]))
+
+    def _on_solvers(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
+        """A neighbour's bundle: the part addressed to this robot goes the way of a single
+        solver message (the parts for the sender's other neighbours are not ours)."""
+        for part in msg["parts"]:
+            if part["dst"] == self.rid:
+                whole = {**part, "src": msg["src"], "seq": msg["seq"], "stamp": msg["stamp"]}
+                self._on_solver(whole, ids[:1] + (self.rid,), now)
 
     def _on_solver(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
         j = ids[0] - 1
@@ -626,7 +638,7 @@ class AgentNode:
         if got is None:
             return self._finish(now, Status.STOPPED, None, why=self._error)
         res, out = got
-        return self._finish(now, int(res.status), res) + self._messages(out)
+        return self._finish(now, int(res.status), res) + self._bundle(out)
 
     def _enter_step(self, now: float) -> None:
         exp = None
@@ -688,6 +700,27 @@ class AgentNode:
             return None
         finally:
             self.compute += self._perf() - c0
+
+    def _bundle(self, msgs) -> OUTPUT:
+        """Pipelined: this tick's solver messages as one publication (``solvers``), one part
+        per destination, destinations ascending: one encode and one put instead of one per
+        neighbour."""
+        if not msgs:
+            return []
+        parts = sorted(
+            (
+                {"dst": int(m.dst) + 1, "tick": int(m.tick), "round": int(m.round),
+                 "kind": str(m.kind), "data": _plain(m.data)}
+                for m in msgs
+            ),
+            key=lambda p: p["dst"],
+        )  # fmt: skip
+        if len({p["dst"] for p in parts}) != len(parts):  # two messages for one neighbour
+            return self._messages(msgs)
+        key = self.keys.solvers(self.rid, [p["dst"] for p in parts])
+        payload = encode("solvers", src=self.rid, seq=self._next(key), stamp=self.stamp,
+                         parts=parts)  # fmt: skip
+        return [(key, payload)]
 
     def _messages(self, msgs) -> OUTPUT:
         out = []

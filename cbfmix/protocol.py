@@ -38,8 +38,8 @@ class ProtocolError(CbfmixError):
 class Keys:
     """Key expressions under one namespace. Robot ids on the wire are 1-based, as in files."""
 
-    KINDS = ("pose", "cmd", "human", "extra", "state", "solver", "telemetry", "truth", "clock",
-             "frame", "control", "alive")  # fmt: skip
+    KINDS = ("pose", "cmd", "human", "extra", "state", "solver", "solvers", "telemetry",
+             "truth", "clock", "frame", "control", "alive")  # fmt: skip
 
     def __init__(self, namespace: str = DEFAULT_NAMESPACE):
         if not namespace or any(c in namespace for c in "*$?#") or namespace.endswith("/"):
@@ -65,6 +65,12 @@ class Keys:
     def solver(self, src: int | str, dst: int | str) -> str:
         """Per-round solver message from agent ``src`` to its neighbour ``dst``."""
         return f"{self.ns}/agent/{src}/to/{dst}/solver"
+
+    def solvers(self, src: int | str, dsts) -> str:
+        """One tick's solver messages of agent ``src`` to several neighbours in one
+        publication (the pipelined schedule): ``agent/{src}/to/{d1}/.../{dk}/solvers`` with the
+        destinations ascending; each destination's inbox matches it."""
+        return f"{self.ns}/agent/{src}/to/{'/'.join(str(d) for d in dsts)}/solvers"
 
     def telemetry(self, rid: int | str) -> str:
         return f"{self.ns}/agent/{rid}/telemetry"
@@ -125,6 +131,11 @@ class Keys:
                     return "state", (int(rid),)
                 case ["agent", src, "to", dst, "solver"]:
                     return "solver", (int(src), int(dst))
+                case ["agent", src, "to", *dsts, "solvers"] if 0 < len(dsts) <= MAX_PARTS:
+                    ids = tuple(int(d) for d in dsts)
+                    if list(ids) != sorted(set(ids)):
+                        raise ProtocolError("bad key", key)
+                    return "solvers", (int(src), *ids)
                 case ["agent", rid, "telemetry"]:
                     return "telemetry", (int(rid),)
                 case ["sim", "truth"]:
@@ -159,6 +170,8 @@ SCHEMAS: dict[str, dict[str, str]] = {
         "kind": "s",
         "data": "d",
     },  # fmt: skip
+    # parts: one {dst, tick, round, kind, data} per destination of the key, in its order
+    "solvers": {"src": "i", "seq": "i", "stamp": "f", "parts": "L"},
     "telemetry": {
         "id": "i",
         "seq": "i",
@@ -192,7 +205,9 @@ SCHEMAS: dict[str, dict[str, str]] = {
 }
 # the field that must match the key's id (a sender may only publish for itself)
 ID_FIELD = {"pose": "id", "cmd": "id", "human": "id", "extra": "id", "state": "id",
-            "solver": "src", "telemetry": "id"}  # fmt: skip
+            "solver": "src", "solvers": "src", "telemetry": "id"}  # fmt: skip
+PART = {"dst": "i", "tick": "i", "round": "i", "kind": "s", "data": "d"}  # a "solvers" part
+MAX_PARTS = 64  # destinations of one "solvers" message
 
 
 def _check(tag: str, value: Any) -> bool:
@@ -210,6 +225,11 @@ def _check(tag: str, value: Any) -> bool:
         return isinstance(value, dict) and _finite_tree(value)
     if tag == "F":
         return isinstance(value, list) and all(_check("f", x) for x in value)
+    if tag == "L":
+        return isinstance(value, list) and 0 < len(value) <= MAX_PARTS and all(
+            isinstance(p, dict) and all(k in p and _check(t, p[k]) for k, t in PART.items())
+            for p in value
+        )
     return False
 
 
@@ -283,6 +303,12 @@ def decode(
             raise ProtocolError("unknown robot", "frame")
         if msg["tick"] < 0:
             raise ProtocolError("bad field", "tick")
+    if kind == "solvers":
+        dsts = [p["dst"] for p in msg["parts"]]
+        if len(key_ids) > 1 and dsts != list(key_ids[1:]):
+            raise ProtocolError("sender mismatch", "parts")
+        if valid_ids is not None and any(d not in valid_ids for d in dsts):
+            raise ProtocolError("unknown robot", "parts")
     if kind == "solver" and valid_ids is not None and msg["dst"] not in valid_ids:
         raise ProtocolError("unknown robot", str(msg["dst"]))
     if kind == "solver" and len(key_ids) == 2 and msg["dst"] != key_ids[1]:

@@ -105,3 +105,37 @@ def test_drop_counter():
     c.drop("bad field")
     c.drop("undecodable")
     assert c.total == 3 and c.as_dict() == {"bad field": 2, "undecodable": 1}
+
+
+def test_a_solvers_bundle_names_its_destinations_in_its_key_and_its_parts():
+    from cbfmix.protocol import MAX_PARTS, Keys, ProtocolError, decode, encode
+
+    k = Keys()
+    key = k.solvers(2, [1, 3, 4])
+    assert k.parse(key) == ("solvers", (2, 1, 3, 4))
+    for bad in (k.solvers(2, [3, 1]), k.solvers(2, [1, 1]), k.solvers(2, range(MAX_PARTS + 1))):
+        with pytest.raises(ProtocolError, match="bad key"):
+            k.parse(bad)
+
+    def part(d, **kw):
+        return {"dst": d, "tick": 3, "round": 0, "kind": "pl", "data": {"x": 1.0}, **kw}
+
+    def payload(parts, src=2):
+        return encode("solvers", src=src, seq=1, stamp=0.1, parts=parts)
+
+    ok = decode("solvers", payload([part(1), part(3), part(4)]), key_ids=(2, 1, 3, 4),
+                valid_ids=range(1, 6))  # fmt: skip
+    assert [p["dst"] for p in ok["parts"]] == [1, 3, 4]
+    cases = [
+        (payload([part(1), part(3)]), "sender mismatch"),  # a destination the key names is absent
+        (payload([part(1), part(4), part(3)]), "sender mismatch"),  # not the key's order
+        (payload([part(1), part(3), part(4)], src=5), "sender mismatch"),
+        (payload([part(1), part(3), part(4, data={"x": float("nan")})]), "bad field"),
+        (payload([part(1), part(3), {"dst": 4}]), "bad field"),
+        (payload([]), "bad field"),
+    ]
+    for pl, reason in cases:
+        with pytest.raises(ProtocolError, match=reason):
+            decode("solvers", pl, key_ids=(2, 1, 3, 4), valid_ids=range(1, 6))
+    with pytest.raises(ProtocolError, match="unknown robot"):
+        decode("solvers", payload([part(1), part(9)]), key_ids=(2, 1, 9), valid_ids=range(1, 6))

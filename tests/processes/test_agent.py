@@ -178,7 +178,11 @@ def test_pipelined_nodes_over_a_fake_network_equal_the_in_process_controller(k5,
         u = np.array([[cmds[i]["vx"], cmds[i]["vy"]] for i in range(1, k5.n + 1)])
         np.testing.assert_array_equal(u, ref.u)
         assert [cmds[i]["status"] for i in range(1, k5.n + 1)] == ref.status.tolist()
-    solver_msgs = [m for key, m in net.seen if key.endswith("/solver")]
+    assert not [key for key, _ in net.seen if key.endswith("/solver")], "one bundle a tick"
+    bundles = [(key, m) for key, m in net.seen if key.endswith("/solvers")]
+    per_tick = {(m["src"], m["parts"][0]["tick"]) for _, m in bundles}
+    assert len(per_tick) == len(bundles), "at most one publication per robot and tick"
+    solver_msgs = [p for _, m in bundles for p in m["parts"]]
     ticks = {m["tick"] for m in solver_msgs}
     assert all(m["round"] == 0 for m in solver_msgs), "no rounds inside a tick"
     if method != "half":
