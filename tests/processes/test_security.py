@@ -33,6 +33,7 @@ from tests.processes.conftest import WAIT, wait_until  # noqa: E402
 
 K = Keys("cbfmix")
 N_ROBOTS = 3
+STARTUP = 120.0  # [s] wall: processes starting on a loaded 2-core machine
 
 
 class Seen:
@@ -54,9 +55,10 @@ class Seen:
         with self.cv:
             return self.keys.count(key)
 
-    def wait(self, key: str, n: int = 1) -> None:
+    def wait(self, key: str, n: int = 1, timeout: float = WAIT) -> None:
         with self.cv:
-            assert self.cv.wait_for(lambda: self.keys.count(key) >= n, WAIT), (key, self.keys)
+            ok = self.cv.wait_for(lambda: self.keys.count(key) >= n, timeout)
+            assert ok, (key, sorted(set(self.keys)))
 
 
 @pytest.fixture(scope="module")
@@ -367,3 +369,47 @@ def test_a_default_swarm_run_is_secured_safe_refuses_outsiders_and_leaves_no_sec
     for f in logs.rglob("*"):
         if f.is_file():
             assert b"PRIVATE KEY" not in f.read_bytes(), f
+
+
+# ------------------------------------------------------------------ a lab started by hand
+
+
+def test_a_lab_started_by_hand_with_its_identities_runs_secured(lab, router, sessions, tmp_path):
+    """``cbfmix identities`` + ``--security DIR/<role>`` on processes started one by one (as on
+    a lab's machines): every agent's commands flow, every process says it is secured."""
+    scn = str(ROOT / "config/scenarios/s9_k3_huil.yaml")  # 3 robots, a human: the lab's roles
+    ep = router["endpoint"]
+    watch = Seen()
+    sessions("launcher").declare_subscriber(f"{K.ns}/**", watch.handler())
+    argvs = {
+        "sim": ["sim", scn, "--autostart"],
+        "operator": ["operator", scn, "--input", "script"],
+        **{f"agent-{i}": ["agent", scn, "--id", str(i)] for i in range(1, N_ROBOTS + 1)},
+        "mocap": ["mocap", scn, "--source", "sim"],
+    }
+    procs = {}
+    try:
+        for role, argv in argvs.items():
+            log = open(tmp_path / f"{role}.log", "wb")  # closed below
+            cmd = [sys.executable, "-m", "cbfmix", *argv, "--security", str(lab / role),
+                   "--connect", ep]  # fmt: skip
+            procs[role] = (subprocess.Popen(cmd, stdout=log, stderr=log), log)
+        for i in range(1, N_ROBOTS + 1):  # start-up: six processes import numpy, piqp, zenoh
+            watch.wait(K.cmd(i), n=20, timeout=STARTUP)
+        watch.wait(K.truth(), n=20)
+        watch.wait(K.human(3))
+    finally:
+        for p, _ in procs.values():
+            p.terminate()
+        for p, log in procs.values():
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+            log.close()
+    for role in argvs:
+        first = (tmp_path / f"{role}.log").read_text().splitlines()[0]
+        assert (
+            first == f"cbfmix {role}: secured: mutual TLS as {role!r} (CA {lab / role / 'ca.pem'})"
+        )
