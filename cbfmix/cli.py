@@ -256,6 +256,7 @@ PROCESSES = (
     ("operator", "cbfmix.operator.main", "the human operator's command source (Zenoh)"),
     ("router", "cbfmix.router", "a Zenoh router for multi-machine runs"),
     ("driver", "cbfmix.driver", "robot commands out as ROS 2 Twist messages (Zenoh)"),
+    ("monitor", "cbfmix.monitor", "summary and verdict of a run started elsewhere (Zenoh)"),
     ("swarm", "cbfmix.swarm", "the whole swarm on this machine as separate processes"),
     ("identities", "cbfmix.identities", "a lab's identities: a CA and one per process"),
 )
