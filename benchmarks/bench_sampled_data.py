@@ -9,7 +9,8 @@ Per case, method and mode: violating ticks, min h of the CM rows (counted ticks)
 with a fallback status, the mean over robot-ticks of |u - u_ref| (how far the filter moves the
 reference: the conservativeness of the rows), and for distributed methods the p50 of the
 largest per-tick gap to the centralized command. ``k5_max_speed`` is ``k5_huil`` with every leg
-of the scripted human scaled to ``max_speed`` (2 m/s). Deterministic: no timings.
+of the scripted human scaled to ``max_speed`` (2 m/s); ``s13b_vmax10`` is ``s13b_k21_tree``
+with the 10 m/s box it had before (not run by default). Deterministic: no timings.
 """
 
 from __future__ import annotations
@@ -24,12 +25,16 @@ from cbfmix.scenario import parse_scenario
 from cbfmix.simulate import simulate
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
-CASES = ("k5_max_speed", "k5_huil", "s6_sml_k5_huil", "s13b_k21_tree")
+CASES = ("k5_max_speed", "k5_huil", "s6_sml_k5_huil", "s13b_k21_tree", "s13b_vmax10")
+DEFAULT_CASES = CASES[:4]
 
 
 def scenario_dict(case: str) -> dict:
-    base = "k5_huil" if case == "k5_max_speed" else case
+    base = {"k5_max_speed": "k5_huil", "s13b_vmax10": "s13b_k21_tree"}.get(case, case)
     d = yaml.safe_load((SCENARIOS / f"{base}.yaml").read_text())
+    if case == "s13b_vmax10":  # the box S13b shipped with before the sampled-data rows
+        d["safety"]["max_speed"] = 10.0
+        d["name"] = case
     if case == "k5_max_speed":
         vmax = float(d["safety"]["max_speed"])
         for leg in d["human"]["input"]["script"]:
@@ -59,7 +64,7 @@ def run(case: str, method: str, mode: str, duration: float | None) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--cases", nargs="+", default=list(CASES), choices=CASES)
+    ap.add_argument("--cases", nargs="+", default=list(DEFAULT_CASES), choices=CASES)
     ap.add_argument("--methods", nargs="+", default=["centralized"])
     ap.add_argument("--duration", type=float, default=None, help="seconds (default: the file's)")
     a = ap.parse_args(argv)

@@ -201,11 +201,9 @@ def _shipped():
     return sorted(Path(SCENARIOS).glob("*.yaml"))
 
 
-KNOWN = {
-    ("s13b_k21_tree", "admm"): "the 21-robot tree, pulled in from far outside its safe set, dips"
-    " below -tolerance under the zero-order hold (docs/distributed.md, 'Schedules')",
-    ("s13b_k21_tree", "dual"): "as for admm, more often",
-}
+# Known failures: none since the sampled-data rows (the 21-robot tree used to dip under the
+# zero-order hold with admm and dual; docs/distributed.md, 'Schedules').
+KNOWN: dict[tuple[str, str], str] = {}
 
 
 @pytest.mark.parametrize(
