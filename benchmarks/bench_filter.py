@@ -789,7 +789,7 @@ def table(results: list[Result]) -> list[str]:
     head = (
         "| case | N | back end | rows total | after pruning (mean / max) | in the QP (mean) "
         "| p50 [us] | p99 [us] | mean [us] | solver iters | status != 0 | max abs(u - u_exact) "
-        "| SLSQP p50 [us] | SLSQP / PIQP p50 (mean) | max abs(u_slsqp - u) |"
+        "| SLSQP p50 [us] | SLSQP / cbfmix p50 (mean) | max abs(u_slsqp - u) |"
     )
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in results:
