@@ -505,3 +505,20 @@ def test_k5_human_at_max_speed_is_safe_with_sampled_data_rows():
     s = simulate(_k5_at(2.0, "exact"), progress=False).summary()
     assert s["violations"] == 0 and s["fallbacks"] == 0
     assert s["min_h"]["cm"] >= -1e-9
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="consensus keeps its continuous-time composite condition: not covered by the"
+    " sampled-data rows (docs/safety-filter.md, 'Distributed methods')",
+)
+def test_consensus_is_not_covered_by_the_sampled_data_rows():
+    """A 2-robot team at 10 Hz: consensus's certified (OK) commands take a CM row to -0.47 at
+    the second tick under the adversarial human. Strict: this test fails the day it passes."""
+    d = team_dict(8, 2)
+    d["sim"]["duration_s"] = 2.0
+    scn = parse_scenario(d, "t")
+    plan = [("along", 1e308), ("corner", 3.0), ("toward", 2.0), ("against", 1e154)]
+    ctl = Adversary(scn, "consensus", "pipelined", plan)
+    rec = simulate(scn, method="consensus", controller=ctl, progress=False)
+    _assert_safe_or_reported(rec, scn)
