@@ -1077,8 +1077,8 @@ class Launcher:
     def _security_dir(self) -> Path:
         if self.args.security is not None:  # a lab's identities (cbfmix identities)
             return Path(self.args.security)
-        if self.secrets is None:
-            raise SwarmError("internal: the run's identities were not created")
+        if self.secrets is None:  # a plan made outside run() (its atexit hook removes them)
+            self._make_secrets()
         return self.secrets.directory
 
     def _make_secrets(self) -> None:
@@ -1091,6 +1091,8 @@ class Launcher:
                 "INSECURE (--insecure): plain TCP, no authentication, no access control: any"
                 " process that reaches these ports can command the robots"
             )
+            return
+        if self.secrets is not None:  # made already (a plan before the run)
             return
         if self.args.security is None:
             roles = security.roles_for(self.scn.n, operator=self.scn.human is not None)
