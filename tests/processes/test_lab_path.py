@@ -6,6 +6,7 @@ independent CDR decoder, see tests/test_ros2.py).
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 from pathlib import Path
@@ -257,3 +258,36 @@ def test_operator_gamepad_publishes_zero_while_the_device_is_missing(lab, tmp_pa
     q = lab.spawn("operator", str(write(tmp_path, d, "nopad")), "--input", "gamepad")
     assert q.wait(TIMEOUT) == 2
     assert "human.input.gamepad: is required for --input gamepad" in stderr_of(q)
+
+
+def test_monitor_judges_a_run_it_did_not_start_and_reports_a_lost_agent(lab, tmp_path):
+    """sim, mocap and two agents started here (as by hand in a lab); the monitor joins,
+    records, and its verdict says robot 2 went uncommanded and its agent was lost."""
+    start = [[0.0, 0.0], [1.5, 0.0]]
+    d = {
+        "name": "mon2",
+        "robots": {"start": start},
+        "formation": {"shape": [[0.0, 0.0], [1.0, 0.5]], "edges": [[1, 2]]},
+        "safety": {"alpha": 1.0, "max_speed": 0.4, "collision": {"radius": 0.3}},
+        "control": {"rate_hz": 50, "method": "admm"},
+        "sim": {"rate_hz": 100, "duration_s": 4},
+    }
+    path = str(write(tmp_path, d, "mon2"))
+    rec = tmp_path / "rec"
+    lab.spawn("sim", path, "--autostart")
+    agents = [lab.spawn("agent", path, "--id", str(i)) for i in (1, 2)]
+    for i in (1, 2):
+        assert lab.alive.wait(K.alive("agent", i), timeout=TIMEOUT)
+    mon = lab.spawn("monitor", path, "--record", str(rec), "--wait", str(2 * TIMEOUT))
+    assert lab.alive.wait(K.alive("monitor", 0), timeout=TIMEOUT), stderr_of(mon)
+    lab.spawn("mocap", path)
+    lab.seen.wait(lambda: lab.seen.count(K.cmd(2)) >= 50, what="commands of robot 2")
+    agents[1].kill()  # agent 2 dies mid-run
+    rc = mon.wait(3 * TIMEOUT)
+    err = stderr_of(mon)
+    summary = json.loads((rec / "summary.json").read_text())
+    assert rc == 4, err  # STALLED
+    assert summary["violations"] == 0 and summary["stall"]["robots_over_gap"] == [2], summary
+    assert summary["monitor"]["positions"] == "truth"
+    assert summary["monitor"]["lost_processes"] == ["agent/2"], summary["monitor"]
+    assert "agent/1" in summary["monitor"]["alive_at_end"]
