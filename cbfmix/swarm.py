@@ -1684,6 +1684,8 @@ class Launcher:
                 "zenoh": {
                     "router": self.endpoint,
                     "mode": self.zenoh_mode,
+                    # mutual TLS + access policy (cbfmix.security), or --insecure
+                    "security": "mtls" if self.secured else "insecure",
                     "liveliness_losses": self.token_losses,
                 },
                 "iterations_k": self.iterations,
