@@ -121,6 +121,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--no-certify", action="store_true", help="dual/admm: apply the raw iterate (for study)"
     )
     p.add_argument(
+        "--telemetry-every",
+        type=cliargs.count(1, 1000),
+        default=1,
+        metavar="N",
+        help="publish the full telemetry every N ticks (default 1); each command carries its"
+        " tick's status, iterations, times and u_ref in any case",
+    )
+    p.add_argument(
         "--telemetry-h",
         action="store_true",
         help="send this robot's barrier values in every telemetry message (default: only when"
@@ -415,6 +423,7 @@ def run(args: argparse.Namespace) -> int:
         logger = viz.AgentLogger(sink, rid, args.robot, hz=args.rerun_hz)
         node.on_telemetry = logger.submit
     node.telemetry_h = logger is not None or bool(getattr(args, "telemetry_h", False))
+    node.telemetry_every = int(getattr(args, "telemetry_every", 1))
     sys.setswitchinterval(0.0005)  # callbacks wait less for the GIL (5 ms by default)
     agent = ZenohAgent(node, transport.session_config(args))
     old: dict[int, object] = {}

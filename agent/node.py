@@ -215,6 +215,9 @@ class AgentNode:
         # on K5; the launcher computes every barrier from the simulator's truth, so the agent
         # process sends them only when it logs to Rerun itself (or with --telemetry-h)
         self.telemetry_h = True
+        # publish the full telemetry every this many ticks (every tick's status, u, u_ref,
+        # iterations and times ride on its command; the Rerun logger still sees every tick)
+        self.telemetry_every = 1
         self.msgs: dict[int, list[Message]] = {}
         self.progress: dict[int, tuple[int, int]] = {}  # sender -> newest (tick, round) seen
         self.msg_cap = 16 * (len(self.peers) + 1) * (len(self.plan) + 1)
@@ -824,10 +827,14 @@ class AgentNode:
         )
         self.late_steps += self.timeouts
         self.reports.append(rep)
-        self._telemetry = rep
+        every = max(int(self.telemetry_every), 1)
+        if every == 1 or self.k % every == 0 or why is not None:
+            self._telemetry = rep
+        elif self.on_telemetry is not None:
+            self._telemetry_fields(rep)  # the local logger sees every tick; nothing is sent
         self._moving = moving
         return [
-            self._cmd_out(self.k, self.stamp, float(u[0]), float(u[1]), wz, status, wall)
+            self._cmd_out(self.k, self.stamp, float(u[0]), float(u[1]), wz, status, wall, rep)
         ] + skip
 
     def _skip_notices(self) -> OUTPUT:
@@ -855,9 +862,19 @@ class AgentNode:
         return out
 
     def _cmd_out(
-        self, tick: int, stamp: float, vx: float, vy: float, wz: float, status: int, wall
-    ) -> tuple:
-        extra = {} if wall is None else {"pose_wall": wall}
+        self, tick: int, stamp: float, vx: float, vy: float, wz: float, status: int, wall,
+        rep: TickReport | None = None,
+    ) -> tuple:  # fmt: skip
+        extra: dict = {} if wall is None else {"pose_wall": wall}
+        if rep is not None:  # the tick's report for the record (the simulator ignores it)
+            extra.update(
+                iterations=int(rep.iterations), step_us=float(rep.step_us),
+                compute_us=float(rep.compute_us), u_ref=[float(x) for x in rep.u_ref],
+            )  # fmt: skip
+            if rep.missing:
+                extra["missing"] = list(rep.missing)
+            if rep.pose_age_us is not None:
+                extra["pose_age_us"] = float(rep.pose_age_us)
         return (
             self._k_cmd,
             encode(
@@ -875,6 +892,9 @@ class AgentNode:
         )
 
     def _telemetry_out(self, rep: TickReport) -> tuple:
+        return (self._k_tel, encode("telemetry", **self._telemetry_fields(rep)))
+
+    def _telemetry_fields(self, rep: TickReport) -> dict:
         h = self.h_values() if rep.p is not None and self.telemetry_h else {}
         fields = dict(
             id=self.rid,
@@ -902,7 +922,7 @@ class AgentNode:
         )
         if self.on_telemetry is not None:
             self.on_telemetry(fields)  # e.g. the agent's Rerun logger (it only takes the dict)
-        return (self._k_tel, encode("telemetry", **fields))
+        return fields
 
     def h_values(self) -> dict[str, float]:
         """This robot's barrier values at the tick's observation, named as in records (h_names)."""

@@ -458,6 +458,31 @@ class TruthCheck:
         return None
 
 
+
+TELEMETRY_EVERY = 10  # agents publish their full telemetry every this many ticks
+
+
+def _report_of(m: dict, recv: float) -> dict:
+    """The per-tick report a command carries (agent ``_cmd_out``), as a telemetry entry."""
+
+    def num(v):
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+    u_ref = m.get("u_ref")
+    ok_ref = isinstance(u_ref, list) and len(u_ref) == 2 and all(num(x) is not None for x in u_ref)
+    missing = m.get("missing")
+    return {
+        "status": m["status"],
+        "iterations": m["iterations"] if isinstance(m["iterations"], int) else 0,
+        "step_us": num(m.get("step_us")) or 0.0,
+        "u": [float(m["vx"]), float(m["vy"])],
+        "u_ref": [float(x) for x in u_ref] if ok_ref else [0.0, 0.0],
+        "compute_us": num(m.get("compute_us")),
+        "missing": missing if isinstance(missing, list) else [],
+        "pose_age_us": num(m.get("pose_age_us")),
+        "recv": recv,
+    }
+
 class Collector:
     """Zenoh callbacks (inline, tiny: append to a deque) and the decoding of what they stored."""
 
@@ -561,6 +586,8 @@ class Collector:
                         pw = m.get("pose_wall")
                         pw = float(pw) if isinstance(pw, (int, float)) else None
                         d.cmd[(m["id"], tick)] = (m["vx"], m["vy"], m["status"], recv, pw)
+                        if "iterations" in m and (m["id"], tick) not in d.tel:
+                            d.tel[(m["id"], tick)] = _report_of(m, recv)
                 elif kind == "telemetry":
                     m = decode("telemetry", payload, key_ids=ids, valid_ids=self.valid)
                     key2 = (m["id"], m["tick"])
@@ -1166,7 +1193,7 @@ class Launcher:
             )
         for i in range(1, scn.n + 1):
             argv = ["agent", s, "--id", str(i), "--method", self.method]
-            argv += ["--schedule", self.schedule]
+            argv += ["--schedule", self.schedule, "--telemetry-every", str(TELEMETRY_EVERY)]
             if self.args.iterations is not None:
                 argv += ["--iterations", str(self.args.iterations)]
             if self.args.round_timeout is not None:

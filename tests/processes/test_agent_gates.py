@@ -102,3 +102,25 @@ def test_a_teleported_own_pose_is_refused_and_never_acted_on():
     assert (c5["vx"], c5["vy"]) == (0.0, 0.0)
     assert all(c[0]["status"] != Status.STALE for k, c in enumerate(out) if k != 5)
     assert np.isfinite([c[0]["vx"] for c in out]).all()
+
+
+def test_decimated_telemetry_still_leaves_every_ticks_report_on_its_command():
+    from cbfmix.protocol import Keys
+    from cbfmix.swarm import Collector
+
+    node = _node()
+    node.telemetry_every = 5
+    col = Collector(Keys(), node.scenario)
+    tel_ticks, cmds = [], 0
+    for k in range(12):
+        node.ingest(*frame_msg(k, team_positions(node.scenario, k)), k / 50)
+        while (o := node.poll(k / 50)) is not None:
+            for key, payload in o:
+                tel_ticks += [k] if key.endswith("/telemetry") else []
+                cmds += key.endswith("/cmd")
+                col.q.append((key, payload, 0.0))
+    col.drain()
+    assert tel_ticks == [0, 5, 10] and cmds == 12
+    assert sorted(t for _, t in col.data.tel) == list(range(12)), "a report for every tick"
+    rep = col.data.tel[(2, 7)]
+    assert rep["iterations"] == 1 and rep["compute_us"] > 0 and len(rep["u_ref"]) == 2
