@@ -232,8 +232,8 @@ def test_router_agents_and_sim_in_separate_namespaces_survive_a_cut_link(net, tm
     p3 = tr["p"][settle:, 2]
     assert len(p3) and np.abs(p3 - p3[0]).max() < 1e-9, np.abs(p3 - p3[0]).max()
     known = (
-        "Known problem (docs/lab.md): after a client's link died silently the Zenoh router"
-        " stopped forwarding to everyone"
+        "Known problem (docs/lab.md; eclipse-zenoh/zenoh#1876): after a client's link died"
+        " silently the Zenoh router stopped forwarding to everyone"
     )
     if "the clock was silent" in pr.text("monitor"):
         rc = pr.procs["router"].returncode
