@@ -824,57 +824,60 @@ class CentralizedFilter:
         """
         from scipy.sparse.linalg import splu
 
-        k = len(sub)
         nv = 2 * ni
-        # A (k, nv) in CSR from the local indices (4 entries per two-robot row, 2 otherwise).
         gi = rows.gi.take(sub, axis=0)
         gj = rows.gj.take(sub[:kw], axis=0)
-        r_i = np.repeat(np.arange(k), 2)
-        c_i = (2 * li[:, None] + np.arange(2)).reshape(-1)
-        r_j = np.repeat(np.arange(kw), 2)
-        c_j = (2 * lj[:, None] + np.arange(2)).reshape(-1)
-        A = sp.csr_matrix(
-            (np.concatenate([gi.reshape(-1), gj.reshape(-1)]),
-             (np.concatenate([r_i, r_j]), np.concatenate([c_i, c_j]))),
-            shape=(k, nv),
-        )  # fmt: skip
         b = rows.b.take(sub)
+        X = x.reshape(-1, 2)
+
+        def lhs_of(X):  # A x + b of the QP's rows, without forming A
+            v = (X.take(li, axis=0) * gi).sum(axis=1)
+            v[:kw] += (X.take(lj, axis=0) * gj).sum(axis=1)
+            return v + b
+
         w2 = 0.5 * self._P_diag.take(cols)
         xr = -c_loc / (2.0 * w2)
-        act = (A @ x + b) <= POLISH_ACTIVE
+        act = (lhs_of(X) <= POLISH_ACTIVE).nonzero()[0]
         vmax = self.vmax
-        xn = x.copy()
+        xn = xr.copy()  # free coordinates start at the reference, fixed ones on their face
+        d = 1.0 / (2.0 * w2)
         if vmax is not None:
             up = x >= vmax - POLISH_ACTIVE
             lo = x <= -vmax + POLISH_ACTIVE
-            fixed = up | lo
             xn[up] = vmax
             xn[lo] = -vmax
+            d[up | lo] = 0.0  # a fixed coordinate does not move with lam
         else:
-            up = lo = fixed = np.zeros(nv, dtype=bool)
-        free = ~fixed
-        As = A[act]
-        lam = np.zeros(As.shape[0])
-        if As.shape[0]:
-            AsF = As[:, free]
-            dF = 1.0 / (2.0 * w2[free])
-            rhs = -b[act] - As[:, fixed] @ xn[fixed] - AsF @ xr[free]
-            M = (AsF @ sp.diags(dF) @ AsF.T).tocsc()
+            up = lo = np.zeros(nv, dtype=bool)
+        # The active rows as a CSR matrix (2 entries per individual row, 4 per pair row).
+        ka = len(act)
+        two = act < kw
+        at = act[two]
+        ci = (2 * li.take(act)[:, None] + np.arange(2)).reshape(-1)
+        cj = (2 * lj.take(at)[:, None] + np.arange(2)).reshape(-1)
+        rr = np.concatenate([np.repeat(np.arange(ka), 2), np.repeat(two.nonzero()[0], 2)])
+        As = sp.csr_matrix(
+            (np.concatenate([gi.take(act, axis=0).reshape(-1), gj.take(at, axis=0).reshape(-1)]),
+             (rr, np.concatenate([ci, cj]))),
+            shape=(ka, nv),
+        )  # fmt: skip
+        lam = np.zeros(ka)
+        if ka:
+            M = (As @ sp.diags(d) @ As.T).tocsc()
+            rhs = -b.take(act) - As @ xn
             try:
                 lam = splu(M).solve(rhs)
             except RuntimeError:  # singular: dependent active rows; keep the interior answer
                 return x
-            xn[free] = xr[free] + dF * (AsF.T @ lam)
-        else:
-            xn[free] = xr[free]
-        if not np.isfinite(lam).all() or (len(lam) and lam.min() < -POLISH_DUAL_TOL):
+            xn += d * (As.T @ lam)
+        if not np.isfinite(lam).all() or (ka and lam.min() < -POLISH_DUAL_TOL):
             return x
         grad = 2.0 * w2 * (xn - xr) - As.T @ lam  # = box multipliers: mu_lo - mu_up
         if (grad[up] > POLISH_DUAL_TOL).any() or (grad[lo] < -POLISH_DUAL_TOL).any():
             return x
         if vmax is not None and np.abs(xn).max(initial=0.0) > vmax:
             return x
-        if (A @ xn + b).min(initial=0.0) < -ADD_TOL:
+        if lhs_of(xn.reshape(-1, 2)).min(initial=0.0) < -ADD_TOL:
             return x
         return xn
 
