@@ -29,6 +29,7 @@ The monitor publishes nothing: it neither starts nor stops the run.
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import sys
 import time
@@ -178,6 +179,7 @@ def run(args: argparse.Namespace) -> int:
         t_begin = t_clock = time.monotonic()
         t_first_frame = None
         last_tick = -1
+        tick_times: list[tuple[float, int]] = []  # (monotonic, newest clock tick) as it grew
         wall0 = wall1 = None
         try:
             while not stop.is_set():
@@ -197,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
                 tick = col.data.clock_tick
                 if tick != last_tick:
                     last_tick, t_clock = tick, now
+                    tick_times.append((now, tick))
                     if k0 is None and tick >= 0 and positions != "auto":
                         k0 = tick
                         wall0 = time.time()
@@ -229,8 +232,14 @@ def run(args: argparse.Namespace) -> int:
     timing.pop("per_agent", None)
     alive_end = col.alive_now()
     t_first = col.alive_events[0][0] if col.alive_events else 0.0
+    moments = [m for m, _ in tick_times]
+
+    def tick_at(t: float) -> int | None:  # the newest clock tick seen by then
+        j = bisect.bisect_right(moments, t) - 1
+        return tick_times[j][1] if j >= 0 and tick_times[j][1] >= 0 else None
+
     events = [
-        {"t_wall_s": round(t - t_first, 3), "process": name, "live": up}
+        {"t_wall_s": round(t - t_first, 3), "process": name, "live": up, "tick": tick_at(t)}
         for t, name, up in col.alive_events
         if not name.startswith("monitor/")  # its own token, gone before the last drain
     ]
@@ -272,8 +281,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"  monitor: ticks {k0}..{ticks - 1}, positions from {positions}")
         for e in events:
             if not e["live"]:
-                print(f"  process lost: {e['process']} at {e['t_wall_s']:.2f} s after the first"
-                      " token")  # fmt: skip
+                when = (
+                    ""
+                    if e["tick"] is None
+                    else f" at tick {e['tick']} (t = {e['tick'] / rate:.2f} s),"
+                )
+                print(f"  process lost: {e['process']}{when} {e['t_wall_s']:.2f} s after the"
+                      " first token")  # fmt: skip
         if lost:
             print(f"  not live at the end: {', '.join(lost)}")
         if args.record is not None:
