@@ -342,13 +342,24 @@ def test_tiny_crowded_teams_on_the_box_faces_match_a_brute_force_kkt_enumeration
     assert worst <= 1e-9, worst
 
 
+def _daqp_all_rows(rows, n, u_ref, vmax):
+    import daqp
+
+    big = np.full(len(rows), 1e30)
+    bu = np.concatenate([np.full(2 * n, vmax), big])
+    bl = np.concatenate([np.full(2 * n, -vmax), -rows.b])
+    x, _, flag, _ = daqp.solve(
+        np.eye(2 * n) * 2.0, -2.0 * u_ref.ravel(), np.ascontiguousarray(rows.dense_A(n)), bu, bl,
+        primal_tol=1e-12,
+    )  # fmt: skip
+    return np.asarray(x).reshape(n, 2), flag
+
+
 @pytest.mark.parametrize("sparse", [None, True, False])  # daqp components; PIQP sparse, dense
 @pytest.mark.parametrize("n", [30, 60])
 def test_crowded_teams_on_the_box_faces_are_exact_to_1e_8(n, sparse):
     """Working set, components and (for PIQP) the active-set polish, against daqp on every row
     of the full QP and a solver-independent KKT bound."""
-    import daqp
-
     for seed in range(3):
         scn, p, u_ref = crowded_team(n, 100 + seed)
         assert (np.abs(u_ref) == CROWD_VMAX).any()
@@ -357,20 +368,29 @@ def test_crowded_teams_on_the_box_faces_are_exact_to_1e_8(n, sparse):
         assert (res.status == Status.OK).all() and not res.relaxed
         rows = f.builder.build(p, None)
         A = rows.dense_A(n)
-        big = np.full(len(rows), 1e30)
-        bu = np.concatenate([np.full(2 * n, CROWD_VMAX), big])
-        bl = np.concatenate([np.full(2 * n, -CROWD_VMAX), -rows.b])
-        x, _, flag, _ = daqp.solve(
-            np.eye(2 * n) * 2.0, -2.0 * u_ref.ravel(), np.ascontiguousarray(A), bu, bl,
-            primal_tol=1e-12,
-        )  # fmt: skip
+        x, flag = _daqp_all_rows(rows, n, u_ref, CROWD_VMAX)
         assert flag == 1
-        assert np.abs(res.u - np.asarray(x).reshape(n, 2)).max() <= 1e-8
+        assert np.abs(res.u - x).max() <= 1e-8
         assert rows.lhs(res.u).min() >= -1e-12
         assert np.abs(res.u).max() <= CROWD_VMAX
         # The bound is loose at rounding level: slacks of 1e-16 on the active rows alone allow
         # sqrt(1e-16) = 1e-8 in it; an answer 1e-6 off (as before the polish) fails it.
         assert kkt_error_bound(A, rows.b, res.u, u_ref, scn.weights(), CROWD_VMAX) <= 5e-8
+
+
+@given(n=st.integers(2, 45), seed=st.integers(0, 2**31 - 1), sparse=st.sampled_from([None, True]))
+@settings(max_examples=40, deadline=None)
+def test_any_crowded_team_on_the_box_faces_is_exact_to_1e_8(n, seed, sparse):
+    """Property: whatever the crowd (small-team path, components, PIQP + polish), the command
+    is the exact QP solution to 1e-8 and lies in the box."""
+    scn, p, u_ref = crowded_team(n, seed)
+    f = CentralizedFilter(scn, sparse=sparse)
+    res = f.step(p, None, u_ref)
+    rows = f.builder.build(p, None)
+    x, flag = _daqp_all_rows(rows, n, u_ref, CROWD_VMAX)
+    assert flag == 1 and (res.status == Status.OK).all()
+    assert np.abs(res.u - x).max() <= 1e-8
+    assert np.abs(res.u).max() <= CROWD_VMAX and rows.lhs(res.u).min() >= -1e-12
 
 
 def test_warm_starts_across_ticks_change_no_answer_in_a_crowd():
