@@ -562,10 +562,11 @@ def _secure(conf, args, ident: Identity, *, default_connect, default_listen) -> 
 
 def secure_session(conf, args, *, name: str | None = None):
     """The security hook of :func:`cbfmix.transport.session_config`: with ``--security`` every
-    link of the process is mutual TLS as its role (default router ``tls/127.0.0.1:7447``, a
-    peer's own listener ``tls/127.0.0.1:0``) and the process enforces the run's policy on its
-    own links (so a direct peer link is checked by the receiving end like a link to the
-    router); without, it stays as it was and says loudly that it is insecure. Prints the mode
+    link of the process is mutual TLS as its role (default router ``tls/127.0.0.1:7447``) and
+    the process enforces the run's policy on its own links (so a direct peer link is checked
+    by the receiving end like a link to the router). Without ``--listen`` (or a config file)
+    the process is a client of the router; with it, a peer listening there. Without
+    ``--security`` it stays as it was and says loudly that it is insecure. Prints the mode
     line; returns conf."""
     path = getattr(args, "security", None)
     if path is None:
@@ -578,6 +579,17 @@ def secure_session(conf, args, *, name: str | None = None):
     role = role_of(args)
     label = name or f"cbfmix {role}"
     ident = load_identity(path, role)
+    mode = json.loads(conf.get_json("mode"))
+    if getattr(args, "zenoh_config", None) is None and not args.listen and mode == "peer":
+        # no listener asked for: a client of the router. Across a lab's machines peers would
+        # mesh on addresses the others cannot reach, and the router does not forward between
+        # peers; the swarm asks for listeners where it links peers directly.
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("listen/endpoints", "[]")
+        conf.insert_json5("scouting/gossip/enabled", "false")
+        if not getattr(args, "no_lowlatency", False):  # as the router's end of the link
+            conf.insert_json5("transport/unicast/lowlatency", "true")
+            conf.insert_json5("transport/unicast/qos/enabled", "false")
     _secure(conf, args, ident, default_connect=[DEFAULT_TLS_HUB], default_listen=[DEFAULT_TLS_ANY])
     announce(label, ident)
     return conf

@@ -1056,6 +1056,8 @@ class Launcher:
                     out += ["--connect", f"{self.scheme}/127.0.0.1:{port}"]
         elif self.zenoh_file is not None:
             out += ["--zenoh-config", str(self.zenoh_file)]
+        elif self.secured:  # peer mode: a secured process without --listen is a client
+            out += ["--listen", f"{self.scheme}/127.0.0.1:0"]
         out += [
             "--namespace",
             self.keys.ns,

@@ -428,3 +428,29 @@ def test_a_lab_started_by_hand_with_its_identities_runs_secured(lab, router, ses
         assert (
             first == f"cbfmix {role}: secured: mutual TLS as {role!r} (CA {lab / role / 'ca.pem'})"
         )
+
+
+def test_security_makes_a_process_a_client_unless_it_is_given_a_listener(lab):
+    from cbfmix import transport
+    from cbfmix.cli import build_parser
+
+    scn = str(ROOT / "config/scenarios/s9_k3_huil.yaml")
+
+    def conf(*extra):
+        args = build_parser("sim").parse_args(["sim", scn, "--security", str(lab), *extra])
+        c = transport.session_config(args)
+        ends = {f: json.loads(c.get_json(f"{f}/endpoints")) for f in ("connect", "listen")}
+        acl = json.loads(c.get_json("access_control"))
+        return json.loads(c.get_json("mode")), ends, acl
+
+    mode, ends, acl = conf()  # a lab process: a client of the router, nothing listening
+    assert mode == "client" and ends == {"connect": ["tls/127.0.0.1:7447"], "listen": []}
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    mode, ends, _ = conf("--listen", "tls/127.0.0.1:0", "--connect", "tls/10.0.0.1:7447")
+    assert mode == "peer" and ends == {
+        "connect": ["tls/10.0.0.1:7447"],
+        "listen": ["tls/127.0.0.1:0"],
+    }
+    for bad in (["--listen", "tcp/127.0.0.1:0"], ["--connect", "tcp/127.0.0.1:7447"]):
+        with pytest.raises(security.SecurityError, match="tls/ endpoints only"):
+            conf(*bad)
