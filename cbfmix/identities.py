@@ -1,9 +1,11 @@
 """``cbfmix identities DIR --robots N``: a lab's identities, created once.
 
 Writes a new certificate authority and one identity (certificate and private key) per process
-of the lab: the router, the launcher, the simulator, the mocap bridge, the operator and one
-agent per robot, each in ``DIR/<role>/`` (``ca.pem``, ``cert.pem``, ``key.pem`` and
-``acl.json``, the access policy for these robots that every process enforces; mode 0600).
+of the lab: the router, the launcher, the simulator, the mocap bridge, the operator, the
+driver, the monitor, one agent per robot (and with ``--ros2-bridges`` one ``bridge-i`` per
+robot's ``zenoh-bridge-ros2dds``), each in ``DIR/<role>/`` (``ca.pem``, ``cert.pem``,
+``key.pem`` and ``acl.json``, the access policy for these robots that every process enforces;
+mode 0600).
 Copy ``DIR/<role>`` to the machine that runs that process and start it with
 ``--security DIR/<role>`` (or ``--security DIR`` on a machine that holds the whole set). The
 CA's private key is not kept: to rotate identities, create a new set and replace every
@@ -31,11 +33,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " localhost and 127.0.0.1 are always included)",
     )
     p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    p.add_argument(
+        "--ros2-bridges",
+        action="store_true",
+        help="also bridge-1..N: each robot's zenoh-bridge-ros2dds, allowed to receive only its"
+        " robot's cmd_vel key from the driver",
+    )
+    p.add_argument(
+        "--cmd-vel-template",
+        default=None,
+        metavar="KEY",
+        help="the driver's cmd_vel key of robot {id} (as cbfmix driver; default nexus{id}/cmd_vel)",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from cbfmix.protocol import Keys, ProtocolError
-    from cbfmix.security import SecurityError, acl_config, create_identities, roles_for
+    from cbfmix.security import (
+        CMD_VEL_TEMPLATE,
+        LAB_ROLES,
+        SecurityError,
+        acl_config,
+        create_identities,
+        roles_for,
+    )
 
     d = Path(args.directory)
     if args.robots < 1:
@@ -49,13 +70,20 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         keys = Keys(args.namespace)
-        roles = roles_for(args.robots)
+        template = args.cmd_vel_template or CMD_VEL_TEMPLATE
+        if "{id}" not in template or any(c in template for c in "*$?# "):
+            raise SecurityError(
+                f"--cmd-vel-template: must name {{id}} and no wildcard: {template!r}"
+            )
+        roles = roles_for(args.robots) + list(LAB_ROLES)
+        if args.ros2_bridges:
+            roles += [f"bridge-{i}" for i in range(1, args.robots + 1)]
         create_identities(
             d,
             roles,
             ca_name=f"cbfmix lab CA ({args.namespace})",
             days=args.days,
-            acl=acl_config(roles, keys),
+            acl=acl_config(roles, keys, cmd_vel_template=template),
             hosts=tuple(args.host),
         )
     except (SecurityError, ProtocolError) as exc:

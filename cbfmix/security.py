@@ -56,7 +56,13 @@ from cbfmix.protocol import Keys
 CA_FILE, CERT_FILE, KEY_FILE, ACL_FILE = "ca.pem", "cert.pem", "key.pem", "acl.json"
 FIXED_ROLES = ("router", "launcher", "sim", "mocap", "operator")
 VALID_DAYS = 365  # a lab's identities; a run's live as long as the run (they are deleted)
-ROLE_RE = re.compile(r"^(router|launcher|sim|mocap|operator|agent-[1-9][0-9]*)$")
+ROLE_RE = re.compile(
+    r"^(router|launcher|sim|mocap|operator|driver|monitor|agent-[1-9][0-9]*|bridge-[1-9][0-9]*)$"
+)
+LAB_ROLES = ("driver", "monitor")  # a lab's processes that cbfmix swarm does not start
+# cbfmix driver's default cmd_vel key (cbfmix.driver.DEFAULT_TEMPLATE): the keys the driver may
+# publish and robot i's ROS 2 bridge (role bridge-i) may receive, outside the namespace
+CMD_VEL_TEMPLATE = "nexus{id}/cmd_vel"
 MODULE_ROLES = {
     "cbfmix.sim.main": "sim",
     "cbfmix.mocap_bridge.main": "mocap",
@@ -318,10 +324,18 @@ class Grant:
     watch: tuple[str, ...] = ()  # liveliness tokens it may see (subscribe, query)
 
 
-def grants(roles: list[str], keys: Keys) -> dict[str, Grant]:
-    """The per-role grants: everything not listed here is denied."""
+def grants(
+    roles: list[str], keys: Keys, *, cmd_vel_template: str = CMD_VEL_TEMPLATE
+) -> dict[str, Grant]:
+    """The per-role grants: everything not listed here is denied. ``cmd_vel_template`` names
+    robot ``{id}``'s Twist key (the driver's output, a ROS 2 bridge's input)."""
     k = keys
     out: dict[str, Grant] = {}
+    robots = sorted(int(r.split("-", 1)[1]) for r in roles if r.startswith("agent-"))
+
+    def cmd_vel(i: int) -> str:
+        return cmd_vel_template.replace("{id}", str(i))
+
     for role in roles:
         if role.startswith("agent-"):
             i = int(role.split("-", 1)[1])
@@ -357,20 +371,34 @@ def grants(roles: list[str], keys: Keys) -> dict[str, Grant]:
                 subscribe=(f"{k.ns}/**",),
                 watch=(f"{k.ns}/alive/**",),
             )
+        elif role == "driver":  # robot commands out as ROS 2 Twists (cbfmix driver)
+            out[role] = Grant(
+                publish=tuple(cmd_vel(i) for i in robots),
+                subscribe=(k.pose("*"), k.cmd("*"), k.control()),
+                tokens=(k.alive("driver", 0),),
+            )
+        elif role.startswith("bridge-"):  # robot i's zenoh-bridge-ros2dds: its Twists only
+            out[role] = Grant(subscribe=(cmd_vel(int(role.split("-", 1)[1])),))
+        elif role == "monitor":  # a lab run's observer: reads everything, sends nothing
+            out[role] = Grant(
+                subscribe=(f"{k.ns}/**",),
+                tokens=(k.alive("monitor", 0),),
+                watch=(f"{k.ns}/alive/**",),
+            )
         elif role == "router":
             # the router forwards the others' messages (checked against their own grants when
             # they reached it), so the peers that link to it accept from it what they accept
             # from anyone; its identity is as powerful as the CA (docs/security.md)
-            every = (f"{k.ns}/**",)
+            every = (f"{k.ns}/**",) + tuple(cmd_vel(i) for i in robots if "driver" in roles)
             alive = (f"{k.ns}/alive/**",)
             out[role] = Grant(publish=every, subscribe=every, tokens=alive, watch=alive)
     return out
 
 
-def acl_config(roles: list[str], keys: Keys) -> dict:
-    """Zenoh's ``access_control`` section for the router: default deny, one subject per role
-    (the certificate's common name) and the rules of :func:`grants`."""
-    return acl_from_grants(grants(roles, keys), keys.ns)
+def acl_config(roles: list[str], keys: Keys, *, cmd_vel_template: str = CMD_VEL_TEMPLATE) -> dict:
+    """Zenoh's ``access_control`` section: default deny, one subject per role (the
+    certificate's common name) and the rules of :func:`grants`."""
+    return acl_from_grants(grants(roles, keys, cmd_vel_template=cmd_vel_template), keys.ns)
 
 
 def acl_from_grants(granted: dict[str, Grant], namespace: str) -> dict:
@@ -385,7 +413,9 @@ def acl_from_grants(granted: dict[str, Grant], namespace: str) -> dict:
     rules: list[dict] = []
     subjects: list[dict] = []
     policies: list[dict] = []
-    everything = [f"{namespace}/**"]
+    everything = [f"{namespace}/**"]  # and the granted keys outside it (the Twists)
+    everything += sorted({key for g in granted.values() for key in g.publish + g.subscribe
+                          if not key.startswith(namespace + "/")})  # fmt: skip
 
     def rule(rid: str, flows, messages, key_exprs) -> str:
         rules.append(

@@ -66,7 +66,16 @@ class Seen:
 def lab(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("lab") / "ids"
     p = subprocess.run(
-        [sys.executable, "-m", "cbfmix", "identities", str(d), "--robots", str(N_ROBOTS)],
+        [
+            sys.executable,
+            "-m",
+            "cbfmix",
+            "identities",
+            str(d),
+            "--robots",
+            str(N_ROBOTS),
+            "--ros2-bridges",
+        ],  # fmt: skip
         capture_output=True,
         text=True,
         timeout=60,
@@ -125,7 +134,8 @@ def sessions(lab, router):
 
 
 def test_identities_are_private_files_one_directory_per_role(lab):
-    roles = security.roles_for(N_ROBOTS)
+    roles = security.roles_for(N_ROBOTS) + ["driver", "monitor"]
+    roles += [f"bridge-{i}" for i in range(1, N_ROBOTS + 1)]
     assert sorted(p.name for p in lab.iterdir()) == sorted(roles)
     for role in roles:
         d = lab / role
@@ -454,3 +464,31 @@ def test_security_makes_a_process_a_client_unless_it_is_given_a_listener(lab):
     for bad in (["--listen", "tcp/127.0.0.1:0"], ["--connect", "tcp/127.0.0.1:7447"]):
         with pytest.raises(security.SecurityError, match="tls/ endpoints only"):
             conf(*bad)
+
+
+def test_the_driver_sends_each_robots_twist_to_that_robots_bridge_only(sessions):
+    """The keys that move a ROS 2 robot (outside the namespace): only the driver publishes
+    them, and robot i's bridge receives robot i's alone."""
+    b2, b3 = Seen(), Seen()
+    twist = security.CMD_VEL_TEMPLATE.replace("{id}", "{}")
+    sessions("bridge-2").declare_subscriber(twist.format(2), b2.handler())
+    s3 = sessions("bridge-3")
+    s3.declare_subscriber(twist.format(3), b3.handler())
+    s3.declare_subscriber(twist.format(2), b3.handler())  # another robot's: not granted
+    sim = Seen()
+    sessions("sim").declare_subscriber(K.cmd("*"), sim.handler())
+    driver = sessions("driver")
+    pub = driver.declare_publisher(twist.format(3))
+    assert wait_until(lambda: pub.matching_status.matching)
+    attacker = sessions("agent-2")
+    for _ in range(5):
+        attacker.put(twist.format(2), b"\x80")  # an agent cannot move a robot past its driver
+        driver.put(twist.format(2), b"\x80")  # the driver can
+        driver.put(K.cmd(2), b"\x80")  # the driver cannot command through the agents' keys
+    pub.put(b"\x80")
+    b3.wait(twist.format(3))
+    b2.wait(twist.format(2), n=5)
+    attacker.put(K.cmd(2), b"\x80")  # a sentinel on the sim's side
+    sim.wait(K.cmd(2))
+    assert b2.count(twist.format(2)) == 5 and b2.count(twist.format(3)) == 0
+    assert b3.count(twist.format(2)) == 0 and sim.count(K.cmd(2)) == 1
