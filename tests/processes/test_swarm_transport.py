@@ -103,3 +103,19 @@ def test_the_default_is_secured_every_link_is_tls_and_every_process_holds_the_po
     finally:
         la._remove_secrets()
     assert not secrets.exists()
+
+
+def test_a_labs_identities_are_used_as_they_are_and_kept(tmp_path):
+    from cbfmix import security
+    from cbfmix.protocol import Keys
+
+    lab = tmp_path / "lab"
+    roles = security.roles_for(5)
+    security.create_identities(lab, roles, acl=security.acl_config(roles, Keys()))
+    la = make_launcher(tmp_path, "--security", str(lab))
+    la._make_secrets()
+    assert la.secrets is None and la.launcher_identity.directory == lab / "launcher"
+    for c in la._plan():
+        assert _values(c.argv, "--security") == [str(lab)], c.name
+    la._remove_secrets()
+    assert sorted(p.name for p in lab.iterdir()) == sorted(roles)
