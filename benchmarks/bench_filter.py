@@ -604,7 +604,7 @@ class CrowdedResult:
     p90_us: float
     exact_p50_us: float | None
     exact_p90_us: float | None
-    ratio: float | None  # filter p50 / exact p50, same run
+    ratio: float | None  # filter p50 / exact p50, over the same passes
     max_du: float  # max abs(u - u_exact) (N <= EXACT_MAX_ROBOTS), else vs sparse PIQP + polish
     du_kind: str  # "exact" or "PIQP+polish"
     kkt_bound: float  # max over the first kkt_states states of the solver-independent bound
@@ -624,7 +624,9 @@ def run_crowded(
 ) -> CrowdedResult:
     """The filter and the exact dense QP on the same states, timed in turns (filter first on
     even states, the exact QP first on odd ones), ``repeats`` passes over the states (the
-    exact QP in the first pass only from N = 100, where it is slow). Passes, not repeated
+    exact QP in the first pass only above N = 100, where it takes seconds). The ratio divides
+    the p50 of the filter's calls made in the passes where the exact QP was timed too by the
+    exact QP's p50, so both come from the same stretch of machine load. Passes, not repeated
     calls: the filter seeds each working set with the rows binding at its previous call, which
     must be another state, as at a real tick."""
     filter_cls = filter_cls or load_filter_cls("cbfmix.core.centralized")
@@ -641,6 +643,7 @@ def run_crowded(
             exact_step(builder, weights, vmax, states.p[k], None, states.u_ref[k], **EXACT_TOL)
     tf, te, du, viol, pruned, qp, rounds, nonzero, kkt = [], [], [], [], [], [], [], 0, []
     other = None if exact else filter_cls(sc, sparse=True)
+    paired = []  # the filter's times in the passes where the exact QP was timed too
 
     def timed(fn, out):
         t0 = time.perf_counter()
@@ -660,13 +663,15 @@ def run_crowded(
                     lambda: exact_step(builder, weights, vmax, p, None, ur, **EXACT_TOL), te
                 )
 
-            with_exact = exact and (rep == 0 or n < 100)
+            with_exact = exact and (rep == 0 or n <= 100)
             if k % 2 == 0 or not with_exact:
                 res = run_filter()
                 x = run_exact() if with_exact else None
             else:
                 x = run_exact()
                 res = run_filter()
+            if with_exact:
+                paired.append(tf[-1])
             if rep:
                 continue
             nonzero += int(np.count_nonzero(res.status))
@@ -693,7 +698,8 @@ def run_crowded(
         qp_rows_mean=float(np.mean(qp)), rounds_mean=float(np.mean(rounds)),
         p50_us=p50, p90_us=float(np.percentile(tf, 90)),
         exact_p50_us=e50, exact_p90_us=None if te is None else float(np.percentile(te, 90)),
-        ratio=None if e50 is None else p50 / e50, max_du=max(du),
+        ratio=None if e50 is None else float(np.percentile(paired, 50)) * 1e6 / e50,
+        max_du=max(du),
         du_kind="exact" if exact else "PIQP+polish", kkt_bound=max(kkt), worst_violation=max(viol),
         nonzero_status=nonzero,
     )  # fmt: skip
