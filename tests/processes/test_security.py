@@ -492,3 +492,31 @@ def test_the_driver_sends_each_robots_twist_to_that_robots_bridge_only(sessions)
     sim.wait(K.cmd(2))
     assert b2.count(twist.format(2)) == 5 and b2.count(twist.format(3)) == 0
     assert b3.count(twist.format(2)) == 0 and sim.count(K.cmd(2)) == 1
+
+
+@pytest.mark.parametrize("named", [True, False])
+def test_a_client_checks_the_routers_name_against_its_certificate(tmp_path, named):
+    """``--host``: a router reached at 127.0.0.2 must hold a certificate naming 127.0.0.2 (a
+    process that took the address with another of the CA's certificates is not the router)."""
+    roles = ["router", "sim"]
+    d = security.create_identities(
+        tmp_path / "ids", roles, acl=security.acl_config(roles, K),
+        hosts=("127.0.0.2",) if named else (),
+    )  # fmt: skip
+    endpoint = f"tls/127.0.0.2:{free_port()}"
+    r = make_config(mode="router", listen=[endpoint])
+    ident = security.load_identity(d, "router")
+    security.apply(r, ident, acl=security.load_policy(ident))
+    opened = [track(zenoh.open(r))]
+    try:
+        c = make_config(mode="client", connect=[endpoint])
+        security.apply(c, security.load_identity(d, "sim"))
+        if named:
+            opened.append(track(zenoh.open(c)))
+            assert opened[-1].info.routers_zid()
+        else:
+            with pytest.raises(zenoh.ZError):
+                track(zenoh.open(c))
+    finally:
+        for s in opened:
+            close(s)
