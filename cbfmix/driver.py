@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cbfmix import ros2
+from cbfmix import cliargs, ros2
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode
 from cbfmix.scenario import Scenario, load_scenario
 from cbfmix.signals import stop_on_signals
@@ -217,15 +217,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="one robot's cmd_vel key, overriding the template (repeatable)",
     )  # fmt: skip
     p.add_argument(
-        "--cmd-timeout", type=float, default=DEFAULT_CMD_TIMEOUT, metavar="S",
+        "--cmd-timeout", type=cliargs.seconds(3600.0), default=DEFAULT_CMD_TIMEOUT, metavar="S",
         help=f"zero Twist once no command came for S s (default {DEFAULT_CMD_TIMEOUT})",
     )  # fmt: skip
     p.add_argument(
-        "--pose-timeout", type=float, default=DEFAULT_POSE_TIMEOUT, metavar="S",
+        "--pose-timeout", type=cliargs.seconds(3600.0), default=DEFAULT_POSE_TIMEOUT, metavar="S",
         help=f"zero Twist once no pose came for S s (default {DEFAULT_POSE_TIMEOUT})",
     )  # fmt: skip
     p.add_argument(
-        "--cmd-max-age", type=float, default=None, metavar="S",
+        "--cmd-max-age", type=cliargs.seconds(1e6), default=None, metavar="S",
         help="refuse a command whose stamp is further than S from the robot's newest pose stamp"
         " (default two control periods)",
     )  # fmt: skip

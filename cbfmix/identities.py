@@ -19,10 +19,14 @@ import argparse
 import sys
 from pathlib import Path
 
+from cbfmix import cliargs
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("directory", metavar="DIR", help="where to write the identities (new or empty)")
-    p.add_argument("--robots", type=int, required=True, metavar="N", help="number of robots")
+    p.add_argument(
+        "--robots", type=cliargs.count(1, 1000), required=True, metavar="N", help="number of robots"
+    )
     p.add_argument("--namespace", default="cbfmix", help="key prefix the policy covers")
     p.add_argument(
         "--host",
@@ -32,7 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="the router's host name or IP address as robots connect to it (repeatable;"
         " localhost and 127.0.0.1 are always included)",
     )
-    p.add_argument("--days", type=int, default=365, help="validity in days (default 365)")
+    p.add_argument(
+        "--days", type=cliargs.count(1, 36500), default=365, help="validity in days (default 365)"
+    )
     p.add_argument(
         "--ros2-bridges",
         action="store_true",

@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cbfmix import cliargs
 from cbfmix.protocol import Keys, ProtocolError, decode
 from cbfmix.scenario import load_scenario
 from cbfmix.signals import stop_on_signals
@@ -63,15 +64,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path)
     p.add_argument("--live", action="store_true", help="check that the run's processes are live")
     p.add_argument(
-        "--wait", type=float, default=DEFAULT_WAIT_S, metavar="S",
+        "--wait", type=cliargs.seconds(3600.0), default=DEFAULT_WAIT_S, metavar="S",
         help=f"--live: wait this long for the tokens (default {DEFAULT_WAIT_S:g})",
     )  # fmt: skip
     p.add_argument(
-        "--duration", type=float, default=None, metavar="S",
+        "--duration", type=cliargs.seconds(), default=None, metavar="S",
         help="source time to record from the first tick seen (default sim.duration_s)",
     )  # fmt: skip
     p.add_argument(
-        "--idle", type=float, default=DEFAULT_IDLE_S, metavar="S",
+        "--idle", type=cliargs.seconds(3600.0), default=DEFAULT_IDLE_S, metavar="S",
         help=f"end once the clock was silent this long (default {DEFAULT_IDLE_S:g})",
     )  # fmt: skip
     p.add_argument(

@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+from cbfmix import cliargs
 from cbfmix.protocol import Keys, encode
 from cbfmix.scenario import load_scenario
 from cbfmix.signals import stop_on_signals
@@ -39,12 +40,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--rate",
-        type=float,
+        type=cliargs.rate(10_000.0),
         default=None,
         metavar="HZ",
         help="mocap rate (default: mocap.rate_hz, else 100)",
     )
-    p.add_argument("--seed", type=int, default=None, help="noise/dropout seed (default sim.seed)")
+    p.add_argument(
+        "--seed", type=cliargs.seed, default=None, help="noise/dropout seed (default sim.seed)"
+    )
     add_common_arguments(p)
 
 

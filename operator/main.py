@@ -21,6 +21,7 @@ import time
 from contextlib import nullcontext
 from pathlib import Path
 
+from cbfmix import cliargs
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
 from cbfmix.scenario import Keyboard, load_scenario
 from cbfmix.signals import stop_on_signals
@@ -41,23 +42,35 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--rate",
-        type=float,
+        type=cliargs.rate(),
         default=None,
         metavar="HZ",
         help=f"publication rate (default human.input.keyboard.rate_hz, else {DEFAULT_RATE_HZ:g})",
     )
     p.add_argument(
-        "--forward", type=float, default=None, metavar="F", help="keyboard: +x rate [m/s]"
+        "--forward",
+        type=cliargs.number(0.0, 100.0),
+        default=None,
+        metavar="F",
+        help="keyboard: +x rate [m/s]",
     )
     p.add_argument(
-        "--backward", type=float, default=None, metavar="B", help="keyboard: -x rate [m/s]"
+        "--backward",
+        type=cliargs.number(0.0, 100.0),
+        default=None,
+        metavar="B",
+        help="keyboard: -x rate [m/s]",
     )
     p.add_argument(
-        "--lateral", type=float, default=None, metavar="L", help="keyboard: +-y rate [m/s]"
+        "--lateral",
+        type=cliargs.number(0.0, 100.0),
+        default=None,
+        metavar="L",
+        help="keyboard: +-y rate [m/s]",
     )
     p.add_argument(
         "--hold",
-        type=float,
+        type=cliargs.seconds(60.0),
         default=None,
         metavar="S",
         help="keyboard: a key counts as held S seconds after its last press",

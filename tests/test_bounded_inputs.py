@@ -298,3 +298,25 @@ def test_fuzzed_scenario_files_are_checked_or_refused_and_run_without_traceback(
         rc, err = run_cli(["simulate", str(f), "--duration", "0.06", "--quiet"])
         assert rc in (0, 1, 2), err
         assert "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["agent", str(K5), "--id", "0"],
+        ["agent", str(K5), "--id", "1", "--pose-timeout", "nan"],
+        ["agent", str(K5), "--id", "1", "--telemetry-every", "0"],
+        ["swarm", str(K5), "--zenoh-port", "70000"],
+        ["swarm", str(K5), "--duration", "-1"],
+        ["sim", str(K5), "--realtime-factor", "0"],
+        ["sim", str(K5), "--seed", "-2"],
+        ["mocap", str(K5), "--rate", "-5"],
+        ["operator", str(K5), "--forward", "nan"],
+        ["driver", str(K5), "--cmd-timeout", "0"],
+        ["monitor", str(K5), "--wait", "inf"],
+        ["identities", "/nonexistent/x", "--robots", "0"],
+    ],
+)
+def test_every_process_command_refuses_an_absurd_number_before_it_starts(argv):
+    rc, err = run_cli(argv)
+    assert rc == 2 and "error: argument" in err and "Traceback" not in err, err
