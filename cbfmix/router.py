@@ -92,7 +92,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.zenoh_config is not None:
         listen = configured_endpoints(conf)
-    from cbfmix.security import SecurityError, mode_line, secure_router
+    from cbfmix.security import SecurityError, secure_router
 
     try:
         listen, identity = secure_router(conf, args, listen)
@@ -101,6 +101,22 @@ def run(args: argparse.Namespace) -> int:
         return 2
     # the router reads its own admin space once, locally, to say where it listens
     conf.insert_json5("adminspace/enabled", "true")
+    try:
+        return _serve(args, conf, listen, identity)
+    finally:  # the launcher killed: nobody else removes the run's identities
+        from cbfmix.security import remove_orphaned_run_secrets
+
+        if remove_orphaned_run_secrets(args.security, args.parent_pid):
+            print("cbfmix router: removed the run's identities (its launcher is gone)",
+                  file=sys.stderr, flush=True)  # fmt: skip
+
+
+def _serve(args, conf, listen: list[str], identity) -> int:
+    import zenoh
+
+    from cbfmix import transport
+    from cbfmix.security import mode_line
+
     try:
         with (
             stop_on_signals(args.parent_pid, name="cbfmix router") as stop,

@@ -283,6 +283,26 @@ def common_name(cert_file: Path) -> str:
         raise SecurityError(f"--security: cannot read the certificate {cert_file}: {exc}") from exc
 
 
+RUN_MARKER = ".cbfmix-run-secrets"  # in a run's (temporary) secrets directory, not a lab's
+
+
+def remove_orphaned_run_secrets(path: str | Path | None, parent_pid: int | None) -> bool:
+    """Remove a run's secrets directory (one :class:`RunSecrets` made, never a lab's) once the
+    launcher that owns it (``parent_pid``) is gone: a launcher killed with SIGKILL cannot
+    remove them itself. ``cbfmix router`` (stopped last) calls it as it exits."""
+    from cbfmix.signals import pid_alive
+
+    if path is None or parent_pid is None:
+        return False
+    d = Path(path)
+    if not (d / RUN_MARKER).is_file():
+        return False
+    if pid_alive(parent_pid):  # (a zombie counts as gone)
+        return False  # the launcher is there: it removes them after the last child stopped
+    shutil.rmtree(d, ignore_errors=True)
+    return True
+
+
 class RunSecrets:
     """A run's identities in a private temporary directory, removed by :meth:`remove` (also on
     exit through a context manager). The directory is not under the run's log or record
@@ -292,6 +312,7 @@ class RunSecrets:
         self.directory = Path(tempfile.mkdtemp(prefix="cbfmix-secrets-"))  # mode 0700
         atexit.register(self.remove)  # also on a path that never reaches remove()
         try:
+            _write_private(self.directory / RUN_MARKER, b"")
             create_identities(self.directory, roles, acl=acl)
         except BaseException:
             self.remove()

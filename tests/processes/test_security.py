@@ -520,3 +520,56 @@ def test_a_client_checks_the_routers_name_against_its_certificate(tmp_path, name
     finally:
         for s in opened:
             close(s)
+
+
+def test_a_sigkilled_launchers_identities_are_removed_by_its_router(tmp_path):
+    """The launcher cannot clean up after SIGKILL; its router (which outlives the other
+    children by design, and watches the launcher) removes the run's identities as it stops."""
+    logs = tmp_path / "logs"
+    err = tmp_path / "launcher.err"
+    scn = str(ROOT / "config/scenarios/k5_huil.yaml")
+    pids = tmp_path / "pids.json"
+    cmd = [sys.executable, "-m", "cbfmix", "swarm", scn, "--duration", "60", "--log-dir", str(logs),
+           "--pids-file", str(pids)]  # fmt: skip
+    env = {**os.environ, "XDG_CONFIG_HOME": str(tmp_path), "XDG_DATA_HOME": str(tmp_path)}
+    with open(err, "wb") as e:
+        p = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=e, env=env,
+                             start_new_session=True)  # fmt: skip
+    try:
+        assert wait_until(lambda: "secured" in err.read_text() or p.poll() is not None, STARTUP)
+        assert wait_until(lambda: (logs / "router.log").is_file() and "listening on"
+                          in (logs / "router.log").read_text(), STARTUP)  # fmt: skip
+        first = (logs / "router.log").read_text().splitlines()[0]
+        secrets = Path(re.search(r"CA (/\S*cbfmix-secrets-[^/\s]+)/", first).group(1))
+        assert (secrets / security.RUN_MARKER).is_file()
+        p.kill()  # the launcher alone; its children watch it
+        p.wait()
+        assert wait_until(lambda: not secrets.exists(), STARTUP), "the identities outlived the run"
+        assert "removed the run's identities" in (logs / "router.log").read_text()
+        children = json.loads(pids.read_text()) if pids.is_file() else {}
+        kids = _pids(children)
+        assert wait_until(lambda: not any(_ours(pid) for pid in kids), STARTUP), kids
+    finally:
+        try:
+            os.killpg(p.pid, signal.SIGKILL)  # whatever is left of the launcher's group
+        except ProcessLookupError:
+            pass
+        children = json.loads(pids.read_text()) if pids.is_file() else {}
+        for pid in _pids(children):
+            if _ours(pid):
+                os.killpg(pid, signal.SIGKILL)
+
+
+def _pids(children: dict) -> list[int]:
+    out = [v for k, v in children.items() if k != "agent"] + list(children.get("agent") or [])
+    return [int(v) for v in out if v]
+
+
+def _ours(pid: int) -> bool:
+    """Process ``pid`` is alive (not a zombie) and one of cbfmix's."""
+    from cbfmix.signals import pid_alive
+
+    try:
+        return pid_alive(pid) and b"cbfmix" in Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return False
