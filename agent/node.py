@@ -218,6 +218,7 @@ class AgentNode:
         # publish the full telemetry every this many ticks (every tick's status, u, u_ref,
         # iterations and times ride on its command; the Rerun logger still sees every tick)
         self.telemetry_every = 1
+        self.human_clipped = 0  # human commands outside the speed box (clipped, not refused)
         self.msgs: dict[int, list[Message]] = {}
         self.progress: dict[int, tuple[int, int]] = {}  # sender -> newest (tick, round) seen
         self.msg_cap = 16 * (len(self.peers) + 1) * (len(self.plan) + 1)
@@ -409,7 +410,11 @@ class AgentNode:
     def _on_human(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
         if ids[0] != self.rid or not self.view.is_human:
             raise ProtocolError("not mine", f"human command for robot {ids[0]}")
-        self.human = (float(msg["vx"]), float(msg["vy"]), now)
+        vx, vy = float(msg["vx"]), float(msg["vy"])  # finite: decode refuses anything else
+        vmax = self.view.max_speed
+        if vmax is not None and max(abs(vx), abs(vy)) > vmax:
+            self.human_clipped += 1  # the solvers clip it to the speed box (sanitize_human)
+        self.human = (vx, vy, now)
 
     def _on_extra(self, msg: dict, ids: tuple[int, ...], now: float) -> None:
         k = ids[0] - 1
@@ -917,6 +922,7 @@ class AgentNode:
             compute_us=float(rep.compute_us),
             skipped=self.skipped,
             errors=self.errors,
+            human_clipped=self.human_clipped,
             method=self.method,
             schedule=self.schedule,
         )

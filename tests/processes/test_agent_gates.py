@@ -124,3 +124,16 @@ def test_decimated_telemetry_still_leaves_every_ticks_report_on_its_command():
     assert sorted(t for _, t in col.data.tel) == list(range(12)), "a report for every tick"
     rep = col.data.tel[(2, 7)]
     assert rep["iterations"] == 1 and rep["compute_us"] > 0 and len(rep["u_ref"]) == 2
+
+
+def test_a_human_command_outside_the_speed_box_is_clipped_and_counted():
+    from tests.processes.test_agent import human_msg
+
+    node = AgentNode(load_scenario(K5), 5, method="admm")  # robot 5 is the human robot
+    node.ingest(*human_msg(5, 0, [1e300, -3.0]), 0.0)
+    node.ingest(*frame_msg(0, team_positions(node.scenario, 0)), 0.0)
+    out = drain(node, 0.0)
+    (cmd,) = of(out, "/cmd")
+    vmax = node.scenario.safety.max_speed
+    assert max(abs(cmd["vx"]), abs(cmd["vy"])) <= vmax
+    assert of(out, "/telemetry")[0]["human_clipped"] == 1
