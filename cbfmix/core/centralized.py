@@ -101,7 +101,10 @@ POLISH_ACTIVE = 1e-6  # polish: rows with A x + b below this, box faces closer t
 POLISH_DUAL_TOL = 1e-9  # polish: multipliers above -this count as nonnegative
 MAX_ROUNDS = 25  # working-set rounds before the full row set is solved at once
 ADD_TOL = 1e-10  # a row outside the working set violated by more than this joins it
-NEAR_TOL = 1e-2  # ... and, when one does, so do the rows with A u + b below this
+# ... and, when one does, so do the rows with A u + b below NEAR_FRAC times the most a command
+# in the speed box can move them, max_speed (|gi|_1 + |gj|_1) (NEAR_TOL without a speed box)
+NEAR_FRAC = 0.2
+NEAR_TOL = 0.3
 BINDING_TOL = 1e-7  # rows with A u + b below this at the solution seed the next working set
 
 
@@ -333,6 +336,7 @@ class CentralizedFilter:
                     if hit.any() and box is not None:  # the rows carried over: their faces too
                         self._lam_box = box
             fresh = work
+            near = None
             while rounds < MAX_ROUNDS:
                 sub = work.nonzero()[0]
                 kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
@@ -350,7 +354,9 @@ class CentralizedFilter:
                     lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL:
                     break
-                new = lhs < NEAR_TOL  # the violated rows, and the nearly violated ones, which
+                if near is None:
+                    near = self._near(rows, kp)
+                new = lhs < near  # the violated rows, and the nearly violated ones, which
                 new &= ~work  # the next solution tends to violate (fewer rounds; still exact)
                 if not (new & (lhs < -ADD_TOL)).any():
                     break  # only working-set rows below -ADD_TOL: judged by the check below
@@ -462,6 +468,16 @@ class CentralizedFilter:
         return FilterResult(
             x.reshape(n, 2), status, out_rows, iterations=iters, info={"qp_rows": m, "rounds": 1}
         )
+
+    def _near(self, rows: Rows, kp: int) -> np.ndarray | float:
+        """The "nearly violated" threshold per row (see NEAR_FRAC)."""
+        if self.vmax is None:
+            return NEAR_TOL
+        ag = np.abs(rows.gi)
+        t = ag[:, 0] + ag[:, 1]
+        t[:kp] *= 2.0  # |gj|_1 = |gi|_1 on the builder's pair rows; a bound, so a guess is fine
+        t *= NEAR_FRAC * self.vmax
+        return t
 
     def _small_bounds(self, mx: int) -> None:
         """daqp's bounds for up to ``mx`` rows (box first, then rows: -b <= A u <= inf)."""
