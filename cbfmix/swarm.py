@@ -85,13 +85,13 @@ from pathlib import Path
 
 import numpy as np
 
+from cbfmix import cliargs
+from cbfmix.core.distributed.registry import MAX_ITERATIONS, names
 from cbfmix.core.status import Status
 from cbfmix.protocol import Keys, ProtocolError, decode, encode
 from cbfmix.scenario import load_scenario
 
 EXIT_OK, EXIT_UNSAFE, EXIT_USAGE, EXIT_PROCESS, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
-from cbfmix import cliargs
-from cbfmix.core.distributed.registry import MAX_ITERATIONS, names
 DEFAULT_STARTUP_TIMEOUT = 90.0  # [s] wall: 50 agents importing numpy/scipy/piqp on 2 cores
 ROUTER_TIMEOUT = 30.0  # [s] wall: the router alone (it imports little)
 TERM_GRACE = 1.2  # [s] SIGTERM -> SIGKILL; with the router's own 0.5 s the total stays < 2 s
@@ -218,7 +218,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--startup-timeout",
-        type=cliargs.seconds(3600.0, zero=True),
+        type=cliargs.seconds(3600.0),
         default=DEFAULT_STARTUP_TIMEOUT,
         metavar="S",
         help=f"[s] wall for the processes to come up once the router listens"
@@ -226,7 +226,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--round-timeout",
-        type=cliargs.seconds(3600.0),
+        type=cliargs.seconds(60.0, zero=True),
         default=None,
         metavar="S",
         help="passed to every agent (solver step slot)",
@@ -240,7 +240,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--cmd-timeout",
-        type=cliargs.seconds(60.0, zero=True),
+        type=cliargs.seconds(60.0),
         default=None,
         metavar="S",
         help="[s] wall: the simulator stops a robot whose latest command is older"
@@ -248,7 +248,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--after-failure",
-        type=cliargs.seconds(60.0),
+        type=cliargs.seconds(3600.0, zero=True),
         default=0.0,
         metavar="S",
         help="[s] wall: keep the others running (and recording) this long after a"
@@ -1130,9 +1130,7 @@ class Launcher:
         else:
             what = f"the identities in {self.args.security}"
         self.launcher_identity = security.load_identity(self._security_dir(), "launcher")
-        self.say(
-            f"secured: mutual TLS ({what}); each process enforces the run's access policy"
-        )
+        self.say(f"secured: mutual TLS ({what}); each process enforces the run's access policy")
 
     def _remove_secrets(self) -> None:
         if self.secrets is not None:
