@@ -4,7 +4,8 @@ Every function returns ``h`` (the plain barrier value) and the gradient blocks w
 the positions it depends on. The CBF condition for single integrators p' = u is
 ``grad(h)^T u >= -alpha h``; the row builder (:mod:`cbfmix.core.rows`) turns these into rows
 ``A u + b >= 0``, by default with the sampled-data constants of :func:`sampled_data_b`, which
-hold under the zero-order hold at the control rate. Positions in [m]; h in [m^2] for distance barriers and [m] for walls.
+hold under the zero-order hold at the control rate. Positions in [m]; h in [m^2] for distance
+barriers and [m] for walls.
 """
 
 from __future__ import annotations
