@@ -20,7 +20,9 @@ of ten thousand in a formation, one per robot in a crowd). The filter first chec
 ``clip(u_ref)``, the optimum without rows: if it satisfies every row it is the answer.
 Otherwise it solves the QP on a working set (the rows ``clip(u_ref)`` violates, plus the rows
 that were binding at the previous tick), checks every row at that solution, adds the violated
-ones (by more than ``ADD_TOL`` = 1e-10) and solves again, until nothing is violated. The last
+ones (by more than ``ADD_TOL`` = 1e-10) together with the nearly violated ones (within
+``NEAR_FRAC`` of the most a box command can move them: they tend to be violated next) and
+solves again, until nothing is violated. The last
 QP is a relaxation of the full one whose solution satisfies every row, so it is the full QP's
 solution (the QP is strictly convex, so that solution is unique). Each round adds at least one
 row; after ``MAX_ROUNDS`` the full row set is solved at once. ``CentralizedFilter.working_set =
