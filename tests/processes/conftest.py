@@ -7,6 +7,8 @@ test, every session closed in teardown (and any leaked one at the end of the ses
   to ``endpoint`` (gossip then meshes every peer of the test).
 - ``wait_until(pred, timeout)``: poll a condition (for state the test cannot wait on as an event).
 - ``liveliness_watch``: a helper on the hub that records liveliness tokens under a key expression.
+- ``process_hub``: the hub session with a catch-all collector and the processes a test starts
+  (``tests.processes.test_sim_mocap_operator.Hub``), every one killed in teardown.
 
 Waits are on events, matching status and liveliness, never bare sleeps; timeouts are generous
 because CI runs on a loaded 2-core machine.
@@ -117,3 +119,20 @@ def liveliness_watch(zenoh_hub):
 
 def pytest_sessionfinish(session, exitstatus):
     transport.close_all()
+
+
+@pytest.fixture
+def process_hub(zenoh_hub, liveliness_watch, tmp_path):
+    """The hub session with a catch-all collector, and the processes it starts (killed after)."""
+    from cbfmix.protocol import Keys
+    from tests.processes.test_sim_mocap_operator import Hub
+
+    h = Hub(zenoh_hub.session, zenoh_hub.endpoint, tmp_path)
+    h.alive = liveliness_watch(Keys().alive("*", "*"))
+    try:
+        yield h
+    finally:
+        for p in h.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()

@@ -22,7 +22,6 @@ from cbfmix.protocol import Keys, encode  # noqa: E402
 from tests import fake_qtm  # noqa: E402
 from tests.processes.test_sim_mocap_operator import (  # noqa: E402
     TIMEOUT,
-    Hub,
     stderr_of,
     terminate,
 )
@@ -32,16 +31,8 @@ K = Keys()
 
 
 @pytest.fixture
-def lab(zenoh_hub, liveliness_watch, tmp_path):
-    h = Hub(zenoh_hub.session, zenoh_hub.endpoint, tmp_path)
-    h.alive = liveliness_watch(K.alive("*", "*"))
-    try:
-        yield h
-    finally:
-        for p in h.procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+def lab(process_hub):
+    return process_hub
 
 
 class Raw:

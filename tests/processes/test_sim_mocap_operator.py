@@ -180,17 +180,8 @@ def terminate(p: subprocess.Popen) -> float:
 
 
 @pytest.fixture
-def hub(zenoh_hub, liveliness_watch, tmp_path):
-    """conftest's listening hub session, a catch-all collector and the processes started."""
-    h = Hub(zenoh_hub.session, zenoh_hub.endpoint, tmp_path)
-    h.alive = liveliness_watch(K.alive("*", "*"))
-    try:
-        yield h
-    finally:
-        for p in h.procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+def hub(process_hub):
+    return process_hub
 
 
 def truth_at(msgs: list[dict], stamp: float) -> dict:
