@@ -217,9 +217,10 @@ def row(case: str, method: str, s: dict) -> str:
     cpu = [a["cpu_percent"] for a in pa if a.get("cpu_percent") is not None]
     rss = [a["rss_mb"] for a in pa if a.get("rss_mb") is not None]
     pss = [a["pss_mb"] for a in pa if a.get("pss_mb") is not None]
-    r = s["control_rate_hz"]
-    lat = s["latency_ms"]["pose_to_cmd"]
-    ag = s["latency_ms"].get("pose_to_cmd_at_agent", {})
+    # a run cut short (a partial record) may lack the rate and latency figures
+    r = s.get("control_rate_hz") or {"min": None, "median": None}
+    lat = (s.get("latency_ms") or {}).get("pose_to_cmd") or {"p50": None, "p99": None}
+    ag = (s.get("latency_ms") or {}).get("pose_to_cmd_at_agent", {})
     st = s.get("statuses", {})
     robot_ticks = max(1, s["steps"] * n)
     ok = 100.0 * st.get("OK", 0) / robot_ticks
@@ -240,7 +241,7 @@ def row(case: str, method: str, s: dict) -> str:
         f" {_f(per_tick, 2)} ({_f(None if solver is None else solver / 1e3, 2)}) |"
         f" {_f(np.mean(cpu) if cpu else None, 0)} ({_f(max(cpu) if cpu else None, 0)}) |"
         f" {_f(np.mean(rss) if rss else None, 0)} / {_f(np.mean(pss) if pss else None, 0)} |"
-        f" {s['violations']} | {_f(s['_load_before'])} |"
+        f" {s.get('violations', '-')} | {_f(s['_load_before'])} |"
     )
 
 
