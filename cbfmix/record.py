@@ -592,6 +592,18 @@ def finalize(directory: str | os.PathLike) -> Loaded:
     return load_record(d)
 
 
+def format_min_h(v: float | None, tol: float | None) -> str:
+    """A family's min h for the text summary: four decimals, except that a value which rounds
+    to zero keeps its digits (``-3.1e-06``), and one below zero but within the tolerance says
+    so, so that ``-0.0000`` never reads as a violation."""
+    if v is None:
+        return "never safe"
+    text = f"{v:+.4f}" if abs(v) >= 5e-5 or v == 0.0 else f"{v:+.1e}"
+    if v < 0.0 and tol is not None and v >= -tol:
+        text += f" (within the tolerance {tol:g})"
+    return text
+
+
 def format_summary(s: dict) -> str:
     """The verdict a person reads at the end of a run."""
     method = s["method"]
@@ -605,8 +617,9 @@ def format_summary(s: dict) -> str:
     if s.get("partial"):
         lines.append("  PARTIAL record: the run did not end; the verdict is the verdict so far")
     lines.append("  min h per family (counted ticks):")
+    tol = s.get("tolerance")
     for f, v in s["min_h"].items():
-        lines.append(f"    {f:<9} {'never safe' if v is None else f'{v:+.4f}'}")
+        lines.append(f"    {f:<9} {format_min_h(v, tol)}")
     word = s.get("verdict") or verdict_word(s)
     lines.append(f"  violations: {s['violations']} ticks  -> {word}")
     if s.get("violated_rows"):

@@ -330,3 +330,14 @@ def test_cbfmix_finalize_converts_a_partial_record_in_one_command(tmp_path, caps
     assert json.loads((tmp_path / "summary.json").read_text())["partial"] is True
     assert main(["finalize", str(tmp_path / "missing")]) == 1  # a one-line error, no traceback
     assert "no record here" in capsys.readouterr().err
+
+
+def test_the_summary_never_prints_minus_zero_for_a_value_within_the_tolerance():
+    from cbfmix.record import format_min_h
+
+    assert format_min_h(-3.1e-6, 0.01) == "-3.1e-06 (within the tolerance 0.01)"
+    assert format_min_h(2e-7, 0.01) == "+2.0e-07"
+    assert format_min_h(0.0, 0.01) == "+0.0000"
+    assert format_min_h(-0.02, 0.01) == "-0.0200", "a violation reads as one"
+    assert format_min_h(1.23456, 0.01) == "+1.2346"
+    assert format_min_h(None, 0.01) == "never safe"
