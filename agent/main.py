@@ -376,6 +376,27 @@ class ZenohAgent:
             traceback.print_exc()
 
 
+def _say_what_it_waits_for(node: AgentNode, config) -> None:
+    """One line at start-up: where it connects and what it waits for (an agent is silent
+    until its first tick, which may be long when the router or the mocap bridge is not up)."""
+    import json
+
+    try:
+        eps = json.loads(config.get_json("connect/endpoints") or "[]")
+    except Exception:  # noqa: BLE001 - a config without the field
+        eps = []
+    if isinstance(eps, dict):
+        eps = [e for v in eps.values() for e in v]
+    first = "frames" if node.pipelined else "clock and pose"
+    where = ", ".join(map(str, eps)) or "no endpoint (listening only)"
+    print(
+        f"cbfmix agent {node.rid}: connecting to {where}; waiting for the mocap bridge's"
+        f" {first} on {node.keys.ns}/ (robot {node.rid} stays at zero until then)",
+        file=sys.stderr,
+        flush=True,
+    )
+
+
 def _fine_timer_slack() -> None:
     """This thread's timed waits end within microseconds of their timeout (Linux; else no-op)."""
     try:
@@ -426,6 +447,7 @@ def run(args: argparse.Namespace) -> int:
     node.telemetry_every = int(getattr(args, "telemetry_every", 1))
     sys.setswitchinterval(0.0005)  # callbacks wait less for the GIL (5 ms by default)
     agent = ZenohAgent(node, transport.session_config(args))
+    _say_what_it_waits_for(node, agent.config)
     old: dict[int, object] = {}
     if threading.current_thread() is threading.main_thread():
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -137,3 +137,25 @@ def test_a_human_command_outside_the_speed_box_is_clipped_and_counted():
     vmax = node.scenario.safety.max_speed
     assert max(abs(cmd["vx"]), abs(cmd["vy"])) <= vmax
     assert of(out, "/telemetry")[0]["human_clipped"] == 1
+
+
+def test_an_agent_says_where_it_connects_and_what_it_waits_for():
+    import socket
+    import subprocess
+    import sys
+
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    p = subprocess.Popen(
+        [sys.executable, "-m", "cbfmix", "agent", str(K5), "--id", "2", "--insecure",
+         "--connect", f"tcp/127.0.0.1:{port}"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        lines = [p.stderr.readline() for _ in range(2)]
+    finally:
+        p.kill()
+        p.wait()
+    said = " ".join(lines)
+    assert f"connecting to tcp/127.0.0.1:{port}" in said and "waiting for the mocap bridge" in said
