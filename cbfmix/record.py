@@ -604,6 +604,14 @@ def format_min_h(v: float | None, tol: float | None) -> str:
     return text
 
 
+def _uncertified(method: str) -> bool:
+    """A distributed method whose commands are not certified for the sampled-data rows."""
+    from cbfmix.core.distributed import registry
+
+    spec = registry.METHODS.get(method)
+    return spec is not None and not spec.certifies
+
+
 def format_summary(s: dict) -> str:
     """The verdict a person reads at the end of a run."""
     method = s["method"]
@@ -616,6 +624,11 @@ def format_summary(s: dict) -> str:
     ]
     if s.get("partial"):
         lines.append("  PARTIAL record: the run did not end; the verdict is the verdict so far")
+    if _uncertified(s["method"]):
+        lines.append(
+            f"  note: {s['method']} keeps a continuous-time condition only; under the zero-order"
+            " hold it can cross a row with OK commands (docs/safety-filter.md)"
+        )
     lines.append("  min h per family (counted ticks):")
     tol = s.get("tolerance")
     for f, v in s["min_h"].items():

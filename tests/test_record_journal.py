@@ -341,3 +341,17 @@ def test_the_summary_never_prints_minus_zero_for_a_value_within_the_tolerance():
     assert format_min_h(-0.02, 0.01) == "-0.0200", "a violation reads as one"
     assert format_min_h(1.23456, 0.01) == "+1.2346"
     assert format_min_h(None, 0.01) == "never safe"
+
+
+def test_the_summary_says_when_a_method_is_not_covered_by_the_sampled_data_rows():
+    from cbfmix.core.distributed import registry
+    from cbfmix.record import format_summary
+    from cbfmix.scenario import load_scenario
+    from cbfmix.simulate import simulate
+
+    scn = load_scenario(Path(__file__).resolve().parents[1] / "config/scenarios/k5_huil.yaml")
+    assert [m for m, s in registry.METHODS.items() if not s.certifies] == ["consensus"]
+    text = format_summary(simulate(scn, method="consensus", duration=0.1, progress=False).summary())
+    assert "continuous-time condition only" in text
+    text = format_summary(simulate(scn, method="admm", duration=0.1, progress=False).summary())
+    assert "continuous-time" not in text

@@ -136,7 +136,8 @@ class MethodSpec:
     options: type
     lockstep: str | type  # "module:Class" (imported when used) or the class
     pipelined: str | type | None = None
-    certifies: bool = True  # its command satisfies every row whenever its local QPs are feasible
+    # its command satisfies every sampled-data row whenever its local QPs are feasible
+    certifies: bool = True
     rounds: bool = True  # lockstep: K rounds per tick (--iterations) make sense
     defaults: dict = field(default_factory=dict)  # per-schedule option defaults
 
@@ -165,7 +166,7 @@ METHODS: dict[str, MethodSpec] = {
         MethodSpec(
             "consensus", "Tan-Dimarogonas consensus on an auxiliary variable per robot",
             ConsensusOptions, f"{_D}.consensus:ConsensusSolver", f"{_D}.consensus:ConsensusSolver",
-            rounds=False,
+            rounds=False, certifies=False,  # its composite condition is continuous-time only
         ),
         MethodSpec(
             "dual", "dual ascent on the shared rows, certified budgets", DualOptions,
