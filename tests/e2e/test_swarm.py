@@ -147,24 +147,6 @@ def shutdown_seconds(stderr: str) -> float:
     return float(m.group(1))
 
 
-@pytest.fixture(scope="module")
-def scratch_env(tmp_path_factory) -> dict:
-    d = tmp_path_factory.mktemp("xdg")
-    env = dict(os.environ)
-    env.update(
-        XDG_CONFIG_HOME=str(d / "config"), XDG_DATA_HOME=str(d / "data"), PYTHONUNBUFFERED="1"
-    )
-    return env
-
-
-@pytest.fixture
-def launches():
-    started: list[Launch] = []
-    yield started
-    for la in started:
-        la.kill_all()
-
-
 # ------------------------------------------------------------------ the main run
 
 

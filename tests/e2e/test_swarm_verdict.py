@@ -25,24 +25,6 @@ from tests.e2e.test_swarm import K5, Launch, survivors
 pytest.importorskip("psutil")
 
 
-@pytest.fixture(scope="module")
-def scratch_env(tmp_path_factory) -> dict:
-    d = tmp_path_factory.mktemp("xdg")
-    env = dict(os.environ)
-    env.update(
-        XDG_CONFIG_HOME=str(d / "config"), XDG_DATA_HOME=str(d / "data"), PYTHONUNBUFFERED="1"
-    )
-    return env
-
-
-@pytest.fixture
-def launches():
-    started: list[Launch] = []
-    yield started
-    for la in started:
-        la.kill_all()
-
-
 def _summary_steps(rec) -> int:
     try:
         return int(json.loads((rec / "summary.json").read_text()).get("steps", 0))
