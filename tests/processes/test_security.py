@@ -31,6 +31,7 @@ from cbfmix import security  # noqa: E402
 from cbfmix.protocol import Keys  # noqa: E402
 from cbfmix.transport import close, free_port, make_config, track  # noqa: E402
 from tests.processes.conftest import WAIT, wait_until  # noqa: E402
+from tests.processes.test_router import _stop as stop_router  # noqa: E402
 
 K = Keys("cbfmix")
 N_ROBOTS = 3
@@ -100,13 +101,7 @@ def router(lab):
             lines.append(p.stderr.readline().decode())
         yield {"endpoint": endpoint, "lines": lines}
     finally:
-        p.terminate()
-        try:
-            p.wait(10)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
-        p.stderr.close()
+        stop_router(p)
 
 
 @pytest.fixture
