@@ -157,5 +157,6 @@ def test_an_agent_says_where_it_connects_and_what_it_waits_for():
     finally:
         p.kill()
         p.wait()
+        p.stderr.close()
     said = " ".join(lines)
     assert f"connecting to tcp/127.0.0.1:{port}" in said and "waiting for the mocap bridge" in said
