@@ -508,6 +508,26 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
     return scn
 
 
+def _check_human_speed_box(c: _Checker, safety: Safety | None, human: Human | None) -> None:
+    """A human with communication rows needs a speed box under the sampled-data rows.
+
+    A CM row is concave in the positions: under the zero-order hold a fast enough tangential
+    command crosses it whatever the row constant, and the sampled-data rows bound that term
+    by the speed box (docs/safety-filter.md, "Sampled-data rows"). Without a box nothing
+    bounds what the human may command, so such a scenario is refused rather than run unsafe.
+    """
+    if human is None or safety is None or safety.cm_radius is None:
+        return
+    if safety.sampled_data == "exact" and safety.max_speed is None:
+        c.err(
+            "safety.max_speed",
+            "is required with a human and safety.communication: the sampled-data rows bound"
+            " the hold's second-order term by the speed box, and nothing else bounds the"
+            " human's command; set the robots' top speed, or safety.sampled_data: off for"
+            " continuous-time rows",
+        )
+
+
 def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C901 - one schema
     if not isinstance(data, dict):
         empty = " (the file is empty)" if data is None else ""
@@ -584,6 +604,7 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
     human = None
     if "human" in top and top["human"] is not None:
         human = _parse_human(c, top["human"], n)
+    _check_human_speed_box(c, safety, human)
 
     # extra agents ------------------------------------------------------------
     extras: list[ExtraAgent] = []

@@ -77,6 +77,8 @@ def random_team(
             "robot": int(rng.integers(1, n + 1)),
             "priority": float(rng.uniform(1.0, 10.0)),
         }
+        if "communication" in safety and "max_speed" not in safety:
+            safety["max_speed"] = 3.0  # required with a human (no draw: the stream stays)
     extra_p = None
     if fam[5]:
         ep = p.mean(axis=0) + rng.uniform(-spread, spread, 2) * 1.5

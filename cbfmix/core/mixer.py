@@ -29,12 +29,17 @@ def laplacian(n: int, edges: np.ndarray) -> np.ndarray:
     return L
 
 
+NO_BOX_LIMIT = 1e3  # [m/s] a human command is clipped to this without a speed box
+
+
 def sanitize_human(u_human, max_speed: float | None) -> tuple[np.ndarray | None, bool]:
     """The human command the blend may use, and whether it was refused.
 
     ``None`` stays ``None`` (no input, not refused). Anything that is not two finite numbers is
     refused: ``(None, True)``, the blend then uses no human input. A finite command is clipped
-    to the speed box ``|u_x|, |u_y| <= max_speed`` when the scenario has one.
+    to the speed box ``|u_x|, |u_y| <= max_speed`` when the scenario has one, else to
+    ``NO_BOX_LIMIT`` (no ground robot's speed, and far from where squares of the command
+    overflow: at 1e308 the solvers' arithmetic did, and a linear arena row was crossed).
     """
     if u_human is None:
         return None, False
@@ -44,8 +49,8 @@ def sanitize_human(u_human, max_speed: float | None) -> tuple[np.ndarray | None,
         return None, True
     if u.shape != (2,) or not np.isfinite(u).all():
         return None, True
-    if max_speed is not None:
-        np.clip(u, -max_speed, max_speed, out=u)
+    lim = NO_BOX_LIMIT if max_speed is None else max_speed
+    np.clip(u, -lim, lim, out=u)
     return u, False
 
 

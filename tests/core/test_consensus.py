@@ -436,7 +436,9 @@ def test_k5_huil_closed_loop_tracks_the_composite_optimum(k5_consensus):
 @pytest.mark.parametrize("p", [1.0, 15.0])
 def test_all_robots_start_at_one_point_error_region(p):
     """S12-R: a_i = 0 exactly at the start (CM only, as in the thesis): no NaN, no violation."""
-    scn = k5a_scenario([[0.7, 0.7]] * 5, {"communication": {"radius": 2.0}}, options={"p": p})
+    # max_speed 10: consensus's own box without one (vcap), required with a human
+    safety = {"communication": {"radius": 2.0}, "max_speed": 10.0}
+    scn = k5a_scenario([[0.7, 0.7]] * 5, safety, options={"p": p})
     ctl = DistributedController(scn, "consensus", schedule="lockstep")
     pos = np.array(scn.start, dtype=float)
     u_ref = Mixer(scn).reference(Mixer(scn).nominal(pos), np.zeros(2))

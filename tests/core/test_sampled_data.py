@@ -329,8 +329,8 @@ def test_sanitize_human():
     assert not bad and u.tolist() == [2.0, -2.0]
     u, bad = sanitize_human(np.array([0.5, -0.25]), 2.0)
     assert not bad and u.tolist() == [0.5, -0.25]
-    u, bad = sanitize_human([1e300, 1.0], None)  # no box: nothing to clip to
-    assert not bad and u.tolist() == [1e300, 1.0]
+    u, bad = sanitize_human([1e300, 1.0], None)  # no box: clipped to NO_BOX_LIMIT only
+    assert not bad and u.tolist() == [1e3, 1.0]
     for junk in ([math.nan, 0.0], [0.0, math.inf], [-math.inf, 1.0], [1.0], [1, 2, 3], "up"):
         assert sanitize_human(junk, 2.0) == (None, True)
 
@@ -396,6 +396,36 @@ def test_any_human_magnitude_gives_finite_in_box_commands(method, schedule, cmds
         assert np.isfinite(out.u).all(), (method, c, out.u)
         assert (np.abs(out.u) <= vmax * (1 + 1e-12)).all(), (method, c, out.u)
         p = p + dt * out.u
+
+
+@pytest.mark.parametrize(("method", "schedule"), METHODS, ids=[f"{m}-{s}" for m, s in METHODS])
+@settings(max_examples=10)
+@given(cmds=st.lists(st.tuples(HUGE, HUGE), min_size=3, max_size=6))
+def test_without_a_speed_box_any_human_magnitude_keeps_the_linear_rows(method, schedule, cmds):
+    """No box (``sampled_data: off``, as a box-less scenario with a human must be): the human
+    is clipped to NO_BOX_LIMIT, so the arena rows (linear: exact under the hold even with
+    continuous-time constants) hold at every tick and no command is non-finite (at 1e308
+    unclipped the solvers' squares overflowed and robot 5 left the arena by 1e306 m)."""
+    from cbfmix.core.mixer import NO_BOX_LIMIT
+
+    d = {**yaml.safe_load((SCENARIOS / "k5_huil.yaml").read_text()), "name": "k5"}
+    d["safety"] = {**d["safety"], "sampled_data": "off"}
+    del d["safety"]["max_speed"]
+    scn = parse_scenario(d, "k5")
+    ctl = _controller(scn, method, schedule)
+    mixer, builder = Mixer(scn), RowBuilder(scn)
+    p = np.array(scn.start, float)
+    dt = 1.0 / scn.control.rate_hz
+    for k, c in enumerate(cmds):
+        uh = np.array(c, dtype=float)
+        u_ref = mixer.reference(mixer.nominal(p), uh)
+        out = ctl.tick(k, k * dt, p, None, uh, u_ref)
+        assert np.isfinite(out.u).all(), (method, c, out.u)
+        assert (np.abs(out.u) <= 10 * NO_BOX_LIMIT).all(), (method, c, out.u)
+        p = p + dt * out.u
+        rows = builder.build(p)
+        walls = rows.family == bar.ARENA
+        assert (rows.h[walls] >= -1e-6).all(), (method, k, rows.h[walls].min())
 
 
 # ------------------------------------------------------------------ adversarial human, closed loop
@@ -522,3 +552,29 @@ def test_consensus_is_not_covered_by_the_sampled_data_rows():
     ctl = Adversary(scn, "consensus", "pipelined", plan)
     rec = simulate(scn, method="consensus", controller=ctl, progress=False)
     _assert_safe_or_reported(rec, scn)
+
+
+def test_a_human_next_to_communication_rows_needs_a_speed_box(tmp_path):
+    """Without a box nothing bounds the hold's term of a CM row (concave) nor the human's
+    command: such a scenario is refused with the field named; `off` rows, or no human, or no
+    CM rows are accepted (nothing is promised there that the box would have to bound)."""
+    import subprocess
+    import sys
+
+    d = base_dict(2, communication={"radius": 3.0})
+    d["human"] = {"robot": 1}
+    with pytest.raises(ScenarioError, match=r"safety\.max_speed: is required with a human"):
+        parse_scenario(d, "t")
+    path = tmp_path / "nobox.yaml"
+    path.write_text(yaml.safe_dump(d))
+    r = subprocess.run([sys.executable, "-m", "cbfmix", "check", str(path)],
+                       capture_output=True, text=True, timeout=60)  # fmt: skip
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "nobox.yaml: safety.max_speed" in r.stderr
+    ok = [copy.deepcopy(d) for _ in range(4)]
+    ok[0]["safety"]["sampled_data"] = "off"
+    del ok[1]["human"]
+    del ok[2]["safety"]["communication"]
+    ok[3]["safety"]["max_speed"] = 2.0
+    for x in ok:
+        parse_scenario(x, "t")
