@@ -592,16 +592,106 @@ def finalize(directory: str | os.PathLike) -> Loaded:
     return load_record(d)
 
 
-def format_min_h(v: float | None, tol: float | None) -> str:
+def format_min_h(v: float | None, tol: float | None, *, short: bool = False) -> str:
     """A family's min h for the text summary: four decimals, except that a value which rounds
     to zero keeps its digits (``-3.1e-06``), and one below zero but within the tolerance says
-    so, so that ``-0.0000`` never reads as a violation."""
+    so, so that ``-0.0000`` never reads as a violation (``short``: ``(within tol 0.01)``, for
+    :func:`result_line`)."""
     if v is None:
         return "never safe"
     text = f"{v:+.4f}" if abs(v) >= 5e-5 or v == 0.0 else f"{v:+.1e}"
     if v < 0.0 and tol is not None and v >= -tol:
-        text += f" (within the tolerance {tol:g})"
+        text += f" (within tol {tol:g})" if short else f" (within the tolerance {tol:g})"
     return text
+
+
+def _num(v: float) -> str:
+    """A non-negative value as :func:`format_min_h` prints it, without the sign."""
+    return format_min_h(v, None).lstrip("+")
+
+
+def _ms(us: float) -> str:
+    """Microseconds as milliseconds, with the digits that matter."""
+    x = us / 1e3
+    return f"{x:.0f} ms" if x >= 10 else f"{x:.2f} ms" if x >= 0.1 else f"{x:.3f} ms"
+
+
+def _stat(s: dict, key: str, q: str) -> float | None:
+    """``s[key][q]`` as a finite number, or None when the summary lacks it."""
+    d = s.get(key)
+    v = d.get(q) if isinstance(d, dict) else None
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        return None
+    return float(v)
+
+
+def _field(s: dict, key: str) -> float | None:
+    v = s.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        return None
+    return float(v)
+
+
+def _rounds(method: str) -> bool:
+    """Whether K (lockstep rounds per tick) means something for ``method``."""
+    from cbfmix.core.distributed import registry
+
+    spec = registry.METHODS.get(method)
+    return spec is None or spec.rounds
+
+
+def result_line(summary: dict) -> str:
+    """One line that states a run as a paper's result line: method, schedule, K, the gap to
+    centralized (p50 over ticks of the largest robot's, and the max), messages and bytes per
+    robot per tick (p50), compute p50 per robot (centralized: the team QP's step time), min h
+    per family, violations and the verdict. Fields the summary lacks are left out, never
+    printed as zeros. Takes the dict ``cbfmix simulate`` and ``cbfmix swarm`` write to
+    summary.json."""
+    s = summary
+    method = str(s.get("method", "?"))
+    head = [method]
+    schedule = s.get("schedule")
+    if schedule:
+        head.append(str(schedule))
+    k = s.get("iterations_k")
+    if not _rounds(method):
+        pass  # a round-free method (half, consensus): no K to state
+    elif schedule == "pipelined":
+        head.append("K=1/tick")
+    elif isinstance(k, int) and not isinstance(k, bool):
+        used = _stat(s, "iterations", "p50")
+        head.append(f"K={k}" + (f" (p50 {used:g})" if used is not None and used < k else ""))
+    parts = [" ".join(head)]
+    p50, mx = _field(s, "p50_gap_to_centralized"), _field(s, "max_gap_to_centralized")
+    if p50 is not None or mx is not None:
+        gap = ["gap"]
+        if p50 is not None:
+            gap.append(f"p50 {_num(p50)}")
+        if mx is not None:
+            gap.append(f"max {_num(mx)}")
+        parts.append(" ".join(gap) + " m/s")
+    msg, nbytes = _stat(s, "messages_per_tick", "p50"), _stat(s, "bytes_per_tick", "p50")
+    if msg is not None or nbytes is not None:
+        traffic = [f"{msg:.1f} msg"] if msg is not None else []
+        traffic += [f"{nbytes:.0f} B"] if nbytes is not None else []
+        parts.append(" ".join(traffic) + " /robot/tick")
+    compute = _stat(s, "compute_us_per_robot", "p50")
+    if compute is not None:
+        parts.append(f"compute p50 {_ms(compute)}")
+    elif method == "centralized" and _stat(s, "solve_time_us", "p50") is not None:
+        parts.append(f"solve p50 {_ms(_stat(s, 'solve_time_us', 'p50'))} (team QP)")
+    min_h = s.get("min_h")
+    if isinstance(min_h, dict) and min_h:
+        tol = _field(s, "tolerance")
+        parts.append(
+            "min h " + " ".join(f"{f} {format_min_h(v, tol, short=True)}" for f, v in min_h.items())
+        )
+    v = s.get("violations")
+    if isinstance(v, int) and not isinstance(v, bool):
+        parts.append(f"{v} violation{'' if v == 1 else 's'}")
+    word = s.get("verdict") or verdict_word(s)
+    parts.append(f"{word} (partial)" if s.get("partial") else str(word))
+    return "result: " + " | ".join(parts)
 
 
 def _uncertified(method: str) -> bool:
@@ -617,10 +707,13 @@ def format_summary(s: dict) -> str:
     method = s["method"]
     if s.get("schedule") == "pipelined":
         method += " (pipelined: one exchange per tick)"
+    elif s.get("schedule") == "lockstep" and not _rounds(method):
+        method += " (lockstep)"  # a round-free method: no K
     elif s.get("schedule") == "lockstep":
         method += f" (lockstep, K = {s.get('iterations_k', '?')})"
     lines = [
-        f"scenario {s['scenario']}  method {method}  {s['steps']} ticks ({s['duration_s']:.1f} s)"
+        result_line(s),
+        f"scenario {s['scenario']}  method {method}  {s['steps']} ticks ({s['duration_s']:.1f} s)",
     ]
     if s.get("partial"):
         lines.append("  PARTIAL record: the run did not end; the verdict is the verdict so far")
@@ -666,4 +759,39 @@ def format_summary(s: dict) -> str:
     lines.append(f"  filter active: {100 * s['filter_active_fraction']:.1f} % of robot-ticks")
     st = s["solve_time_us"]
     lines.append(f"  filter step time: p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")
+    lines += _distributed_lines(s)
     return "\n".join(lines)
+
+
+def _distributed_lines(s: dict) -> list[str]:
+    """The gap to centralized (``--compare-centralized``) and the per-robot traffic, compute
+    and iterations of a distributed run, where the summary has them."""
+    lines = []
+    p50, mx = _field(s, "p50_gap_to_centralized"), _field(s, "max_gap_to_centralized")
+    if p50 is not None or mx is not None:
+        got = [f"p50 {_num(p50)} m/s"] if p50 is not None else []
+        got += [f"max {_num(mx)} m/s"] if mx is not None else []
+        lines.append(
+            f"  gap to centralized (|u - u_central| of the worst robot per tick): {', '.join(got)}"
+        )
+        lines.append(
+            "    u_central: the centralized QP at the same state, computed on the side, never"
+            " applied"
+        )
+    per = []
+    for key, what, fmt in (
+        ("messages_per_tick", "messages", "{:.1f}"),
+        ("bytes_per_tick", "bytes", "{:.0f}"),
+        ("iterations", "iterations", "{:g}"),
+    ):
+        a, b = _stat(s, key, "p50"), _stat(s, key, "max")
+        if a is not None:
+            per.append(
+                f"{what} p50 {fmt.format(a)}" + (f" (max {fmt.format(b)})" if b is not None else "")
+            )
+    a, b = _stat(s, "compute_us_per_robot", "p50"), _stat(s, "compute_us_per_robot", "p99")
+    if a is not None:
+        per.append(f"compute p50 {_ms(a)}" + (f" (p99 {_ms(b)})" if b is not None else ""))
+    if per:
+        lines.append(f"  per robot per tick: {', '.join(per)}")
+    return lines
