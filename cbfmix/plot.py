@@ -70,8 +70,15 @@ class _Run:
 
     @property
     def human_robot(self) -> int | None:
+        """The human robot's index (from 0); meta.json numbers robots from 1."""
         r = self.geometry.get("human_robot")
-        return int(r) if r is not None and 0 <= int(r) < self.n else None
+        return int(r) - 1 if r is not None and 1 <= int(r) <= self.n else None
+
+    @property
+    def edges(self) -> list[tuple[int, int]]:
+        """The formation edges as index pairs (from 0); meta.json numbers robots from 1."""
+        pairs = [(int(i), int(j)) for i, j in self.geometry.get("edges") or []]
+        return [(i - 1, j - 1) for i, j in pairs if 1 <= min(i, j) and max(i, j) <= self.n]
 
     @property
     def subtitle(self) -> str:
@@ -582,7 +589,7 @@ def _trajectories_figure(run: _Run) -> Figure:
     if g.get("obstacles"):
         handles.append(Circle((0, 0), 1, fc="dimgray", ec="black", alpha=0.45, label="obstacle"))
 
-    edges = [(int(i), int(j)) for i, j in g.get("edges") or [] if max(i, j) < run.n]
+    edges = run.edges
     for i, j in edges:
         a, b = run.p[0, [i, j]], run.p[-1, [i, j]]
         ax.plot(a[:, 0], a[:, 1], color="gray", lw=1.0, ls=":", alpha=0.6, zorder=2)

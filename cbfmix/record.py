@@ -14,7 +14,12 @@ The verdict word (:func:`verdict_word`) is SAFE only when the team was controlle
 :data:`STALL_MAX_S`), UNTRUSTED (exit 5: ground truth that failed the launcher's checks). A run
 is recorded as it goes (:class:`RecordWriter`: an append-only journal of CRC-framed msgpack
 chunks, flushed at least every :data:`FLUSH_INTERVAL_S`); after a crash :func:`load_record`
-reads everything up to the last flush and marks the verdict ``partial``. See docs/records.md.
+reads everything up to the last flush and marks the verdict ``partial``.
+
+``meta.json`` holds the geometry the plots draw (:func:`geometry`), robots numbered from 1 as in
+the rest of the record (:data:`META_VERSION`; :func:`read_meta` reads older files). The text
+summary (:func:`format_summary`) opens with one result line (:func:`result_line`). See
+docs/records.md.
 """
 
 from __future__ import annotations
@@ -169,6 +174,78 @@ def exit_code(s: dict) -> int:
     return EXIT_CODES[verdict_word(s)]
 
 
+# ------------------------------------------------------------------ meta.json
+
+# meta.json's format. 2: robots numbered from 1 (``edges``, ``human_robot``), as in h_names and
+# every summary; 1 (records without ``meta_version``): numbered from 0. Readers go through
+# :func:`read_meta`, which turns a version 1 file into version 2.
+META_VERSION = 2
+
+
+def geometry(scenario) -> dict:
+    """What the plots draw (plain JSON types): arena, wedge, obstacles, the formation edges and
+    the human robot (robots numbered from 1), radii and the formation shape (one row per robot,
+    in robot order)."""
+    s = scenario.safety
+    return {
+        "arena": None
+        if s.arena is None
+        else [s.arena.x_min, s.arena.x_max, s.arena.y_min, s.arena.y_max],
+        "wedge": None if s.wedge is None else [s.wedge.slope, s.wedge.offset],
+        "obstacles": [[float(o.center[0]), float(o.center[1]), o.radius] for o in s.obstacles],
+        "edges": [[int(i) + 1, int(j) + 1] for i, j in np.asarray(scenario.edges).reshape(-1, 2)],
+        "cm_radius": s.cm_radius,
+        "oa_radius": s.oa_radius,
+        "extra_radius": [e.radius for e in scenario.extras],
+        "human_robot": None if scenario.human is None else int(scenario.human.robot) + 1,
+        "shape": scenario.shape.tolist(),
+    }
+
+
+def meta_json(rate_hz: float, geometry: dict) -> dict:
+    """The content of meta.json (``geometry`` as :func:`geometry` builds it)."""
+    return {"meta_version": META_VERSION, "rate_hz": rate_hz, "geometry": geometry}
+
+
+def _robot_number(v, where: str, first: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v < first:
+        raise CbfmixError(f"{where}: must be a robot number (from {first}), got {v!r}")
+    return int(v)
+
+
+def read_meta(meta: dict, source: str | os.PathLike = "meta.json") -> dict:
+    """meta.json as this version reads it (:data:`META_VERSION`): a file without
+    ``meta_version`` (written before robots were numbered from 1 in it) gets its ``edges`` and
+    ``human_robot`` renumbered from 1. A version this cbfmix does not know, or edges that are
+    not pairs of robot numbers, is an error naming ``source``."""
+    version = meta.get("meta_version", 1)
+    if isinstance(version, bool) or version not in (1, META_VERSION):
+        raise CbfmixError(
+            f"{source}: meta_version {version!r} is not one this cbfmix reads"
+            f" (1 or {META_VERSION}; a newer cbfmix wrote it?)"
+        )
+    out = {**meta, "meta_version": META_VERSION}
+    g = meta.get("geometry")
+    if not isinstance(g, dict):
+        return out
+    first = 0 if version == 1 else 1  # how the file numbers robots
+    shift = 1 - first
+    g = dict(g)
+    edges = g.get("edges")
+    if edges is not None:
+        if not isinstance(edges, list) or any(
+            not isinstance(e, (list, tuple)) or len(e) != 2 for e in edges
+        ):
+            raise CbfmixError(f"{source}: geometry.edges must be a list of robot pairs")
+        where = f"{source}: geometry.edges"
+        g["edges"] = [[_robot_number(v, where, first) + shift for v in e] for e in edges]
+    if g.get("human_robot") is not None:
+        where = f"{source}: geometry.human_robot"
+        g["human_robot"] = _robot_number(g["human_robot"], where, first) + shift
+    out["geometry"] = g
+    return out
+
+
 CORE_ARRAYS = ("t", "p", "yaw", "u", "u_ref", "u_nom", "human", "extra_p", "h", "status",
                "solve_time_us")  # fmt: skip
 
@@ -195,9 +272,8 @@ class Record:
     solve_time_s: np.ndarray  # (T,) filter step time (build + solve) per tick
     extra_arrays: dict[str, np.ndarray] = field(default_factory=dict)
     extra_summary: dict = field(default_factory=dict)
-    geometry: dict = field(
-        default_factory=dict
-    )  # arena, wedge, obstacles, edges, radii (for plots)
+    # arena, wedge, obstacles, edges, radii (for plots): as :func:`geometry` builds it
+    geometry: dict = field(default_factory=dict)
     max_speed: float | None = None  # safety.max_speed: the speed box of the applied commands
     partial: bool = False  # the run did not end (a record read back from its journal)
 
@@ -298,9 +374,8 @@ class Record:
         tmp = d / "trace.tmp.npz"
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, d / "trace.npz")
-        meta = {"rate_hz": self.rate_hz, "geometry": self.geometry}
         _write_json(d / "summary.json", self.summary())
-        _write_json(d / "meta.json", meta)
+        _write_json(d / "meta.json", meta_json(self.rate_hz, self.geometry))
         return d
 
 
@@ -382,7 +457,7 @@ class RecordWriter:
         self._pending: list[dict[str, np.ndarray]] = []
         self._pending_n = 0
         self._names: tuple[str, ...] | None = None
-        _write_json(self.dir / "meta.json", {"rate_hz": header["rate_hz"], "geometry": geometry})
+        _write_json(self.dir / "meta.json", meta_json(header["rate_hz"], geometry))
         self._f = open(self.dir / JOURNAL, "wb")  # noqa: SIM115 - held for the run
         self._write(_frame({"header": self.header}))
         self.write_summary({**_empty_summary(self.header), "partial": True})
@@ -510,7 +585,7 @@ class Loaded:
 
     path: Path
     summary: dict
-    meta: dict
+    meta: dict  # as :func:`read_meta` reads it: the current META_VERSION, robots from 1
     trace: dict[str, np.ndarray]  # trace.npz's names, with h_names
     partial: bool
 
@@ -540,6 +615,7 @@ def load_record(directory: str | os.PathLike) -> Loaded:
     if (d / JOURNAL).exists():
         j = read_journal(d / JOURNAL)
         meta = _read_json(d / "meta.json") if (d / "meta.json").is_file() else {}
+        meta = read_meta(meta, d / "meta.json")
         old = {}
         if (d / "summary.json").is_file():
             try:
@@ -564,7 +640,7 @@ def load_record(directory: str | os.PathLike) -> Loaded:
     if missing:
         raise CbfmixError(f"{d}: incomplete record: missing {', '.join(missing)}")
     summary = _read_json(d / "summary.json")
-    meta = _read_json(d / "meta.json")
+    meta = read_meta(_read_json(d / "meta.json"), d / "meta.json")
     try:
         with np.load(d / "trace.npz", allow_pickle=False) as z:
             trace = {k: z[k] for k in z.files}

@@ -21,7 +21,7 @@ import numpy as np
 from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.mixer import Mixer
 from cbfmix.core.rows import RowBuilder
-from cbfmix.record import Record, RecordWriter
+from cbfmix.record import Record, RecordWriter, geometry  # geometry: swarm imports it here
 from cbfmix.scenario import Scenario
 from cbfmix.sim.plant import Plant
 
@@ -54,24 +54,6 @@ def make_controller(scenario: Scenario, method: str, **options: object):
     from cbfmix.team import DistributedController
 
     return DistributedController(scenario, method, **options)
-
-
-def geometry(scenario: Scenario) -> dict:
-    """What the plots draw: arena, wedge, obstacles, edges, radii (plain JSON types)."""
-    s = scenario.safety
-    return {
-        "arena": None
-        if s.arena is None
-        else [s.arena.x_min, s.arena.x_max, s.arena.y_min, s.arena.y_max],
-        "wedge": None if s.wedge is None else [s.wedge.slope, s.wedge.offset],
-        "obstacles": [[float(o.center[0]), float(o.center[1]), o.radius] for o in s.obstacles],
-        "edges": scenario.edges.tolist(),
-        "cm_radius": s.cm_radius,
-        "oa_radius": s.oa_radius,
-        "extra_radius": [e.radius for e in scenario.extras],
-        "human_robot": None if scenario.human is None else scenario.human.robot,
-        "shape": scenario.shape.tolist(),
-    }
 
 
 def simulate(

@@ -138,7 +138,7 @@ def test_large_team_many_rows_and_no_geometry(tmp_path: Path):
     n = 21
     oa = [f"oa:{i + 1}-{j + 1}" for i in range(n) for j in range(i + 1, n)]
     arena = [f"arena:{i + 1}:{w}" for i in range(n) for w in ("x_max", "x_min")]
-    rec = synthetic_record(n, oa + arena, geometry={"human_robot": n - 1})
+    rec = synthetic_record(n, oa + arena, geometry={"human_robot": n})  # robots from 1
     rec.human[10:20] = [1.0, 0.0]
     rec.write(tmp_path)
     assert_pngs(plot_record(tmp_path), tmp_path)

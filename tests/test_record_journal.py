@@ -270,7 +270,7 @@ def test_simulate_record_dir_gives_the_same_record_as_write(tmp_path):
     a, b = load_record(tmp_path / "a"), load_record(tmp_path / "b")
     assert not a.partial and not (tmp_path / "a" / JOURNAL).exists()
     assert a.summary == b.summary
-    assert a.meta == b.meta == {"rate_hz": 50.0, "geometry": geometry(scn)}
+    assert a.meta == b.meta == {"meta_version": 2, "rate_hz": 50.0, "geometry": geometry(scn)}
     assert a.trace.keys() == b.trace.keys()
     for k in a.trace:
         np.testing.assert_array_equal(a.trace[k], b.trace[k])
