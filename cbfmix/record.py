@@ -692,20 +692,18 @@ def _ms(us: float) -> str:
     return f"{x:.0f} ms" if x >= 10 else f"{x:.2f} ms" if x >= 0.1 else f"{x:.3f} ms"
 
 
-def _stat(s: dict, key: str, q: str) -> float | None:
-    """``s[key][q]`` as a finite number, or None when the summary lacks it."""
-    d = s.get(key)
-    v = d.get(q) if isinstance(d, dict) else None
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
-        return None
-    return float(v)
-
-
 def _field(s: dict, key: str) -> float | None:
+    """``s[key]`` as a finite number, or None when the summary lacks it (or it is no number)."""
     v = s.get(key)
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
         return None
     return float(v)
+
+
+def _stat(s: dict, key: str, q: str) -> float | None:
+    """``s[key][q]`` (a percentile of a summary entry) as :func:`_field` reads it."""
+    d = s.get(key)
+    return _field(d, q) if isinstance(d, dict) else None
 
 
 def _rounds(method: str) -> bool:
@@ -730,11 +728,10 @@ def result_line(summary: dict) -> str:
     if schedule:
         head.append(str(schedule))
     k = s.get("iterations_k")
-    if not _rounds(method):
-        pass  # a round-free method (half, consensus): no K to state
-    elif schedule == "pipelined":
+    rounds = _rounds(method)  # a round-free method (half, consensus) has no K to state
+    if rounds and schedule == "pipelined":
         head.append("K=1/tick")
-    elif isinstance(k, int) and not isinstance(k, bool):
+    elif rounds and isinstance(k, int) and not isinstance(k, bool):
         used = _stat(s, "iterations", "p50")
         head.append(f"K={k}" + (f" (p50 {used:g})" if used is not None and used < k else ""))
     parts = [" ".join(head)]
