@@ -14,7 +14,12 @@ The verdict word (:func:`verdict_word`) is SAFE only when the team was controlle
 :data:`STALL_MAX_S`), UNTRUSTED (exit 5: ground truth that failed the launcher's checks). A run
 is recorded as it goes (:class:`RecordWriter`: an append-only journal of CRC-framed msgpack
 chunks, flushed at least every :data:`FLUSH_INTERVAL_S`); after a crash :func:`load_record`
-reads everything up to the last flush and marks the verdict ``partial``. See docs/records.md.
+reads everything up to the last flush and marks the verdict ``partial``.
+
+``meta.json`` holds the geometry the plots draw (:func:`geometry`), robots numbered from 1 as in
+the rest of the record (:data:`META_VERSION`; :func:`read_meta` reads older files). The text
+summary (:func:`format_summary`) opens with one result line (:func:`result_line`). See
+docs/records.md.
 """
 
 from __future__ import annotations
@@ -169,6 +174,78 @@ def exit_code(s: dict) -> int:
     return EXIT_CODES[verdict_word(s)]
 
 
+# ------------------------------------------------------------------ meta.json
+
+# meta.json's format. 2: robots numbered from 1 (``edges``, ``human_robot``), as in h_names and
+# every summary; 1 (records without ``meta_version``): numbered from 0. Readers go through
+# :func:`read_meta`, which turns a version 1 file into version 2.
+META_VERSION = 2
+
+
+def geometry(scenario) -> dict:
+    """What the plots draw (plain JSON types): arena, wedge, obstacles, the formation edges and
+    the human robot (robots numbered from 1), radii and the formation shape (one row per robot,
+    in robot order)."""
+    s = scenario.safety
+    return {
+        "arena": None
+        if s.arena is None
+        else [s.arena.x_min, s.arena.x_max, s.arena.y_min, s.arena.y_max],
+        "wedge": None if s.wedge is None else [s.wedge.slope, s.wedge.offset],
+        "obstacles": [[float(o.center[0]), float(o.center[1]), o.radius] for o in s.obstacles],
+        "edges": [[int(i) + 1, int(j) + 1] for i, j in np.asarray(scenario.edges).reshape(-1, 2)],
+        "cm_radius": s.cm_radius,
+        "oa_radius": s.oa_radius,
+        "extra_radius": [e.radius for e in scenario.extras],
+        "human_robot": None if scenario.human is None else int(scenario.human.robot) + 1,
+        "shape": scenario.shape.tolist(),
+    }
+
+
+def meta_json(rate_hz: float, geometry: dict) -> dict:
+    """The content of meta.json (``geometry`` as :func:`geometry` builds it)."""
+    return {"meta_version": META_VERSION, "rate_hz": rate_hz, "geometry": geometry}
+
+
+def _robot_number(v, where: str, first: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != int(v) or v < first:
+        raise CbfmixError(f"{where}: must be a robot number (from {first}), got {v!r}")
+    return int(v)
+
+
+def read_meta(meta: dict, source: str | os.PathLike = "meta.json") -> dict:
+    """meta.json as this version reads it (:data:`META_VERSION`): a file without
+    ``meta_version`` (written before robots were numbered from 1 in it) gets its ``edges`` and
+    ``human_robot`` renumbered from 1. A version this cbfmix does not know, or edges that are
+    not pairs of robot numbers, is an error naming ``source``."""
+    version = meta.get("meta_version", 1)
+    if isinstance(version, bool) or version not in (1, META_VERSION):
+        raise CbfmixError(
+            f"{source}: meta_version {version!r} is not one this cbfmix reads"
+            f" (1 or {META_VERSION}; a newer cbfmix wrote it?)"
+        )
+    out = {**meta, "meta_version": META_VERSION}
+    g = meta.get("geometry")
+    if not isinstance(g, dict):
+        return out
+    first = 0 if version == 1 else 1  # how the file numbers robots
+    shift = 1 - first
+    g = dict(g)
+    edges = g.get("edges")
+    if edges is not None:
+        if not isinstance(edges, list) or any(
+            not isinstance(e, (list, tuple)) or len(e) != 2 for e in edges
+        ):
+            raise CbfmixError(f"{source}: geometry.edges must be a list of robot pairs")
+        where = f"{source}: geometry.edges"
+        g["edges"] = [[_robot_number(v, where, first) + shift for v in e] for e in edges]
+    if g.get("human_robot") is not None:
+        where = f"{source}: geometry.human_robot"
+        g["human_robot"] = _robot_number(g["human_robot"], where, first) + shift
+    out["geometry"] = g
+    return out
+
+
 CORE_ARRAYS = ("t", "p", "yaw", "u", "u_ref", "u_nom", "human", "extra_p", "h", "status",
                "solve_time_us")  # fmt: skip
 
@@ -195,9 +272,8 @@ class Record:
     solve_time_s: np.ndarray  # (T,) filter step time (build + solve) per tick
     extra_arrays: dict[str, np.ndarray] = field(default_factory=dict)
     extra_summary: dict = field(default_factory=dict)
-    geometry: dict = field(
-        default_factory=dict
-    )  # arena, wedge, obstacles, edges, radii (for plots)
+    # arena, wedge, obstacles, edges, radii (for plots): as :func:`geometry` builds it
+    geometry: dict = field(default_factory=dict)
     max_speed: float | None = None  # safety.max_speed: the speed box of the applied commands
     partial: bool = False  # the run did not end (a record read back from its journal)
 
@@ -298,9 +374,8 @@ class Record:
         tmp = d / "trace.tmp.npz"
         np.savez_compressed(tmp, **arrays)
         os.replace(tmp, d / "trace.npz")
-        meta = {"rate_hz": self.rate_hz, "geometry": self.geometry}
         _write_json(d / "summary.json", self.summary())
-        _write_json(d / "meta.json", meta)
+        _write_json(d / "meta.json", meta_json(self.rate_hz, self.geometry))
         return d
 
 
@@ -382,7 +457,7 @@ class RecordWriter:
         self._pending: list[dict[str, np.ndarray]] = []
         self._pending_n = 0
         self._names: tuple[str, ...] | None = None
-        _write_json(self.dir / "meta.json", {"rate_hz": header["rate_hz"], "geometry": geometry})
+        _write_json(self.dir / "meta.json", meta_json(header["rate_hz"], geometry))
         self._f = open(self.dir / JOURNAL, "wb")  # noqa: SIM115 - held for the run
         self._write(_frame({"header": self.header}))
         self.write_summary({**_empty_summary(self.header), "partial": True})
@@ -510,7 +585,7 @@ class Loaded:
 
     path: Path
     summary: dict
-    meta: dict
+    meta: dict  # as :func:`read_meta` reads it: the current META_VERSION, robots from 1
     trace: dict[str, np.ndarray]  # trace.npz's names, with h_names
     partial: bool
 
@@ -540,6 +615,7 @@ def load_record(directory: str | os.PathLike) -> Loaded:
     if (d / JOURNAL).exists():
         j = read_journal(d / JOURNAL)
         meta = _read_json(d / "meta.json") if (d / "meta.json").is_file() else {}
+        meta = read_meta(meta, d / "meta.json")
         old = {}
         if (d / "summary.json").is_file():
             try:
@@ -564,7 +640,7 @@ def load_record(directory: str | os.PathLike) -> Loaded:
     if missing:
         raise CbfmixError(f"{d}: incomplete record: missing {', '.join(missing)}")
     summary = _read_json(d / "summary.json")
-    meta = _read_json(d / "meta.json")
+    meta = read_meta(_read_json(d / "meta.json"), d / "meta.json")
     try:
         with np.load(d / "trace.npz", allow_pickle=False) as z:
             trace = {k: z[k] for k in z.files}
@@ -592,16 +668,103 @@ def finalize(directory: str | os.PathLike) -> Loaded:
     return load_record(d)
 
 
-def format_min_h(v: float | None, tol: float | None) -> str:
+def format_min_h(v: float | None, tol: float | None, *, short: bool = False) -> str:
     """A family's min h for the text summary: four decimals, except that a value which rounds
     to zero keeps its digits (``-3.1e-06``), and one below zero but within the tolerance says
-    so, so that ``-0.0000`` never reads as a violation."""
+    so, so that ``-0.0000`` never reads as a violation (``short``: ``(within tol 0.01)``, for
+    :func:`result_line`)."""
     if v is None:
         return "never safe"
     text = f"{v:+.4f}" if abs(v) >= 5e-5 or v == 0.0 else f"{v:+.1e}"
     if v < 0.0 and tol is not None and v >= -tol:
-        text += f" (within the tolerance {tol:g})"
+        text += f" (within tol {tol:g})" if short else f" (within the tolerance {tol:g})"
     return text
+
+
+def _num(v: float) -> str:
+    """A non-negative value as :func:`format_min_h` prints it, without the sign."""
+    return format_min_h(v, None).lstrip("+")
+
+
+def _ms(us: float) -> str:
+    """Microseconds as milliseconds, with the digits that matter."""
+    x = us / 1e3
+    return f"{x:.0f} ms" if x >= 10 else f"{x:.2f} ms" if x >= 0.1 else f"{x:.3f} ms"
+
+
+def _field(s: dict, key: str) -> float | None:
+    """``s[key]`` as a finite number, or None when the summary lacks it (or it is no number)."""
+    v = s.get(key)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+        return None
+    return float(v)
+
+
+def _stat(s: dict, key: str, q: str) -> float | None:
+    """``s[key][q]`` (a percentile of a summary entry) as :func:`_field` reads it."""
+    d = s.get(key)
+    return _field(d, q) if isinstance(d, dict) else None
+
+
+def _rounds(method: str) -> bool:
+    """Whether K (lockstep rounds per tick) means something for ``method``."""
+    from cbfmix.core.distributed import registry
+
+    spec = registry.METHODS.get(method)
+    return spec is None or spec.rounds
+
+
+def result_line(summary: dict) -> str:
+    """One line that states a run as a paper's result line: method, schedule, K, the gap to
+    centralized (p50 over ticks of the largest robot's, and the max), messages and bytes per
+    robot per tick (p50), compute p50 per robot (centralized: the team QP's step time), min h
+    per family, violations and the verdict. Fields the summary lacks are left out, never
+    printed as zeros. Takes the dict ``cbfmix simulate`` and ``cbfmix swarm`` write to
+    summary.json."""
+    s = summary
+    method = str(s.get("method", "?"))
+    head = [method]
+    schedule = s.get("schedule")
+    if schedule:
+        head.append(str(schedule))
+    k = s.get("iterations_k")
+    rounds = _rounds(method)  # a round-free method (half, consensus) has no K to state
+    if rounds and schedule == "pipelined":
+        head.append("K=1/tick")
+    elif rounds and isinstance(k, int) and not isinstance(k, bool):
+        used = _stat(s, "iterations", "p50")
+        head.append(f"K={k}" + (f" (p50 {used:g})" if used is not None and used < k else ""))
+    parts = [" ".join(head)]
+    p50, mx = _field(s, "p50_gap_to_centralized"), _field(s, "max_gap_to_centralized")
+    if p50 is not None or mx is not None:
+        gap = ["gap"]
+        if p50 is not None:
+            gap.append(f"p50 {_num(p50)}")
+        if mx is not None:
+            gap.append(f"max {_num(mx)}")
+        parts.append(" ".join(gap) + " m/s")
+    msg, nbytes = _stat(s, "messages_per_tick", "p50"), _stat(s, "bytes_per_tick", "p50")
+    if msg is not None or nbytes is not None:
+        traffic = [f"{msg:.1f} msg"] if msg is not None else []
+        traffic += [f"{nbytes:.0f} B"] if nbytes is not None else []
+        parts.append(" ".join(traffic) + " /robot/tick")
+    compute = _stat(s, "compute_us_per_robot", "p50")
+    if compute is not None:
+        parts.append(f"compute p50 {_ms(compute)}")
+    elif method == "centralized" and _stat(s, "solve_time_us", "p50") is not None:
+        parts.append(f"solve p50 {_ms(_stat(s, 'solve_time_us', 'p50'))} (team QP)")
+    min_h = s.get("min_h")
+    if isinstance(min_h, dict) and min_h:
+        tol = _field(s, "tolerance")
+        parts.append(
+            "min h " + " ".join(f"{f} {format_min_h(v, tol, short=True)}" for f, v in min_h.items())
+        )
+    v = s.get("violations")
+    if isinstance(v, int) and not isinstance(v, bool):
+        parts.append(f"{v} violation{'' if v == 1 else 's'}")
+    word = s.get("verdict") or verdict_word(s)
+    parts.append(f"{word} (partial)" if s.get("partial") else str(word))
+    return "result: " + " | ".join(parts)
 
 
 def _uncertified(method: str) -> bool:
@@ -617,10 +780,13 @@ def format_summary(s: dict) -> str:
     method = s["method"]
     if s.get("schedule") == "pipelined":
         method += " (pipelined: one exchange per tick)"
+    elif s.get("schedule") == "lockstep" and not _rounds(method):
+        method += " (lockstep)"  # a round-free method: no K
     elif s.get("schedule") == "lockstep":
         method += f" (lockstep, K = {s.get('iterations_k', '?')})"
     lines = [
-        f"scenario {s['scenario']}  method {method}  {s['steps']} ticks ({s['duration_s']:.1f} s)"
+        result_line(s),
+        f"scenario {s['scenario']}  method {method}  {s['steps']} ticks ({s['duration_s']:.1f} s)",
     ]
     if s.get("partial"):
         lines.append("  PARTIAL record: the run did not end; the verdict is the verdict so far")
@@ -666,4 +832,39 @@ def format_summary(s: dict) -> str:
     lines.append(f"  filter active: {100 * s['filter_active_fraction']:.1f} % of robot-ticks")
     st = s["solve_time_us"]
     lines.append(f"  filter step time: p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")
+    lines += _distributed_lines(s)
     return "\n".join(lines)
+
+
+def _distributed_lines(s: dict) -> list[str]:
+    """The gap to centralized (``--compare-centralized``) and the per-robot traffic, compute
+    and iterations of a distributed run, where the summary has them."""
+    lines = []
+    p50, mx = _field(s, "p50_gap_to_centralized"), _field(s, "max_gap_to_centralized")
+    if p50 is not None or mx is not None:
+        got = [f"p50 {_num(p50)} m/s"] if p50 is not None else []
+        got += [f"max {_num(mx)} m/s"] if mx is not None else []
+        lines.append(
+            f"  gap to centralized (|u - u_central| of the worst robot per tick): {', '.join(got)}"
+        )
+        lines.append(
+            "    u_central: the centralized QP at the same state, computed on the side, never"
+            " applied"
+        )
+    per = []
+    for key, what, fmt in (
+        ("messages_per_tick", "messages", "{:.1f}"),
+        ("bytes_per_tick", "bytes", "{:.0f}"),
+        ("iterations", "iterations", "{:g}"),
+    ):
+        a, b = _stat(s, key, "p50"), _stat(s, key, "max")
+        if a is not None:
+            per.append(
+                f"{what} p50 {fmt.format(a)}" + (f" (max {fmt.format(b)})" if b is not None else "")
+            )
+    a, b = _stat(s, "compute_us_per_robot", "p50"), _stat(s, "compute_us_per_robot", "p99")
+    if a is not None:
+        per.append(f"compute p50 {_ms(a)}" + (f" (p99 {_ms(b)})" if b is not None else ""))
+    if per:
+        lines.append(f"  per robot per tick: {', '.join(per)}")
+    return lines
