@@ -87,7 +87,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 class FrameFeed:
-    """Mocap frame messages as the launcher's truth entries (positions per control tick)."""
+    """Mocap frame messages as the launcher's truth records (positions per control tick)."""
 
     def __init__(self, scn, keys: Keys):
         self.keys = keys
@@ -105,6 +105,8 @@ class FrameFeed:
         self.q.append((sample.payload.to_bytes(), time.time()))
 
     def drain(self, data) -> None:
+        from cbfmix.swarm import Truth
+
         q, self.q = self.q, []
         for payload, recv in q:
             try:
@@ -121,11 +123,11 @@ class FrameFeed:
                 if 0 <= k < self.m:
                     self.ex[k] = (ex[j + 1], ex[j + 2])
             step = int(m["tick"]) * self.sub
-            entry = (self.p.copy(), self.yaw.copy(), self.ex.copy(), float(m.get("wall", recv)),
-                     recv)  # fmt: skip
+            entry = Truth(step, self.p.copy(), self.yaw.copy(), self.ex.copy(),
+                          float(m.get("wall", recv)), recv)  # fmt: skip
             if step not in data.truth:
                 data.truth[step] = entry
-            data.last_truth = (step, *entry)
+            data.last_truth = entry
             self.frames += 1
 
 

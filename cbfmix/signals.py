@@ -35,19 +35,35 @@ EXIT_PARENT_GONE = 1  # exit code of that hard exit (a clean stop still exits 0)
 def stop_on_signals(
     parent_pid: int | None = None, *, name: str = "cbfmix"
 ) -> Iterator[threading.Event]:
-    """An event set by SIGTERM or SIGINT (handlers restored on exit); main thread only.
+    """An event set by SIGTERM or SIGINT (handlers restored on exit; :func:`on_signals`).
 
     With ``parent_pid`` the event is also set once that process is gone (:func:`watch_parent`,
     with the hard exit :data:`PARENT_GRACE` seconds later); ``name`` prefixes its messages.
     """
     ev = threading.Event()
-    old = {sig: signal.signal(sig, lambda *_: ev.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
-    watch = watch_parent(parent_pid, ev.set, exit_after=PARENT_GRACE, name=name)
+    with on_signals(ev.set):
+        watch = watch_parent(parent_pid, ev.set, exit_after=PARENT_GRACE, name=name)
+        try:
+            yield ev
+        finally:
+            if watch is not None:
+                watch.cancel()
+
+
+@contextmanager
+def on_signals(handler: Callable[[], object]) -> Iterator[bool]:
+    """``handler()`` on SIGTERM or SIGINT while inside (the old handlers restored on exit).
+
+    Python installs signal handlers from the main thread only: elsewhere nothing is installed.
+    Yields whether the handlers were installed.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield False
+        return
+    old = {sig: signal.signal(sig, lambda *_: handler()) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        yield ev
+        yield True
     finally:
-        if watch is not None:
-            watch.cancel()
         for sig, h in old.items():
             signal.signal(sig, h)
 

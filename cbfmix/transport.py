@@ -18,7 +18,6 @@ import argparse
 import atexit
 import json
 import os
-import socket
 import threading
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -26,15 +25,10 @@ from pathlib import Path
 
 import zenoh
 
+from cbfmix.procs import free_port  # noqa: F401 - here too (tests and tools import it)
+
 _open: list[zenoh.Session] = []
 _lock = threading.Lock()
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 RUNTIME_ENV = "ZENOH_RUNTIME"

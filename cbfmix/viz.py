@@ -56,6 +56,8 @@ from pathlib import Path
 
 import numpy as np
 
+from cbfmix.procs import free_port, stop_groups
+
 DEFAULT_HZ = 10.0  # frames per second of wall time a process logs at most
 APP_ID = "cbfmix"
 TRAIL_POINTS = 60  # per robot (6 s at 10 Hz)
@@ -134,12 +136,6 @@ def rerun_binary() -> str:
     return found
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _port_open(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.settimeout(0.2)
@@ -157,8 +153,8 @@ class RerunServer:
         log_file: str | os.PathLike | None = None,
         memory_limit: str = "25%",
     ):
-        self.grpc_port = grpc_port or _free_port()
-        self.web_port = web_port or _free_port()
+        self.grpc_port = grpc_port or free_port()
+        self.web_port = web_port or free_port()
         self.log_file = Path(log_file) if log_file else None
         self.memory_limit = memory_limit
         self.proc: subprocess.Popen | None = None
@@ -217,26 +213,10 @@ class RerunServer:
 
     def stop(self, grace: float = 1.0) -> None:
         """SIGTERM to the server's process group, SIGKILL after ``grace``, then reap."""
-        p = self.proc
-        if p is None:
+        if self.proc is None:
             return
-        import signal
-
-        for sig, wait in ((signal.SIGTERM, grace), (signal.SIGKILL, 2.0)):
-            if p.poll() is not None:
-                break
-            try:
-                os.killpg(p.pid, sig)
-            except (ProcessLookupError, PermissionError):
-                pass
-            try:
-                p.wait(wait)
-            except subprocess.TimeoutExpired:
-                continue
-        try:  # anything left in its group (there should be nothing)
-            os.killpg(p.pid, signal.SIGKILL)
-        except (ProcessLookupError, PermissionError):
-            pass
+        # and SIGKILL to anything left in its group (there should be nothing)
+        stop_groups([self.proc], grace, sweep=True)
         self.proc = None
 
 

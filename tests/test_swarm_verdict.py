@@ -15,7 +15,7 @@ import pytest
 from cbfmix.protocol import Keys, encode
 from cbfmix.record import Record, exit_code
 from cbfmix.scenario import load_scenario
-from cbfmix.swarm import Collector, TruthCheck, build_record
+from cbfmix.swarm import Collector, Command, TruthCheck, build_record
 
 ROOT = Path(__file__).resolve().parents[1]
 K5 = ROOT / "config" / "scenarios" / "k5_huil.yaml"
@@ -135,7 +135,7 @@ def _collect_run(scn, ticks: int, *, applied=None, skip=()) -> Collector:
         for rid in range(1, n + 1):
             if (rid, k) in skip:
                 continue
-            col.data.cmd[(rid, k)] = (0.0, 0.0, 0, 0.0, None)
+            col.data.cmd[(rid, k)] = Command(0.0, 0.0, 0, 0.0, None)
     return col
 
 

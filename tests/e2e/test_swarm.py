@@ -491,30 +491,28 @@ def test_a_disabled_world_logger_imports_nothing_and_is_never_due():
 
 def test_record_from_traffic_uses_truth_at_tick_steps_and_counts_missing_commands():
     from cbfmix.scenario import load_scenario
-    from cbfmix.swarm import Collected, build_record
+    from cbfmix.swarm import Collected, Command, Telemetry, Truth, build_record
 
     scn = load_scenario(K5)
     sub, N = scn.substeps, scn.n
     d = Collected()
-    for step in range(0, 3 * sub + 1):
+    for step in range(0, 3 * sub + 1, sub):
         p = scn.start + 0.01 * step
-        d.truth[step] = (p, np.zeros(N), np.zeros((0, 2)), 0.0, 0.0) if step % sub == 0 else None
-    d.truth = {k: v for k, v in d.truth.items() if v is not None}
+        d.truth[step] = Truth(step, p, np.zeros(N), np.zeros((0, 2)), 0.0, 0.0)
     for k in range(3):
         for rid in range(1, N + 1):
             if (rid, k) == (2, 1):
                 continue  # one missing command
-            d.cmd[(rid, k)] = (0.1 * rid, 0.0, 0, 10.0 + k, 10.0 + k - 0.004)
-            d.tel[(rid, k)] = {
-                "status": 0,
-                "iterations": 5,
-                "step_us": 3000.0,
-                "u": [0.1 * rid, 0.0],
-                "u_ref": [0.2, 0.0],
-                "compute_us": 100.0,
-                "missing": [],
-                "recv": 0.0,
-            }
+            d.cmd[(rid, k)] = Command(0.1 * rid, 0.0, 0, 10.0 + k, 10.0 + k - 0.004)
+            d.tel[(rid, k)] = Telemetry(
+                status=0,
+                iterations=5,
+                step_us=3000.0,
+                u=[0.1 * rid, 0.0],
+                u_ref=[0.2, 0.0],
+                compute_us=100.0,
+                missing=[],
+            )
     rec = build_record(scn, "admm", d, ticks=10)
     assert rec.steps == 4  # truth up to step 3 * substeps: ticks 0..3
     np.testing.assert_allclose(rec.p[2], scn.start + 0.01 * 2 * sub)

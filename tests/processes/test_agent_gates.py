@@ -123,7 +123,7 @@ def test_decimated_telemetry_still_leaves_every_ticks_report_on_its_command():
     assert tel_ticks == [0, 5, 10] and cmds == 12
     assert sorted(t for _, t in col.data.tel) == list(range(12)), "a report for every tick"
     rep = col.data.tel[(2, 7)]
-    assert rep["iterations"] == 1 and rep["compute_us"] > 0 and len(rep["u_ref"]) == 2
+    assert rep.iterations == 1 and rep.compute_us > 0 and len(rep.u_ref) == 2
 
 
 def test_a_human_command_outside_the_speed_box_is_clipped_and_counted():
