@@ -20,7 +20,6 @@ import shutil
 from collections.abc import Sequence
 from typing import TextIO
 
-MIN_WIDTH = 40  # columns: narrower terminals still get the count and one name
 ERASE = "\x1b[K"  # erase to the end of the line (ECMA-48, every terminal)
 
 
@@ -38,12 +37,15 @@ def startup_line(
     up: int, total: int, waiting: Sequence[str], elapsed: float, width: int = 80
 ) -> str:
     """``cbfmix swarm [ 12.3 s]: up 14/25: waiting for agent/3, agent/9, ...`` in at most
-    ``width - 1`` characters: the names that fit, in order, then ``...`` for the rest."""
+    ``width - 1`` characters (a longer line would wrap, and ``\r`` only returns to the start
+    of its last row): the names that fit, in order, then ``...`` for the rest; at least one
+    name, cut at the width if need be."""
+    width = max(width - 1, 1)
     head = f"cbfmix swarm [{elapsed:5.1f} s]: up {up}/{total}"
     if not waiting:
-        return head[: max(width - 1, 1)]
+        return head[:width]
     head += ": waiting for "
-    room = max(width, MIN_WIDTH) - 1 - len(head)
+    room = width - len(head)
     names: list[str] = []
     for i, name in enumerate(waiting):
         rest = len(waiting) - i - 1
@@ -54,7 +56,7 @@ def startup_line(
         names.append(name)
     more = len(waiting) > len(names)
     line = head + ", ".join(names) + (", ..." if more else "")
-    return line[: max(width, MIN_WIDTH) - 1]
+    return line[:width]
 
 
 class StatusLine:
