@@ -5,6 +5,11 @@ explicitly. Nothing runs on a half-valid file: :func:`load_scenario` either retu
 :class:`Scenario` or raises :class:`ScenarioError` listing every problem as
 ``file: field.path: what is wrong``. Robots are numbered 1..N in files and records and indexed
 0..N-1 in code. Units: [m], [m/s], [rad], [Hz], [s].
+
+Validation reads each top-level section with its own parser (``_parse_robots``,
+``_parse_safety``, ...; a long one through sub-parsers), and ``_parse`` runs them in file order
+and then ``_check_across_sections``. The method options of ``control`` are checked by the
+method registry (:mod:`cbfmix.core.distributed.registry`), where their types and bounds live.
 """
 
 from __future__ import annotations
@@ -508,7 +513,102 @@ def parse_scenario(data: Any, source: str = "<scenario>") -> Scenario:
     return scn
 
 
-def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C901 - one schema
+def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:
+    """The whole document: each section by its own parser (in file order, so that the problems
+    read top to bottom), then the checks across sections. A section parser reports its own
+    problems and returns what it could read; the robot count N of ``robots.start`` is an
+    input of the sections that number robots."""
+    top = _parse_top(c, data)
+    if top is None:
+        return None
+    name = _parse_name(c, top)
+    description = _parse_description(c, top)
+    # a required section left empty (``robots:`` with nothing below) goes to its parser and is
+    # reported there, never skipped
+    robots = _parse_robots(c, top["robots"]) if "robots" in top else _RobotsSection()
+    n = robots.n
+    formation = (
+        _parse_formation(c, top["formation"], n) if "formation" in top else _FormationSection()
+    )
+    safety = _parse_safety(c, top["safety"]) if "safety" in top else None
+    human = _parse_human(c, top["human"], n) if top.get("human") is not None else None
+    extras = _parse_extra_agents(c, top.get("extra_agents"))
+    control = _parse_control(c, top["control"]) if "control" in top else _ControlSection()
+    sim = _parse_sim(c, top["sim"]) if "sim" in top else _SimSection()
+    mocap = _parse_mocap(c, top.get("mocap"), n, len(extras))
+    _check_across_sections(c, robots, formation, safety, extras, control, sim)
+
+    if c.problems:
+        return None
+    start, yaw, shape, edges = robots.start, robots.start_yaw, formation.shape, formation.edges
+    if (
+        name is None or start is None or yaw is None or shape is None or edges is None
+        or safety is None or control.control is None or sim.sim is None
+    ):  # fmt: skip
+        # defensive: every path above reports before this
+        c.err("", "invalid scenario (a section could not be read)")
+        return None
+    return Scenario(
+        name=name,
+        source=source,
+        start=_frozen(start),
+        start_yaw=_frozen(yaw),
+        shape=_frozen(shape),
+        edges=_frozen(edges, dtype=np.int64).reshape(-1, 2),
+        formation_gain=float(formation.gain),
+        safety=safety,
+        human=human,
+        extras=extras,
+        control=control.control,
+        sim=sim.sim,
+        description=description,
+        mocap=mocap,
+    )
+
+
+# --- the sections as read: what a later section or a check across sections needs, even when
+# another field of the same section is invalid (None: invalid or absent, already reported)
+
+
+@dataclass(frozen=True)
+class _RobotsSection:
+    start: np.ndarray | None = None  # (N, 2)
+    start_yaw: np.ndarray | None = None  # (N,)
+
+    @property
+    def n(self) -> int | None:
+        """The robot count, known once ``robots.start`` is valid (whatever ``start_yaw`` is)."""
+        return None if self.start is None else int(self.start.shape[0])
+
+
+@dataclass(frozen=True)
+class _FormationSection:
+    shape: np.ndarray | None = None  # (N, 2)
+    edges: np.ndarray | None = None  # (E, 2) 0-based
+    gain: float = 1.0
+
+
+@dataclass(frozen=True)
+class _ControlSection:
+    control: Control | None = None
+    rate_hz: float | None = None  # on its own: a bad method must not hide a sim rate mismatch
+
+
+@dataclass(frozen=True)
+class _SimSection:
+    sim: Sim | None = None
+    rate_hz: float | None = None  # on their own, for the checks against control.rate_hz
+    duration_s: float | None = None
+
+
+# --- top level: name, description
+
+
+REQUIRED_TOP = {"name", "robots", "formation", "safety", "control", "sim"}
+
+
+def _parse_top(c: _Checker, data: Any) -> dict | None:
+    """The document itself: a mapping of known sections with the required ones present."""
     if not isinstance(data, dict):
         empty = " (the file is empty)" if data is None else ""
         c.err(
@@ -517,198 +617,75 @@ def _parse(c: _Checker, data: Any, source: str) -> Scenario | None:  # noqa: C90
             f" control, sim; got {_kind(data)}{empty}",
         )
         return None
-    top = c.mapping(
-        data,
-        "",
-        TOP_KEYS,
-        {"name", "robots", "formation", "safety", "control", "sim"},
-    )
-    if top is None:
-        return None
+    return c.mapping(data, "", TOP_KEYS, REQUIRED_TOP)
 
+
+def _parse_name(c: _Checker, top: dict) -> str | None:
     name = top.get("name")
     if "name" in top and (not isinstance(name, str) or not name.strip()):
         c.err("name", f"must be a non-empty string, got {_kind(name)}")
+        return None
+    return name.strip() if isinstance(name, str) else None
+
+
+def _parse_description(c: _Checker, top: dict) -> str:
     description = top.get("description", "")
     if not isinstance(description, str):
         c.err("description", f"must be a string, got {_kind(description)}")
-        description = ""
+        return ""
+    return description.strip()
 
-    # robots ------------------------------------------------------------------
-    start = yaw = None
-    n = None
-    robots = top.get("robots")
-    # a required section left empty (``robots:`` with nothing below) is reported, never skipped
-    if "robots" in top and c.mapping(robots, "robots", {"start", "start_yaw"}, {"start"}):
-        if "start" in robots:
-            rs = robots["start"]
-            if isinstance(rs, (list, tuple)) and len(rs) > MAX_ROBOTS:
-                c.err("robots.start", f"has {len(rs)} robots; at most {MAX_ROBOTS} are supported")
-                rs = None
-            start = c.points(rs, "robots.start") if rs is not None else None
-            if start is not None:
-                n = start.shape[0]
-        if "start_yaw" in robots:
-            yv = robots["start_yaw"]
-            if not isinstance(yv, (list, tuple)) or (n is not None and len(yv) != n):
-                want = f"{n} angles (one per robot)" if n is not None else "angles (one per robot)"
-                c.err("robots.start_yaw", f"must be a list of {want}, got {_kind(yv)}")
-            else:
-                vals = [c.number(x, f"robots.start_yaw[{k}]") for k, x in enumerate(yv)]
-                if all(x is not None for x in vals):
-                    yaw = np.array(vals, dtype=float).reshape(-1)
-        elif n is not None:
-            yaw = np.zeros(n)
 
-    # formation ---------------------------------------------------------------
-    shape = edges = None
-    fgain = 1.0
-    form = top.get("formation")
-    if "formation" in top and c.mapping(
-        form, "formation", {"shape", "edges", "gain"}, {"shape", "edges"}
-    ):
-        if "shape" in form:
-            shape = c.points(form["shape"], "formation.shape", n)
-        if "gain" in form:
-            g = c.number(form["gain"], "formation.gain", nonneg=True)
-            fgain = g if g is not None else fgain
-        if "edges" in form:
-            edges = _parse_edges(c, form["edges"], "formation.edges", n)
+# --- robots
 
-    # safety ------------------------------------------------------------------
-    safety = None
-    if "safety" in top:
-        safety = _parse_safety(c, top["safety"], n)
 
-    # human -------------------------------------------------------------------
-    human = None
-    if "human" in top and top["human"] is not None:
-        human = _parse_human(c, top["human"], n)
-
-    # extra agents ------------------------------------------------------------
-    extras: list[ExtraAgent] = []
-    ex = top.get("extra_agents")
-    if ex is not None:
-        if not isinstance(ex, list):
-            c.err("extra_agents", f"must be a list of agents, got {_kind(ex)}")
-        else:
-            for k, e in enumerate(ex):
-                a = _parse_extra(c, e, f"extra_agents[{k}]")
-                if a is not None:
-                    extras.append(a)
-
-    # control and sim ---------------------------------------------------------
-    control = sim = None
-    control_rate: float | None = None  # kept apart so a bad method does not hide a rate mismatch
-    ctl = top.get("control")
-    if "control" in top and c.mapping(
-        ctl, "control",
-        {"rate_hz", "method", "schedule", "iterations", "tol", "rho", "certify", "options"},
-        {"rate_hz"},
-    ):  # fmt: skip
-        rate = (
-            c.number(ctl.get("rate_hz"), "control.rate_hz", positive=True, at_most=MAX_CONTROL_HZ)
-            if "rate_hz" in ctl
-            else None
-        )
-        control_rate = rate
-        method = ctl.get("method", "centralized")
-        if not isinstance(method, str) or method not in METHODS:
-            c.err("control.method", f"must be one of {', '.join(METHODS)}, got {_kind(method)}")
-            method = None
-        schedule = ctl.get("schedule")
-        if "schedule" in ctl and schedule not in SCHEDULES:
-            c.err(
-                "control.schedule", f"must be one of {', '.join(SCHEDULES)}, got {_kind(schedule)}"
-            )
-            schedule = None
-        opts = _control_options(c, ctl, method)
-        if rate is not None and method is not None:
-            if schedule == "pipelined" and "iterations" in opts:
-                c.err(
-                    "control.iterations",
-                    "is the lockstep schedule's rounds per tick; the pipelined schedule runs one"
-                    " iteration per tick (drop it, or set control.schedule: lockstep)",
-                )
-            control = Control(rate_hz=rate, method=method, options=opts, schedule=schedule)
-
-    simd = top.get("sim")
-    if "sim" in top and c.mapping(
-        simd, "sim", {"rate_hz", "duration_s", "seed", "actuator"}, {"rate_hz", "duration_s"}
-    ):
-        srate = (
-            c.number(simd.get("rate_hz"), "sim.rate_hz", positive=True, at_most=MAX_SIM_HZ)
-            if "rate_hz" in simd
-            else None
-        )
-        dur = (
-            c.number(
-                simd.get("duration_s"), "sim.duration_s", positive=True, at_most=MAX_DURATION_S
-            )
-            if "duration_s" in simd
-            else None
-        )
-        seed = 0
-        if "seed" in simd:
-            s = c.number(simd["seed"], "sim.seed", nonneg=True, integer=True, at_most=MAX_SEED)
-            seed = int(s) if s is not None else 0
-        act = Actuator()
-        if "actuator" in simd:
-            act = _parse_actuator(c, simd["actuator"]) or act
-        if srate is not None and control_rate is not None:
-            ratio = srate / control_rate
-            if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
-                c.err(
-                    "sim.rate_hz",
-                    f"must be an integer multiple of control.rate_hz ({control_rate:g}),"
-                    f" got {srate:g}",
-                )
-        if dur is not None and control_rate is not None and dur * control_rate < 1 - 1e-9:
-            c.err(
-                "sim.duration_s",
-                "must cover at least one control tick"
-                f" (1/control.rate_hz = {1 / control_rate:g} s), got {dur:g}",
-            )
-        if srate is not None and dur is not None:
-            sim = Sim(rate_hz=srate, duration_s=dur, seed=seed, actuator=act)
-
-    mocap = top.get("mocap", {})
-    if mocap is None:
-        mocap = {}
-    if not isinstance(mocap, dict):
-        c.err("mocap", f"must be a mapping, got {_kind(mocap)}")
-        mocap = {}
+def _parse_robots(c: _Checker, v: Any) -> _RobotsSection:
+    d = c.mapping(v, "robots", {"start", "start_yaw"}, {"start"})
+    if d is None:
+        return _RobotsSection()
+    start = _parse_start(c, d["start"]) if "start" in d else None
+    n = None if start is None else start.shape[0]
+    if "start_yaw" in d:
+        yaw = _parse_start_yaw(c, d["start_yaw"], n)
     else:
-        _check_mocap(c, mocap, n, len(extras))
+        yaw = None if n is None else np.zeros(n)
+    return _RobotsSection(start, yaw)
 
-    # cross-field checks --------------------------------------------------------
-    if start is not None and safety is not None:
-        _check_start(c, start, edges, safety, extras)
 
-    if c.problems:
+def _parse_start(c: _Checker, v: Any) -> np.ndarray | None:
+    if isinstance(v, (list, tuple)) and len(v) > MAX_ROBOTS:
+        c.err("robots.start", f"has {len(v)} robots; at most {MAX_ROBOTS} are supported")
         return None
-    parts = (name, start, yaw, shape, edges, safety, control, sim)
-    if any(x is None for x in parts):  # defensive: every path above reports before this
-        c.err("", "invalid scenario (a section could not be read)")
+    if v is None:
         return None
-    assert start is not None and yaw is not None and shape is not None and edges is not None
-    assert safety is not None and control is not None and sim is not None
-    return Scenario(
-        name=str(name).strip(),
-        source=source,
-        start=_frozen(start),
-        start_yaw=_frozen(yaw),
-        shape=_frozen(shape),
-        edges=_frozen(edges, dtype=np.int64).reshape(-1, 2),
-        formation_gain=float(fgain),
-        safety=safety,
-        human=human,
-        extras=tuple(extras),
-        control=control,
-        sim=sim,
-        description=description.strip(),
-        mocap=dict(mocap),
-    )
+    return c.points(v, "robots.start")
+
+
+def _parse_start_yaw(c: _Checker, v: Any, n: int | None) -> np.ndarray | None:
+    if not isinstance(v, (list, tuple)) or (n is not None and len(v) != n):
+        want = f"{n} angles (one per robot)" if n is not None else "angles (one per robot)"
+        c.err("robots.start_yaw", f"must be a list of {want}, got {_kind(v)}")
+        return None
+    vals = [c.number(x, f"robots.start_yaw[{k}]") for k, x in enumerate(v)]
+    if any(x is None for x in vals):
+        return None
+    return np.array(vals, dtype=float).reshape(-1)
+
+
+# --- formation
+
+
+def _parse_formation(c: _Checker, v: Any, n: int | None) -> _FormationSection:
+    d = c.mapping(v, "formation", {"shape", "edges", "gain"}, {"shape", "edges"})
+    if d is None:
+        return _FormationSection()
+    shape = c.points(d["shape"], "formation.shape", n) if "shape" in d else None
+    gain = 1.0
+    if "gain" in d:
+        g = c.number(d["gain"], "formation.gain", nonneg=True)
+        gain = g if g is not None else gain
+    edges = _parse_edges(c, d["edges"], "formation.edges", n) if "edges" in d else None
+    return _FormationSection(shape, edges, gain)
 
 
 def _parse_edges(c: _Checker, v: Any, path: str, n: int | None) -> np.ndarray | None:
@@ -754,6 +731,63 @@ def _parse_edges(c: _Checker, v: Any, path: str, n: int | None) -> np.ndarray | 
     return np.array(sorted(out), dtype=np.int64).reshape(-1, 2)
 
 
+# --- safety
+
+
+SAFETY_KEYS = {
+    "alpha", "communication", "collision", "arena", "wedge", "obstacles", "max_speed",
+    "tolerance", "margin", "sampled_data",
+}  # fmt: skip
+
+
+def _parse_safety(c: _Checker, v: Any) -> Safety | None:
+    """``safety``: every constraint family by its sub-parser; ``None`` when anything in the
+    section is invalid (every problem reported)."""
+    d = c.mapping(v, "safety", SAFETY_KEYS, {"alpha"})
+    if d is None:
+        return None
+    n_before = len(c.problems)
+    alpha = c.number(d["alpha"], "safety.alpha", positive=True) if "alpha" in d else None
+    cm = None
+    if d.get("communication") is not None:
+        cm = _parse_communication(c, d["communication"])
+    oa, pairs = None, "edges"
+    if d.get("collision") is not None:
+        oa, pairs = _parse_collision(c, d["collision"])
+    if cm is not None and oa is not None and cm <= oa:
+        c.err(
+            "safety.communication.radius",
+            f"must be strictly above the collision radius ({oa}), got {cm}",
+        )
+    arena = _parse_arena(c, d["arena"]) if d.get("arena") is not None else None
+    wedge = _parse_wedge(c, d["wedge"]) if d.get("wedge") is not None else None
+    obstacles = _parse_obstacles(c, d["obstacles"]) if d.get("obstacles") is not None else ()
+    max_speed = None
+    if d.get("max_speed") is not None:
+        max_speed = c.number(d["max_speed"], "safety.max_speed", positive=True)
+    margin = 0.0
+    if "margin" in d:
+        m = c.number(d["margin"], "safety.margin", nonneg=True)
+        margin = m if m is not None else margin
+    sampled = _parse_sampled_data(c, d["sampled_data"]) if "sampled_data" in d else "exact"
+    tol = _parse_tolerance(c, d, _barrier_scales(oa, cm, obstacles, arena, wedge))
+    if alpha is None or len(c.problems) > n_before:
+        return None
+    return Safety(
+        alpha=alpha,
+        cm_radius=cm,
+        oa_radius=oa,
+        oa_pairs=pairs,
+        arena=arena,
+        wedge=wedge,
+        obstacles=obstacles,
+        max_speed=max_speed,
+        tolerance=tol,
+        margin=margin,
+        sampled_data=sampled,
+    )
+
+
 def _radius_section(c: _Checker, v: Any, path: str, extra_keys: set[str]) -> dict | None:
     d = c.mapping(v, path, {"radius"} | extra_keys, {"radius"})
     if d is None or "radius" not in d:
@@ -764,123 +798,88 @@ def _radius_section(c: _Checker, v: Any, path: str, extra_keys: set[str]) -> dic
     return {**d, "radius": r}
 
 
-def _control_options(c: _Checker, ctl: dict, method: str | None) -> dict:
-    """``control``'s method parameters (``iterations``, ``tol``, ``rho``, ``certify`` and the
-    ``options`` mapping), typed and bounded by the method registry: for a distributed
-    ``control.method`` its own options, for ``centralized`` any distributed method's (they
-    apply to whichever method a run selects)."""
-    opts: dict = {}
-    given: list[tuple[str, str, Any]] = [
-        (k, f"control.{k}", ctl[k]) for k in ("iterations", "tol", "rho", "certify") if k in ctl
-    ]
-    if "options" in ctl:
-        if not isinstance(ctl["options"], dict):
-            c.err("control.options", f"must be a mapping, got {_kind(ctl['options'])}")
-        else:
-            given += [(k, f"control.options.{k}", v) for k, v in ctl["options"].items()]
-    target = method if method in registry.METHODS else None
-    for key, path, value in given:
-        try:
-            if key in ("iterations", "tol"):
-                k_, t_ = registry.lockstep_rounds(
-                    value if key == "iterations" else None, value if key == "tol" else None
-                )
-                opts[key] = k_ if key == "iterations" else t_
-            else:
-                opts.update(registry.check_options(target, {key: value}))
-        except registry.OptionError as exc:
-            c.err(path if exc.name == key else f"control.options.{exc.name}", exc.message)
-    return opts
+def _parse_communication(c: _Checker, v: Any) -> float | None:
+    """``safety.communication``: its radius [m]."""
+    s = _radius_section(c, v, "safety.communication", set())
+    return s["radius"] if s else None
 
 
-def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
-    allowed = {
-        "alpha", "communication", "collision", "arena", "wedge", "obstacles", "max_speed",
-        "tolerance", "margin", "sampled_data",
-    }  # fmt: skip
-    d = c.mapping(v, "safety", allowed, {"alpha"})
-    if d is None:
-        return None
-    n_before = len(c.problems)
-    alpha = c.number(d["alpha"], "safety.alpha", positive=True) if "alpha" in d else None
-    cm = oa = None
+def _parse_collision(c: _Checker, v: Any) -> tuple[float | None, str]:
+    """``safety.collision``: its radius [m] (None if invalid) and the pairs it covers."""
+    s = _radius_section(c, v, "safety.collision", {"pairs"})
+    oa = s["radius"] if s else None
     pairs = "edges"
-    if d.get("communication") is not None:
-        s = _radius_section(c, d["communication"], "safety.communication", set())
-        cm = s["radius"] if s else None
-    if d.get("collision") is not None:
-        s = _radius_section(c, d["collision"], "safety.collision", {"pairs"})
-        if s:
-            oa = s["radius"]
-        col = d["collision"]
-        if isinstance(col, dict) and "pairs" in col:
-            pairs = col["pairs"]
-            if not isinstance(pairs, str) or pairs not in ("edges", "all"):
-                c.err("safety.collision.pairs", f"must be 'edges' or 'all', got {_kind(pairs)}")
-                pairs = "edges"
-    if cm is not None and oa is not None and cm <= oa:
-        c.err(
-            "safety.communication.radius",
-            f"must be strictly above the collision radius ({oa}), got {cm}",
-        )
-    arena = None
-    if d.get("arena") is not None:
-        a = c.mapping(d["arena"], "safety.arena", {"x", "y"}, {"x", "y"})
-        if a is not None and "x" in a and "y" in a:
-            xs = c.vector(a["x"], "safety.arena.x")
-            ys = c.vector(a["y"], "safety.arena.y")
-            for nm, lim in (("x", xs), ("y", ys)):
-                if lim is not None and lim[0] >= lim[1]:
-                    c.err(f"safety.arena.{nm}", f"min must be below max, got [{lim[0]}, {lim[1]}]")
-            if xs is not None and ys is not None and xs[0] < xs[1] and ys[0] < ys[1]:
-                arena = Arena(float(xs[0]), float(xs[1]), float(ys[0]), float(ys[1]))
-    wedge = None
-    if d.get("wedge") is not None:
-        w = c.mapping(d["wedge"], "safety.wedge", {"slope", "offset"}, {"slope", "offset"})
-        if w is not None and "slope" in w and "offset" in w:
-            k = c.number(w["slope"], "safety.wedge.slope")
-            off = c.number(w["offset"], "safety.wedge.offset", positive=True)
-            if k is not None and off is not None:
-                wedge = Wedge(k, off)
-    obstacles: list[Obstacle] = []
-    if d.get("obstacles") is not None:
-        if not isinstance(d["obstacles"], list):
-            c.err(
-                "safety.obstacles",
-                f"must be a list of {{center, radius}}, got {_kind(d['obstacles'])}",
-            )
+    if isinstance(v, dict) and "pairs" in v:
+        if isinstance(v["pairs"], str) and v["pairs"] in ("edges", "all"):
+            pairs = v["pairs"]
         else:
-            for k, o in enumerate(d["obstacles"]):
-                p = f"safety.obstacles[{k}]"
-                s = _radius_section(c, o, p, {"center"})
-                if not isinstance(o, dict):
-                    continue
-                if "center" not in o:
-                    c.err(f"{p}.center", "is required")
-                    continue
-                cen = c.vector(o["center"], f"{p}.center")
-                if cen is not None and s is not None:
-                    obstacles.append(Obstacle(_frozen(cen), s["radius"]))
-    max_speed = None
-    if d.get("max_speed") is not None:
-        max_speed = c.number(d["max_speed"], "safety.max_speed", positive=True)
-    tol = 0.01
-    if "tolerance" in d:
-        t = c.number(d["tolerance"], "safety.tolerance", nonneg=True)
-        tol = t if t is not None else tol
-    margin = 0.0
-    if "margin" in d:
-        m = c.number(d["margin"], "safety.margin", nonneg=True)
-        margin = m if m is not None else margin
-    sampled = "exact"
-    if "sampled_data" in d:
-        sd = d["sampled_data"]
-        if sd is False:  # YAML 1.1 reads a bare `off` as the boolean false
-            sd = "off"
-        if isinstance(sd, str) and sd in SAMPLED_DATA:
-            sampled = sd
-        else:
-            c.err("safety.sampled_data", f"must be 'exact' or 'off', got {_kind(sd)}")
+            c.err("safety.collision.pairs", f"must be 'edges' or 'all', got {_kind(v['pairs'])}")
+    return oa, pairs
+
+
+def _parse_arena(c: _Checker, v: Any) -> Arena | None:
+    a = c.mapping(v, "safety.arena", {"x", "y"}, {"x", "y"})
+    if a is None or "x" not in a or "y" not in a:
+        return None
+    xs = c.vector(a["x"], "safety.arena.x")
+    ys = c.vector(a["y"], "safety.arena.y")
+    for nm, lim in (("x", xs), ("y", ys)):
+        if lim is not None and lim[0] >= lim[1]:
+            c.err(f"safety.arena.{nm}", f"min must be below max, got [{lim[0]}, {lim[1]}]")
+    if xs is None or ys is None or xs[0] >= xs[1] or ys[0] >= ys[1]:
+        return None
+    return Arena(float(xs[0]), float(xs[1]), float(ys[0]), float(ys[1]))
+
+
+def _parse_wedge(c: _Checker, v: Any) -> Wedge | None:
+    w = c.mapping(v, "safety.wedge", {"slope", "offset"}, {"slope", "offset"})
+    if w is None or "slope" not in w or "offset" not in w:
+        return None
+    k = c.number(w["slope"], "safety.wedge.slope")
+    off = c.number(w["offset"], "safety.wedge.offset", positive=True)
+    if k is None or off is None:
+        return None
+    return Wedge(k, off)
+
+
+def _parse_obstacles(c: _Checker, v: Any) -> tuple[Obstacle, ...]:
+    if not isinstance(v, list):
+        c.err("safety.obstacles", f"must be a list of {{center, radius}}, got {_kind(v)}")
+        return ()
+    obstacles = (_parse_obstacle(c, o, f"safety.obstacles[{k}]") for k, o in enumerate(v))
+    return tuple(o for o in obstacles if o is not None)
+
+
+def _parse_obstacle(c: _Checker, v: Any, path: str) -> Obstacle | None:
+    s = _radius_section(c, v, path, {"center"})
+    if not isinstance(v, dict):
+        return None
+    if "center" not in v:
+        c.err(f"{path}.center", "is required")
+        return None
+    cen = c.vector(v["center"], f"{path}.center")
+    if cen is None or s is None:
+        return None
+    return Obstacle(_frozen(cen), s["radius"])
+
+
+def _parse_sampled_data(c: _Checker, v: Any) -> str:
+    if v is False:  # YAML 1.1 reads a bare `off` as the boolean false
+        v = "off"
+    if isinstance(v, str) and v in SAMPLED_DATA:
+        return v
+    c.err("safety.sampled_data", f"must be 'exact' or 'off', got {_kind(v)}")
+    return "exact"
+
+
+def _barrier_scales(
+    oa: float | None,
+    cm: float | None,
+    obstacles: tuple[Obstacle, ...],
+    arena: Arena | None,
+    wedge: Wedge | None,
+) -> list[tuple[float, str]]:
+    """Each barrier's natural size in its h units, with what it is (for the tolerance bound)."""
     scales = [(r * r, f"{name} radius^2") for r, name in ((oa, "collision"), (cm, "communication"))
               if r is not None]  # fmt: skip
     scales += [(o.radius * o.radius, "obstacle radius^2") for o in obstacles]
@@ -889,35 +888,38 @@ def _parse_safety(c: _Checker, v: Any, n: int | None) -> Safety | None:
         scales.append((half, "arena half-width"))
     if wedge is not None:
         scales.append((wedge.offset, "wedge offset"))
+    return scales
+
+
+def _parse_tolerance(c: _Checker, d: dict, scales: list[tuple[float, str]]) -> float:
+    """``safety.tolerance`` (``d`` is the safety section): at most TOLERANCE_SHARE x the
+    smallest barrier scale, so that it cannot hide a violation; the default is cut to that."""
+    tol = 0.01
+    if "tolerance" in d:
+        t = c.number(d["tolerance"], "safety.tolerance", nonneg=True)
+        tol = t if t is not None else tol
     if scales:
         scale, what = min(scales)
         if "tolerance" not in d:  # the default, never more than the bound allows
             tol = min(tol, TOLERANCE_SHARE * scale)
-        elif tol is not None and tol > TOLERANCE_SHARE * scale:
+        elif tol > TOLERANCE_SHARE * scale:
             c.err(
                 "safety.tolerance",
                 f"must be at most {TOLERANCE_SHARE:g} x the smallest barrier scale ({what} ="
                 f" {scale:g}), so that it cannot hide a violation; got {tol:g}",
             )
-    if alpha is None or len(c.problems) > n_before:
-        return None
-    return Safety(
-        alpha=alpha,
-        cm_radius=cm,
-        oa_radius=oa,
-        oa_pairs=pairs,
-        arena=arena,
-        wedge=wedge,
-        obstacles=tuple(obstacles),
-        max_speed=max_speed,
-        tolerance=tol,
-        margin=margin,
-        sampled_data=sampled,
-    )
+    return tol
+
+
+# --- human
+
+
+HUMAN_KEYS = {"robot", "gain", "nominal_gain", "priority", "input"}
+KEYBOARD_KEYS = {"forward", "backward", "lateral", "hold_s", "rate_hz"}
 
 
 def _parse_human(c: _Checker, v: Any, n: int | None) -> Human | None:
-    d = c.mapping(v, "human", {"robot", "gain", "nominal_gain", "priority", "input"}, {"robot"})
+    d = c.mapping(v, "human", HUMAN_KEYS, {"robot"})
     if d is None or "robot" not in d:
         return None
     n_before = len(c.problems)
@@ -927,32 +929,40 @@ def _parse_human(c: _Checker, v: Any, n: int | None) -> Human | None:
     gain = c.number(d.get("gain", 1.0), "human.gain")
     ngain = c.number(d.get("nominal_gain", 1.0), "human.nominal_gain")
     prio = c.number(d.get("priority", 1.0), "human.priority", positive=True)
-    script = VelocityScript.empty()
-    keyboard = None
-    inp = d.get("input")
-    gamepad = None
-    if inp is not None and c.mapping(inp, "human.input", {"script", "keyboard", "gamepad"}):
-        if "gamepad" in inp:
-            gamepad = _parse_gamepad(c, inp["gamepad"], "human.input.gamepad")
-        if "script" in inp:
-            script = c.script(inp["script"], "human.input.script") or script
-        if "keyboard" in inp:
-            kb = c.mapping(
-                inp["keyboard"],
-                "human.input.keyboard",
-                {"forward", "backward", "lateral", "hold_s", "rate_hz"},
-            )
-            if kb is not None:
-                vals = {
-                    k: c.number(kb[k], f"human.input.keyboard.{k}", positive=True)
-                    for k in kb
-                    if k in {"forward", "backward", "lateral", "hold_s", "rate_hz"}
-                }
-                if all(x is not None for x in vals.values()):
-                    keyboard = Keyboard(**vals)
+    script, keyboard, gamepad = _parse_human_input(c, d.get("input"))
     if len(c.problems) > n_before or robot is None:
         return None
     return Human(int(robot) - 1, gain, ngain, prio, script, keyboard, gamepad)
+
+
+def _parse_human_input(
+    c: _Checker, v: Any
+) -> tuple[VelocityScript, Keyboard | None, Gamepad | None]:
+    """``human.input``: the script (empty when none), the keyboard and the gamepad, if given."""
+    script, keyboard, gamepad = VelocityScript.empty(), None, None
+    if v is None or c.mapping(v, "human.input", {"script", "keyboard", "gamepad"}) is None:
+        return script, keyboard, gamepad
+    if "gamepad" in v:
+        gamepad = _parse_gamepad(c, v["gamepad"], "human.input.gamepad")
+    if "script" in v:
+        script = c.script(v["script"], "human.input.script") or script
+    if "keyboard" in v:
+        keyboard = _parse_keyboard(c, v["keyboard"])
+    return script, keyboard, gamepad
+
+
+def _parse_keyboard(c: _Checker, v: Any) -> Keyboard | None:
+    kb = c.mapping(v, "human.input.keyboard", KEYBOARD_KEYS)
+    if kb is None:
+        return None
+    vals = {
+        k: c.number(kb[k], f"human.input.keyboard.{k}", positive=True)
+        for k in kb
+        if k in KEYBOARD_KEYS
+    }
+    if any(x is None for x in vals.values()):
+        return None
+    return Keyboard(**vals)
 
 
 def _parse_gamepad(c: _Checker, v: Any, path: str) -> Gamepad | None:
@@ -1000,6 +1010,20 @@ def _parse_gamepad(c: _Checker, v: Any, path: str) -> Gamepad | None:
     return Gamepad(device=dev.strip(), **out)
 
 
+# --- extra agents
+
+
+def _parse_extra_agents(c: _Checker, v: Any) -> tuple[ExtraAgent, ...]:
+    """``extra_agents``: the valid agents (each invalid one is reported)."""
+    if v is None:
+        return ()
+    if not isinstance(v, list):
+        c.err("extra_agents", f"must be a list of agents, got {_kind(v)}")
+        return ()
+    agents = (_parse_extra(c, e, f"extra_agents[{k}]") for k, e in enumerate(v))
+    return tuple(a for a in agents if a is not None)
+
+
 def _parse_extra(c: _Checker, v: Any, path: str) -> ExtraAgent | None:
     d = c.mapping(
         v, path, {"start", "radius", "max_speed", "script"}, {"start", "radius", "max_speed"}
@@ -1026,6 +1050,97 @@ def _parse_extra(c: _Checker, v: Any, path: str) -> ExtraAgent | None:
     return ExtraAgent(_frozen(start), r, _frozen(ms), script)
 
 
+# --- control
+
+
+CONTROL_KEYS = {"rate_hz", "method", "schedule", "iterations", "tol", "rho", "certify", "options"}
+
+
+def _parse_control(c: _Checker, v: Any) -> _ControlSection:
+    d = c.mapping(v, "control", CONTROL_KEYS, {"rate_hz"})
+    if d is None:
+        return _ControlSection()
+    rate = (
+        c.number(d.get("rate_hz"), "control.rate_hz", positive=True, at_most=MAX_CONTROL_HZ)
+        if "rate_hz" in d
+        else None
+    )
+    method = d.get("method", "centralized")
+    if not isinstance(method, str) or method not in METHODS:
+        c.err("control.method", f"must be one of {', '.join(METHODS)}, got {_kind(method)}")
+        method = None
+    schedule = d.get("schedule")
+    if "schedule" in d and schedule not in SCHEDULES:
+        c.err("control.schedule", f"must be one of {', '.join(SCHEDULES)}, got {_kind(schedule)}")
+        schedule = None
+    opts = _control_options(c, d, method)
+    if rate is None or method is None:
+        return _ControlSection(rate_hz=rate)
+    if schedule == "pipelined" and "iterations" in opts:
+        c.err(
+            "control.iterations",
+            "is the lockstep schedule's rounds per tick; the pipelined schedule runs one"
+            " iteration per tick (drop it, or set control.schedule: lockstep)",
+        )
+    control = Control(rate_hz=rate, method=method, options=opts, schedule=schedule)
+    return _ControlSection(control, rate)
+
+
+def _control_options(c: _Checker, ctl: dict, method: str | None) -> dict:
+    """``control``'s method parameters (``iterations``, ``tol``, ``rho``, ``certify`` and the
+    ``options`` mapping), each checked by the method registry
+    (:func:`cbfmix.core.distributed.registry.check_option`, where every option's type and
+    bounds live): for a distributed ``control.method`` its own options, for ``centralized``
+    any distributed method's (they apply to whichever method a run selects)."""
+    opts: dict = {}
+    given: list[tuple[str, str, Any]] = [
+        (k, f"control.{k}", ctl[k]) for k in ("iterations", "tol", "rho", "certify") if k in ctl
+    ]
+    if "options" in ctl:
+        if not isinstance(ctl["options"], dict):
+            c.err("control.options", f"must be a mapping, got {_kind(ctl['options'])}")
+        else:
+            given += [(k, f"control.options.{k}", v) for k, v in ctl["options"].items()]
+    target = method if method in registry.METHODS else None
+    for key, path, value in given:
+        try:
+            opts[key] = registry.check_option(target, key, value)
+        except registry.OptionError as exc:
+            c.err(path if exc.name == key else f"control.options.{exc.name}", exc.message)
+    return opts
+
+
+# --- sim
+
+
+def _parse_sim(c: _Checker, v: Any) -> _SimSection:
+    d = c.mapping(
+        v, "sim", {"rate_hz", "duration_s", "seed", "actuator"}, {"rate_hz", "duration_s"}
+    )
+    if d is None:
+        return _SimSection()
+    rate = (
+        c.number(d.get("rate_hz"), "sim.rate_hz", positive=True, at_most=MAX_SIM_HZ)
+        if "rate_hz" in d
+        else None
+    )
+    dur = (
+        c.number(d.get("duration_s"), "sim.duration_s", positive=True, at_most=MAX_DURATION_S)
+        if "duration_s" in d
+        else None
+    )
+    seed = 0
+    if "seed" in d:
+        s = c.number(d["seed"], "sim.seed", nonneg=True, integer=True, at_most=MAX_SEED)
+        seed = int(s) if s is not None else 0
+    act = Actuator()
+    if "actuator" in d:
+        act = _parse_actuator(c, d["actuator"]) or act
+    if rate is None or dur is None:
+        return _SimSection(rate_hz=rate, duration_s=dur)
+    return _SimSection(Sim(rate_hz=rate, duration_s=dur, seed=seed, actuator=act), rate, dur)
+
+
 def _parse_actuator(c: _Checker, v: Any) -> Actuator | None:
     d = c.mapping(v, "sim.actuator", {"accel_limit", "noise_std"})
     if d is None:
@@ -1039,8 +1154,23 @@ def _parse_actuator(c: _Checker, v: Any) -> Actuator | None:
     return Actuator(acc, noise or 0.0)
 
 
+# --- mocap
+
+
 MOCAP_SOURCES = ("sim", "qualisys", "ros2")
 QUALISYS_KEYS = {"host", "port", "version", "bodies", "extras", "timeout_s"}
+
+
+def _parse_mocap(c: _Checker, v: Any, n: int | None, m: int) -> dict:
+    """``mocap`` (checked, kept as a plain mapping: ``cbfmix mocap`` reads it); ``m`` is the
+    number of extra agents."""
+    if v is None:
+        return {}
+    if not isinstance(v, dict):
+        c.err("mocap", f"must be a mapping, got {_kind(v)}")
+        return {}
+    _check_mocap(c, v, n, m)
+    return dict(v)
 
 
 def _check_mocap(c: _Checker, d: dict, n: int | None, m: int) -> None:
@@ -1142,12 +1272,55 @@ def _check_ros2_poses(c: _Checker, v: Any, path: str, n: int | None, m: int) -> 
                     )
 
 
+# --- across sections
+
+
+def _check_across_sections(
+    c: _Checker,
+    robots: _RobotsSection,
+    formation: _FormationSection,
+    safety: Safety | None,
+    extras: tuple[ExtraAgent, ...],
+    control: _ControlSection,
+    sim: _SimSection,
+) -> None:
+    """The checks that need more than one section, on what each section could read: the sim
+    rate and duration against the control rate, and the start positions against the
+    barriers. (Counts against N, ``robots.start``'s length, are made by the section parsers
+    that number robots: formation, human, mocap.)"""
+    _check_timing(c, control.rate_hz, sim.rate_hz, sim.duration_s)
+    if robots.start is not None and safety is not None:
+        _check_start(c, robots.start, formation.edges, safety, extras)
+
+
+def _check_timing(
+    c: _Checker, control_rate: float | None, sim_rate: float | None, duration: float | None
+) -> None:
+    """The plant steps a whole number of times per control tick; a run has at least one."""
+    if control_rate is None:
+        return
+    if sim_rate is not None:
+        ratio = sim_rate / control_rate
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            c.err(
+                "sim.rate_hz",
+                f"must be an integer multiple of control.rate_hz ({control_rate:g}),"
+                f" got {sim_rate:g}",
+            )
+    if duration is not None and duration * control_rate < 1 - 1e-9:
+        c.err(
+            "sim.duration_s",
+            "must cover at least one control tick"
+            f" (1/control.rate_hz = {1 / control_rate:g} s), got {duration:g}",
+        )
+
+
 def _check_start(
     c: _Checker,
     start: np.ndarray,
     edges: np.ndarray | None,
     safety: Safety,
-    extras: list[ExtraAgent],
+    extras: tuple[ExtraAgent, ...],
 ) -> None:
     """Start positions where a barrier row would have no gradient (same spot: < SAME_SPOT_M)."""
     if safety.oa_radius is not None:

@@ -299,6 +299,17 @@ def lockstep_rounds(iterations: Any, tol: Any) -> tuple[int | None, float | None
     return k, t
 
 
+def check_option(method: str | None, name: Any, value: Any) -> Any:
+    """One option as a scenario's ``control`` section gives it, checked: the lockstep rounds
+    (``iterations``, ``tol``: any method) or one of ``method``'s options (None: of any
+    distributed method). Returns the checked value; raises :class:`OptionError`."""
+    if name == "iterations":
+        return lockstep_rounds(value, None)[0]
+    if name == "tol":
+        return lockstep_rounds(None, value)[1]
+    return check_options(method, {name: value})[name]
+
+
 # --- the tick plan ------------------------------------------------------------------------
 
 
