@@ -92,6 +92,23 @@ def test_lockstep_rounds_are_bounded(k):
         registry.lockstep_rounds(k, None)
 
 
+def test_one_option_is_checked_by_the_same_rules_as_resolve_uses():
+    """registry.check_option (what the scenario's control section calls, one option at a time)
+    gives the rounds to lockstep_rounds and everything else to check_options."""
+    assert registry.check_option("admm", "iterations", 7) == 7
+    assert registry.check_option(None, "tol", 1e-3) == 1e-3
+    assert registry.check_option("admm", "rho", 3) == 3.0
+    assert registry.check_option(None, "laplacian", "plain") == "plain"  # any method's
+    for method, name, value, match in [
+        ("admm", "iterations", 0, "iterations: must be >= 1"),
+        ("dual", "tol", -1.0, "tol: must be > 0"),
+        ("half", "rho", 2.0, "rho: is not an option of method 'half'"),
+        (None, "junk", 1, "junk: is not an option of any distributed method"),
+    ]:
+        with pytest.raises(registry.OptionError, match=match):
+            registry.check_option(method, name, value)
+
+
 def test_the_schedule_rule():
     assert registry.resolve("admm").schedule == "pipelined"
     assert registry.resolve("admm", iterations=5).schedule == "lockstep"
