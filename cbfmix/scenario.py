@@ -656,8 +656,6 @@ def _parse_start(c: _Checker, v: Any) -> np.ndarray | None:
     if isinstance(v, (list, tuple)) and len(v) > MAX_ROBOTS:
         c.err("robots.start", f"has {len(v)} robots; at most {MAX_ROBOTS} are supported")
         return None
-    if v is None:
-        return None
     return c.points(v, "robots.start")
 
 

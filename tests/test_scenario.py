@@ -309,6 +309,12 @@ CATALOGUE: list[tuple[str, Callable[[dict], None], str, str]] = [
         "list of 2",
     ),
     ("human-string", set_("human", "robot 5"), "human", MAPPING),
+    (
+        "start-null",
+        set_("robots.start", None),
+        "robots.start",
+        "list of [x, y] points, got nothing",
+    ),
     ("sim-seed-fraction", set_("sim.seed", 1.5), "sim.seed", INTEGER),
     ("sim-seed-negative", set_("sim.seed", -1), "sim.seed", NONNEG),
     ("certify-string", set_("control.certify", "yes"), "control.certify", "true or false"),
