@@ -8,52 +8,31 @@ With ``record_dir`` the record is written as the run goes (:class:`cbfmix.record
 the ticks so far flushed to an append-only journal at least every
 :data:`cbfmix.record.FLUSH_INTERVAL_S` of wall time, with the verdict so far), and the usual
 trace.npz / summary.json at the end; a killed run leaves a partial record.
+
+The controller is any :class:`cbfmix.controller.TeamController`; by default the one
+:func:`cbfmix.team.make_controller` builds for the method. ``TickOutput``,
+``CentralizedController`` and ``make_controller`` are importable from here as before.
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
-from cbfmix.core.centralized import CentralizedFilter
+from cbfmix.controller import CentralizedController, TeamController, TickOutput
 from cbfmix.core.mixer import Mixer
 from cbfmix.core.rows import RowBuilder
 from cbfmix.record import Record, RecordWriter
 from cbfmix.scenario import Scenario
 from cbfmix.sim.plant import Plant
+from cbfmix.team import make_controller
 
-
-@dataclass
-class TickOutput:
-    u: np.ndarray  # (N, 2) applied command
-    status: np.ndarray  # (N,)
-    solve_time_s: float
-    extras: dict = field(default_factory=dict)  # per-method metrics (iterations, messages...)
-
-
-class CentralizedController:
-    """The reference method: one QP over the whole team."""
-
-    name = "centralized"
-
-    def __init__(self, scenario: Scenario, **_: object):
-        self.filter = CentralizedFilter(scenario)
-
-    def tick(self, k: int, t: float, p, extra_p, u_human, u_ref) -> TickOutput:
-        res = self.filter.step(p, extra_p, u_ref)
-        return TickOutput(res.u, res.status, res.solve_time_s, {"qp_iterations": res.iterations})
-
-
-def make_controller(scenario: Scenario, method: str, **options: object):
-    """The team controller for ``method``: centralized, or per-robot solvers over a bus."""
-    if method == "centralized":
-        return CentralizedController(scenario)
-    from cbfmix.team import DistributedController
-
-    return DistributedController(scenario, method, **options)
+__all__ = [
+    "RECORDED_SERIES", "CentralizedController", "TickOutput", "geometry", "make_controller",
+    "simulate",
+]  # fmt: skip
 
 
 def geometry(scenario: Scenario) -> dict:
@@ -81,7 +60,7 @@ def simulate(
     duration: float | None = None,
     seed: int | None = None,
     progress: bool | None = None,
-    controller: object | None = None,
+    controller: TeamController | None = None,
     record_dir: str | None = None,
     **options: object,
 ) -> Record:

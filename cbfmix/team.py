@@ -3,7 +3,9 @@
 This is how ``cbfmix simulate --method half|consensus|dual|admm`` works: every robot gets its
 own solver built from its own :class:`RobotView`, observations are cut per robot (own pose,
 neighbour poses, the human command for the human robot, extra agents), and messages go
-through :class:`~cbfmix.bus.InMemoryBus` round by round.
+through :class:`~cbfmix.bus.InMemoryBus` round by round. :func:`make_controller` is the one
+factory of a run's team controller: this one, or the centralized reference
+(:class:`cbfmix.controller.CentralizedController`).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import time
 import numpy as np
 
 from cbfmix.bus import InMemoryBus
+from cbfmix.controller import CentralizedController, TeamController, TickOutput
 from cbfmix.core.centralized import CentralizedFilter
 from cbfmix.core.distributed import registry
 from cbfmix.core.distributed.registry import TickPlan
@@ -49,6 +52,13 @@ def resolve_schedule(
 ) -> str:
     """The schedule :func:`plan_for` picks (the rule is in ``registry.resolve``)."""
     return plan_for(scenario, method, schedule=requested, iterations=iterations).schedule
+
+
+def make_controller(scenario: Scenario, method: str, **options: object) -> TeamController:
+    """The team controller for ``method``: centralized, or per-robot solvers over a bus."""
+    if method == "centralized":
+        return CentralizedController(scenario)
+    return DistributedController(scenario, method, **options)
 
 
 class DistributedController:
@@ -112,8 +122,6 @@ class DistributedController:
     def _tick_pipelined(self, k: int, t: float, p, extra_p, u_human, u_ref):
         """One call per robot: this tick's command from the messages of earlier ticks; what it
         sends goes through the bus (drop, delay: one tick later) to the next tick."""
-        from cbfmix.simulate import TickOutput
-
         n = self.scenario.n
         self.bus.new_tick()
         obs = self.observations(k, t, p, extra_p, u_human)
@@ -146,8 +154,6 @@ class DistributedController:
         return u, status, float(compute.max()) if len(res) else 0.0, extras
 
     def _tick_lockstep(self, k: int, t: float, p, extra_p, u_human, u_ref):
-        from cbfmix.simulate import TickOutput
-
         n = self.scenario.n
         bus = self.bus
         bus.new_tick()

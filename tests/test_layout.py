@@ -101,3 +101,49 @@ def test_no_file_cites_a_team_document_the_repository_lacks():
         text = (root / rel).read_text(errors="replace")
         hits += [f"{rel}: {m.group(0)}" for m in bad.finditer(text)]
     assert not hits, hits
+
+
+TEAM_WITHOUT_SIMULATE = """
+import sys
+
+import cbfmix.team as team
+from cbfmix.scenario import parse_scenario
+
+scn = parse_scenario({
+    "name": "t", "robots": {"start": [[0, 0], [1, 0]]},
+    "formation": {"shape": [[0, 0], [1, 0]], "edges": [[1, 2]]},
+    "safety": {"alpha": 1.0, "collision": {"radius": 0.5}},
+    "control": {"rate_hz": 10}, "sim": {"rate_hz": 10, "duration_s": 1},
+})
+for schedule in ("pipelined", "lockstep"):
+    ctl = team.make_controller(scn, "half", schedule=schedule)
+    out = ctl.tick(0, 0.0, scn.start.copy(), None, None, scn.start * 0)
+    assert out.u.shape == (2, 2), out.u
+assert type(team.make_controller(scn, "centralized")).__name__ == "CentralizedController"
+loaded = sorted(m for m in ("cbfmix.simulate", "cbfmix.team") if m in sys.modules)
+print(loaded)
+sys.exit(0 if loaded == ["cbfmix.team"] else 1)
+"""
+
+SIMULATE_WITH_TEAM = """
+import sys
+
+import cbfmix.controller as c
+import cbfmix.simulate as s
+
+assert "cbfmix.team" in sys.modules
+assert s.TickOutput is c.TickOutput and s.CentralizedController is c.CentralizedController
+assert s.make_controller is sys.modules["cbfmix.team"].make_controller
+"""
+
+
+def test_the_team_does_not_import_the_simulation():
+    """cbfmix.team (the in-process distributed team) and cbfmix.simulate (the closed loop that
+    runs a team) do not import each other in a loop: importing the team and running its ticks
+    on both schedules leaves cbfmix.simulate unimported; the simulation imports the team and
+    still offers the names it had (TickOutput, CentralizedController, make_controller)."""
+    for code in (TEAM_WITHOUT_SIMULATE, SIMULATE_WITH_TEAM):
+        r = subprocess.run(
+            [sys.executable, "-c", code], capture_output=True, text=True, timeout=120
+        )
+        assert r.returncode == 0, r.stdout + r.stderr
