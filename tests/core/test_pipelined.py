@@ -221,3 +221,32 @@ def test_every_shipped_scenario_runs_violation_free_on_the_pipelined_schedule(pa
     """Every failure that is known is listed (strict: the test fails the day it passes)."""
     rec = simulate(load_scenario(path), method=method, schedule="pipelined", progress=False)
     assert rec.verdict().violations == 0
+
+
+def test_a_row_far_outside_is_the_cheapest_to_fall_short_of():
+    """The relaxation's price per row: highest at the boundary (either side), lowest far away
+    on either side; a row still being pulled in from h = -86 is cheaper to slow down than a
+    counted one at h = 0.21 (the tree's case below)."""
+    from cbfmix.core.distributed.edge import H_PRICE_FLOOR, HANDOVER_PRICE, handover_price
+
+    p = handover_price([-86.0, -1.0, -1e-3, 0.0, 1e-3, 0.21, 5.0])
+    assert p[0] < p[5] < p[3] and p[1] < p[5]
+    assert p[2] == p[3] == p[4] == HANDOVER_PRICE / H_PRICE_FLOOR
+    np.testing.assert_allclose(p[[0, 6]], HANDOVER_PRICE / np.array([86.0, 5.0]))
+
+
+@pytest.mark.parametrize("method", ["admm", "dual"])
+@pytest.mark.parametrize(("drop", "delay"), [(0.3, 0.0), (0.0, 0.5)])
+def test_the_tree_pulled_in_under_lossy_links_keeps_its_counted_rows(method, drop, delay):
+    """S13b's pull-in (CM rows from h = -193; each counted once it reaches h >= 0) under 30 %
+    message loss or half the messages a tick late: robots in the line between a row far
+    outside and a counted one are boxed in (UNCERTIFIED). Priced by 1 / max(h, floor) the
+    relaxation gave up the counted row (admm, loss: 6 violating ticks, cm:4-5 to -0.088 at
+    t = 1.1 s); priced by 1 / |h| it slows the pull-in instead."""
+    scn = load_scenario(f"{SCENARIOS}/s13b_k21_tree.yaml")
+    rec = simulate(
+        scn, method=method, schedule="pipelined", duration=4.0, progress=False,
+        drop=drop, delay=delay,
+    )  # fmt: skip
+    assert rec.verdict().violations == 0
+    assert (rec.status == Status.UNCERTIFIED).sum() > 0, "the test no longer boxes anyone in"

@@ -34,6 +34,22 @@ from cbfmix.core.status import Status
 
 # settle step: price per unit of budget shortfall per |g| (individual rows: 1e8)
 HANDOVER_PRICE = 1e3
+H_PRICE_FLOOR = 1e-2  # a budget row's relaxation costs HANDOVER_PRICE / max(|h|, this) per |g|
+
+
+def handover_price(h) -> np.ndarray:
+    """The pipelined schedule's L1 price (per unit |g|) of falling short of a budget row whose
+    barrier value is h (its shortfall is made up by the partner a tick later, or never).
+
+    A shortfall of d lowers h by about d dt: a row with room (large h) absorbs it for a while,
+    one at h = 0 goes negative at once, and a row far outside its safe set (h << 0, still being
+    pulled in, not yet counted) is the cheapest to slow down. Priced by 1 / max(h, floor), a
+    row at h = -86 cost as much as one at h = floor: on the 21-robot tree under 30 % message
+    loss (pipelined admm) robot 4 gave up cm:4-5 at h = 0.21 to keep pulling cm:3-4 in
+    (6 violating ticks; none with |h|, ``tests/core/test_pipelined.py``)."""
+    return HANDOVER_PRICE / np.maximum(np.abs(np.asarray(h, dtype=float)), H_PRICE_FLOOR)
+
+
 EXACT_TOL = planar.EXACT_TOL  # exact_2d: absolute tolerance of a candidate (+1e-12 relative)
 INF = float("inf")
 
@@ -673,7 +689,10 @@ class EdgeSolver:
         the budget rows, with the individual rows priced 10^5 times higher (kept whenever they
         can be) and the speed box kept. L1 concentrates the shortfall on few edges, which
         leaves the other partners alone; on the congested random teams of the tests it left
-        half as many violated rows as the minimax relaxation (:func:`least_violation`)."""
+        half as many violated rows as the minimax relaxation (:func:`least_violation`). The
+        price is flat here, not :func:`handover_price`: the settle exchange hands the shortfall
+        over within the tick, and priced by 1 / |h| it went to rows far outside that the
+        partners could not absorb (rows violated by up to 180 on those teams)."""
         G, b, fam = self._stack(cs)
         u, st = self._solve(self.u_ref, G, b, fam, self.w)
         if st != Status.OK and np.isfinite(self.u_ref).all():

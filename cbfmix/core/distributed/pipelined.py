@@ -92,11 +92,11 @@ import numpy as np
 from cbfmix.core.distributed import budgets
 from cbfmix.core.distributed.admm import AdmmSolver
 from cbfmix.core.distributed.edge import (
-    HANDOVER_PRICE,
     STIFF_CAP,
     STIFF_TOL,
     _floats,
     _pair,
+    handover_price,
     project_small,
 )
 from cbfmix.core.distributed.view import LocalResult, Message, Observation, RobotView
@@ -105,7 +105,6 @@ from cbfmix.core.status import Status
 KIND = "pl"  # the one message kind of the pipelined schedule
 HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
-H_PRICE_FLOOR = 1e-2  # a budget row's relaxation costs HANDOVER_PRICE / max(h, this) per |g|
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
 
 
@@ -395,12 +394,11 @@ class PipelinedEdge:
             return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
         if np.isfinite(q).all() and len(b) > n_ind:
             gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
-            # a shortfall of d on a row lowers its h by about d dt: a row with room (large h)
-            # absorbs it for a while, one at h = 0 goes negative at once (K5 HuIL starts with
-            # cm:2-3 exactly at h = 0 and the hub's first certified QP infeasible), so the
-            # relaxation is priced by 1 / h
+            # a shortfall of d on a row lowers its h by about d dt (K5 HuIL starts with cm:2-3
+            # exactly at h = 0 and the hub's first certified QP infeasible): priced by 1 / |h|
+            # (edge.handover_price)
             price = np.full(len(b), 1e8)
-            price[n_ind:] = HANDOVER_PRICE / np.maximum(np.asarray(hs), H_PRICE_FLOOR)
+            price[n_ind:] = handover_price(hs)
             sol = self.qp.relaxed(q, G, b, price / gn, self.w)
             if sol.status != Status.STOPPED and self._individual_ok(np.asarray(sol.u)):
                 slack = float(np.max(np.maximum(0.0, -(G @ sol.u + b)), initial=0.0))
