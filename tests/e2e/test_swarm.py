@@ -606,6 +606,30 @@ def test_a_swarm_that_cannot_keep_up_degrades_but_never_violates(tmp_path, scrat
     assert survivors(la) == []
 
 
+TREE21 = ROOT / "config" / "scenarios" / "s13b_k21_tree.yaml"
+
+
+def test_the_21_robot_tree_cannot_keep_up_on_two_cores_and_never_violates(tmp_path, scratch_env):
+    """25 processes on 2 cores: the agents run at a fraction of 50 Hz, commands go missing and
+    partners' messages come late while the tree is pulled in (CM rows from h = -193) and the
+    human drags its lower arm (from t = 5 s). It degrades, reported (STALLED, exit 4), and
+    violates no counted row: before the shortfall price of the pipelined budget rows was
+    1 / |h|, robots in the line gave up counted rows to pull uncounted ones in (12 to 66
+    violating ticks per 20 s run, cm:4-5 down to -0.61)."""
+    rec = tmp_path / "rec"
+    la = Launch(tmp_path, str(TREE21), "--method", "admm", "--duration", "10", "--record", str(rec),
+                env=scratch_env)  # fmt: skip
+    try:
+        rc = la.wait(timeout=420.0)  # 10 s of sim time ran at a quarter of real time here
+    finally:
+        la.kill_all()
+    s = json.loads((rec / "summary.json").read_text())
+    assert s["violations"] == 0, violation_report(s)
+    assert s["schedule"] == "pipelined" and s["steps"] == 500
+    assert rc in (0, 4), la.stderr()[-2000:]  # SAFE, or STALLED if it could not keep up
+    assert survivors(la) == []
+
+
 def test_killing_an_agent_of_a_pipelined_swarm_leaves_the_others_safe(
     tmp_path, scratch_env, launches
 ):
