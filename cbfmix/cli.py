@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -307,6 +308,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("cbfmix: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `cbfmix simulate ... | head`: the reader left, no traceback
+        # stdout's buffer would fail again at interpreter exit: point it at /dev/null
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13  # as if killed by SIGPIPE, the shell's convention
 
 
 if __name__ == "__main__":

@@ -142,3 +142,20 @@ def test_simulate_cli_rejects_a_broken_scenario_and_writes_nothing(tmp_path, cap
     err = capsys.readouterr().err
     assert "bad.yaml" in err and "safety.alpha" in err
     assert not (tmp_path / "r").exists()
+
+
+def test_a_reader_that_leaves_early_gets_no_traceback():
+    """`cbfmix simulate ... | head -1`: the summary is written into a closed pipe. The run
+    ends with the shell's SIGPIPE code and no BrokenPipeError traceback."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen(
+        [sys.executable, "-m", "cbfmix", "simulate", "config/scenarios/k5_huil.yaml",
+         "--duration", "0.2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )  # fmt: skip
+    p.stdout.close()  # the reader is gone before the summary is printed
+    err = p.stderr.read().decode(errors="replace")
+    assert p.wait(120) == 141, err
+    assert "Traceback" not in err, err
