@@ -29,7 +29,6 @@ thread of its own and rate-limited (``--rerun-hz``), so the control loop never w
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -448,10 +447,6 @@ def run(args: argparse.Namespace) -> int:
     sys.setswitchinterval(0.0005)  # callbacks wait less for the GIL (5 ms by default)
     agent = ZenohAgent(node, transport.session_config(args))
     _say_what_it_waits_for(node, agent.config)
-    old: dict[int, object] = {}
-    if threading.current_thread() is threading.main_thread():
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old[sig] = signal.signal(sig, lambda *_: agent.stop())
     # --parent-pid: the parent's exit stops the agent as SIGTERM does (cbfmix.signals)
     watch = signals.watch_parent(
         args.parent_pid,
@@ -460,7 +455,8 @@ def run(args: argparse.Namespace) -> int:
         name=f"cbfmix agent {args.robot}",
     )
     try:
-        return agent.serve()
+        with signals.on_signals(agent.stop):
+            return agent.serve()
     except Exception:  # noqa: BLE001 - report, but the session is already closed
         traceback.print_exc()
         return 1
@@ -469,5 +465,3 @@ def run(args: argparse.Namespace) -> int:
             logger.close()
         if watch is not None:
             watch.cancel()
-        for sig, h in old.items():
-            signal.signal(sig, h)
