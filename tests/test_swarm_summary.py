@@ -310,3 +310,17 @@ def test_off_a_terminal_or_quiet_the_wait_prints_nothing_new(tmp_path, monkeypat
     assert not la.progress.enabled
     la._wait_alive(GrowingAlive(["router/0", "sim/0", "agent/1"]), la.children, 30.0)
     assert out.getvalue() == ""
+
+
+def test_a_stuck_launcher_loop_prints_every_threads_stack():
+    """The launcher re-arms faulthandler's watchdog every second of its loop: a loop stuck for
+    LOOP_HUNG_S prints where each thread is (one run sat 400 s after "running", unexplained)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import time\nimport cbfmix.swarm.launcher as L\nL.LOOP_HUNG_S = 0.3\n"
+        "L._arm_hang_dump()\ntime.sleep(1.5)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "Timeout" in r.stderr and "most recent call first" in r.stderr

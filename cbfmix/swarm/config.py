@@ -18,6 +18,9 @@ ROUTER_GRACE = 0.4
 TICK0_WAIT = 5.0  # [s] wall: wait for clock 0 and every agent's tick-0 command before "start"
 TICK0_AFTER_CLOCK = 1.0  # [s] wall: ... but at most this long once clock 0 was seen
 STALL_TIMEOUT = 10.0  # [s] wall without sim time advancing: the run has failed
+# [s] wall: the launcher's own loop stuck this long (it did once, for 400 s, next to another
+# swarm; not reproduced) dumps every thread's stack to stderr, to say where
+LOOP_HUNG_S = 3 * STALL_TIMEOUT
 FINAL_WAIT = 0.5  # [s] wall: after the last tick, wait this long for its commands
 LOG_TAIL = 12
 PEER_MAX_AGENTS = 8  # before neighbours mode: --zenoh-mode auto meshed up to this many agents

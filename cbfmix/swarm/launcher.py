@@ -16,6 +16,7 @@ within 2 s), also on Ctrl-C / SIGTERM and when a child exits early, and prints t
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import math
 import os
@@ -38,6 +39,7 @@ from cbfmix.swarm.config import (
     EXIT_USAGE,
     FINAL_WAIT,
     JOURNAL_LAG_S,
+    LOOP_HUNG_S,
     LOOP_SLEEP,
     ROUTER_GRACE,
     ROUTER_TIMEOUT,
@@ -62,6 +64,14 @@ from cbfmix.swarm.summary import (
 
 class SwarmError(Exception):
     """A process failed (never came up, exited early, sim stalled): exit 3."""
+
+
+def _arm_hang_dump() -> None:
+    """(Re)start faulthandler's watchdog: every thread's stack to stderr after LOOP_HUNG_S."""
+    try:
+        faulthandler.dump_traceback_later(LOOP_HUNG_S, file=sys.stderr)
+    except (AttributeError, OSError, ValueError):  # stderr without a file descriptor (tests)
+        pass
 
 
 class Launcher(SwarmPlan):
@@ -296,7 +306,10 @@ class Launcher(SwarmPlan):
                         f"swarm {self.scn.name}: {self.method}, {len(self.children)} processes"
                     )
                 self._tick0(col)
-                self._loop(col, ctl, builder, viz)
+                try:
+                    self._loop(col, ctl, builder, viz)
+                finally:
+                    faulthandler.cancel_dump_traceback_later()
         except SwarmError as exc:
             if self.stop.is_set():
                 self.stop_reason = "interrupted"
@@ -352,8 +365,12 @@ class Launcher(SwarmPlan):
         end_reached_at = None
         t_sent0 = time.monotonic()
         progress_next = time.monotonic() + 2.0
+        armed = -1e9
         while True:
             now = time.monotonic()
+            if now - armed > 1.0:  # a loop stuck for LOOP_HUNG_S prints every thread's stack
+                _arm_hang_dump()
+                armed = now
             col.drain()
             self._journal(col, builder)
             lt = data.last_truth
