@@ -198,3 +198,22 @@ def test_the_swarm_summary_reports_a_human_who_left():
     assert "left" not in format_swarm({**base, "human": {"left": False}})
     out = format_swarm({**base, "human": {"left": True, "left_after_s": 1.25, "last_t": 1.2}})
     assert "human operator left after 1.2 s (last command at t = 1.20 s); not a failure" in out
+
+
+def test_drain_returns_while_messages_keep_arriving(scn):
+    """Traffic faster than the decoding: drain decodes what was queued when it was called and
+    returns, so the launcher's loop gets back to its stall and end-of-run checks (it used to
+    drain until the queue was empty, and sat there for 400 s on the overloaded 21-robot tree)."""
+    col = Collector(Keys(), scn, nonce=NONCE)
+    parse = col.keys.parse
+    arrivals = iter(range(1, 10**6))
+
+    def parse_and_receive(key):  # every decode, another truth message arrives
+        col.q.append((col.keys.truth(), truth(scn, next(arrivals), 0), time.time(), "sim-zid"))
+        return parse(key)
+
+    col.keys.parse = parse_and_receive
+    for k in range(5):
+        col.q.append((col.keys.truth(), truth(scn, 0, 0) if k == 0 else b"junk", time.time(), "s"))
+    assert col.drain() == 5
+    assert len(col.q) == 5  # the ones that came in meanwhile wait for the next call

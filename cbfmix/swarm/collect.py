@@ -272,9 +272,13 @@ class Collector:
 
     # ---- decoding (main thread)
     def drain(self) -> int:
+        """Decode the messages that were queued when called, not the ones arriving meanwhile:
+        "until the queue is empty" never returned once the traffic outpaced the decoding (the
+        21-robot tree under overload: the launcher's loop sat in here for 400 s, past its own
+        stall and end-of-run checks)."""
         n = 0
         d = self.data
-        while True:
+        for _ in range(len(self.q)):
             try:
                 key, payload, recv, *src = self.q.popleft()
             except IndexError:
@@ -321,6 +325,7 @@ class Collector:
                         d.clock_tick = max(d.clock_tick, int(m["tick"]))
             except (ProtocolError, ValueError, TypeError) as exc:
                 d.refused[getattr(exc, "reason", type(exc).__name__)] += 1
+        return n
 
     def _truth(self, payload: bytes, recv: float, source: str | None) -> None:
         """Check a truth message (:class:`TruthCheck`); store it, or count it as untrusted."""
