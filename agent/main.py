@@ -40,14 +40,17 @@ from cbfmix.agent.node import (
     DEFAULT_HUMAN_TIMEOUT,
     DEFAULT_POSE_TIMEOUT,
     AgentNode,
+    decode_sample,
 )
 
 from cbfmix import cliargs, realtime, signals, transport
 from cbfmix.core.distributed.registry import MAX_ITERATIONS, names
+from cbfmix.errors import CbfmixError
 from cbfmix.protocol import Keys
 from cbfmix.scenario import MAX_ROBOTS, load_scenario
 
 IDLE_WAIT = 0.1  # [s] the timer thread re-checks the stop flag at least this often
+ROUTES_MAX = 4096  # hosted: keys whose recipients are remembered
 QUEUE_MAX = 100_000  # inbox capacity; when full, Zenoh's receive thread waits (nothing is lost)
 # The timer thread fires this long before a deadline, and the loop spins out what is left: on
 # this VM a timed wait wakes 60-120 us late (timer slack 50 us) and the wake put -> recv() hop
@@ -60,11 +63,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path)
     p.add_argument(
         "--id",
-        type=cliargs.count(1, MAX_ROBOTS),
+        type=cliargs.robot_range(MAX_ROBOTS),
         required=True,
-        dest="robot",
-        metavar="I",
-        help="robot number, 1..N",
+        dest="robots",
+        metavar="I|A-B",
+        help="robot number, 1..N; A-B hosts robots A to B in this process (one session, one"
+        " loop, each robot its own agent node, keys and fail-safe)",
     )
     p.add_argument(
         "--method",
@@ -140,12 +144,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     transport.add_common_arguments(p)
 
 
-def build_node(args: argparse.Namespace, scenario=None) -> AgentNode:
+def robot_ids(args: argparse.Namespace) -> tuple[int, ...]:
+    """The robots this process hosts (``--id I`` or ``--id A-B``)."""
+    ids = getattr(args, "robots", None)
+    return tuple(ids) if ids is not None else (int(args.robot),)
+
+
+def build_nodes(args: argparse.Namespace, scenario=None) -> list[AgentNode]:
+    """One node per hosted robot (an id beyond the scenario's robots is a one-line error)."""
+    scn = scenario if scenario is not None else load_scenario(args.scenario)
+    ids = robot_ids(args)
+    if len(ids) > 1 and ids[-1] > scn.n:
+        raise CbfmixError(f"--id {ids[0]}-{ids[-1]}: scenario {scn.name!r} has robots 1..{scn.n}")
+    return [build_node(args, scn, rid) for rid in ids]
+
+
+def build_node(args: argparse.Namespace, scenario=None, rid: int | None = None) -> AgentNode:
     scn = scenario if scenario is not None else load_scenario(args.scenario)
     opts = {"certify": False} if getattr(args, "no_certify", False) else {}
     return AgentNode(
         scn,
-        args.robot,
+        rid if rid is not None else robot_ids(args)[0],
         method=args.method,
         iterations=args.iterations,
         schedule=getattr(args, "schedule", None),
@@ -219,23 +238,40 @@ class _Waker:
 
 
 class ZenohAgent:
-    """An :class:`AgentNode` on a Zenoh session: ``serve()`` blocks until ``stop()``."""
+    """One or several :class:`AgentNode` on one Zenoh session: ``serve()`` blocks until ``stop()``.
 
-    def __init__(self, node: AgentNode, config: zenoh.Config):
-        self.node = node
+    Several nodes (``cbfmix agent --id A-B``, the swarm's ``--agents-per-process``) share the
+    session, one inbox (:meth:`Keys.host_inbox`, every solver message of the run, so that the
+    co-hosted nodes' messages to each other are delivered inside the process), one timer and
+    one loop: a sample goes to every node that subscribes to its key (decoded once), and each
+    node is polled in turn. A key no hosted node subscribes to (a message for a robot hosted
+    elsewhere) is dropped and counted in ``unrouted``. Each node keeps its own publishers,
+    liveliness token and fail-safe zero command.
+    """
+
+    def __init__(self, node: AgentNode | list[AgentNode], config: zenoh.Config):
+        self.nodes = list(node) if isinstance(node, (list, tuple)) else [node]
+        if not self.nodes or len({n.rid for n in self.nodes}) != len(self.nodes):
+            raise ValueError("a host needs at least one node and distinct robot ids")
+        self.node = self.nodes[0]
         self.config = config
         self._stop = False
-        self.ready = threading.Event()  # set once subscribed and the token is declared
+        self.ready = threading.Event()  # set once subscribed and the tokens are declared
         self.session: zenoh.Session | None = None
         self._pubs: dict[str, zenoh.Publisher] = {}
         self._waker: _Waker | None = None
         self._local: set[str] = set()  # session-local publishers (wake, forward)
         self.put_errors = 0
-        keys = node.keys
-        self.inbox_key = keys.inbox(node.rid)
-        self.wake_key = keys.wake(node.rid)
-        self.forward_key = keys.forward(node.rid)
+        keys = self.node.keys
+        self.hosted = len(self.nodes) > 1
+        self.inbox_key = keys.host_inbox() if self.hosted else keys.inbox(self.node.rid)
+        self.wake_key = keys.wake(self.node.rid)
+        self.forward_key = keys.forward(self.node.rid)
         self.forwarded = 0  # samples that came through the inline forwarding callback
+        self.unrouted = 0  # hosted: samples for no hosted node (not malformed: not ours)
+        self._routes: dict[str, tuple[AgentNode, ...]] = {}
+        self._subs = [(n, [zenoh.KeyExpr(k) for k in n.subscriptions()]) for n in self.nodes]
+        self._telemetry_keys = {keys.telemetry(n.rid) for n in self.nodes}
 
     # ------------------------------------------------------------------ forwarding (tiny)
 
@@ -268,10 +304,11 @@ class ZenohAgent:
         """Open the session, run until stopped, fail safe and close on every path."""
         with transport.open_session(self.config) as s:
             self.session = s
-            token = None
+            tokens: list = []
             try:
-                for key in self.node.publications():
-                    self._publisher(key)
+                for node in self.nodes:
+                    for key in node.publications():
+                        self._publisher(key)
                 local = zenoh.Locality.SESSION_LOCAL
                 wake = s.declare_publisher(self.wake_key, allowed_destination=local)
                 fwd = s.declare_publisher(self.forward_key, allowed_destination=local)
@@ -279,11 +316,13 @@ class ZenohAgent:
                 inbox = s.declare_subscriber(self.inbox_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
                 covers = zenoh.KeyExpr(self.inbox_key)
                 forward = self._forwarder(fwd)
-                for key in self.node.subscriptions():
+                wanted = dict.fromkeys(k for n in self.nodes for k in n.subscriptions())
+                for key in wanted:  # once each: a frame is forwarded once for every node
                     if not covers.includes(zenoh.KeyExpr(key)):
                         s.declare_subscriber(key, _inline(forward))
                 self._waker = _Waker(wake, lambda: self._stop)
-                token = s.liveliness().declare_token(self.node.keys.alive("agent", self.node.rid))
+                for node in self.nodes:
+                    tokens.append(s.liveliness().declare_token(node.keys.alive("agent", node.rid)))
                 realtime.freeze_heap()  # no full collection walks the imported modules mid-run
                 self.ready.set()
                 self._loop(inbox)
@@ -291,7 +330,7 @@ class ZenohAgent:
                 if self._waker is not None:
                     self._waker.close()
                 self._fail_safe()
-                if token is not None:
+                for token in tokens:
                     try:
                         token.undeclare()
                     except Exception:  # noqa: BLE001
@@ -306,7 +345,7 @@ class ZenohAgent:
             # default DROP a put waits only 1 ms for queue space, and a burst of express messages
             # on a loaded 2-core machine lost samples (measured in the tests). Telemetry may
             # drop. Priorities only matter on links that use QoS (not the low-latency default).
-            telemetry = key == self.node.keys.telemetry(self.node.rid)
+            telemetry = key in self._telemetry_keys
             pub = self.session.declare_publisher(
                 key,
                 express=True,
@@ -338,11 +377,43 @@ class ZenohAgent:
             self.forwarded += 1
         batch.append((key, sample.payload.to_bytes()))
 
+    def _route(self, key: str) -> tuple[AgentNode, ...]:
+        """The hosted nodes that subscribe to ``key`` (cached; the cache is bounded, since any
+        process may publish keys of its own under the inbox)."""
+        if not self.hosted:
+            return (self.node,)  # the node itself refuses (and counts) what is not for it
+        nodes = self._routes.get(key)
+        if nodes is None:
+            try:
+                ke = zenoh.KeyExpr(key)
+                nodes = tuple(n for n, subs in self._subs if any(ke.intersects(s) for s in subs))
+            except Exception:  # noqa: BLE001 - not a key expression: nobody's
+                nodes = ()
+            if len(self._routes) < ROUTES_MAX:
+                self._routes[key] = nodes
+        return nodes
+
+    def _deliver(self, key: str, payload: bytes, now: float) -> None:
+        nodes = self._route(key)
+        if len(nodes) == 1:
+            nodes[0].ingest(key, payload, now)
+        elif nodes:  # decoded once, validated once, handed to each node
+            node = nodes[0]
+            sample = decode_sample(node.keys, key, payload, node.valid_ids)
+            for n in nodes:
+                n.accept(sample, now)
+        else:
+            self.unrouted += 1
+
+    def _deadline(self) -> float | None:
+        dls = [d for n in self.nodes if (d := n.deadline()) is not None]
+        return min(dls) if dls else None
+
     def _loop(self, inbox) -> None:
-        node, waker = self.node, self._waker
+        waker, nodes = self._waker, self.nodes
         while not self._stop:
             batch: list[tuple[str, bytes]] = []
-            dl = node.deadline()
+            dl = self._deadline()
             if dl is None or dl > time.monotonic():
                 waker.due(dl)
                 try:
@@ -358,24 +429,26 @@ class ZenohAgent:
                     pass
             now = time.monotonic()
             for key, payload in batch:
-                node.ingest(key, payload, now)
-            while not self._stop:
-                out = node.poll(time.monotonic())
-                if out is None:
-                    break
-                for key, payload in out:
-                    self._put(key, payload)
+                self._deliver(key, payload, now)
+            for node in nodes:
+                while not self._stop:
+                    out = node.poll(time.monotonic())
+                    if out is None:
+                        break
+                    for key, payload in out:
+                        self._put(key, payload)
 
     def _fail_safe(self) -> None:
         """Zero command before anything is torn down."""
-        try:
-            for key, payload in self.node.shutdown():
-                self._put(key, payload)
-        except Exception:  # noqa: BLE001
-            traceback.print_exc()
+        for node in self.nodes:
+            try:
+                for key, payload in node.shutdown():
+                    self._put(key, payload)
+            except Exception:  # noqa: BLE001 - the next node's zero command still goes out
+                traceback.print_exc()
 
 
-def _say_what_it_waits_for(node: AgentNode, config) -> None:
+def _say_what_it_waits_for(agent: ZenohAgent, config) -> None:
     """One line at start-up: where it connects and what it waits for (an agent is silent
     until its first tick, which may be long when the router or the mocap bridge is not up)."""
     import json
@@ -386,11 +459,15 @@ def _say_what_it_waits_for(node: AgentNode, config) -> None:
         eps = []
     if isinstance(eps, dict):
         eps = [e for v in eps.values() for e in v]
+    node = agent.node
     first = "frames" if node.pipelined else "clock and pose"
     where = ", ".join(map(str, eps)) or "no endpoint (listening only)"
+    ids = [n.rid for n in agent.nodes]
+    who = f"agent {ids[0]}" if len(ids) == 1 else f"agents {ids[0]}-{ids[-1]}"
+    robots = f"robot {ids[0]} stays" if len(ids) == 1 else f"robots {ids[0]}-{ids[-1]} stay"
     print(
-        f"cbfmix agent {node.rid}: connecting to {where}; waiting for the mocap bridge's"
-        f" {first} on {node.keys.ns}/ (robot {node.rid} stays at zero until then)",
+        f"cbfmix {who}: connecting to {where}; waiting for the mocap bridge's"
+        f" {first} on {node.keys.ns}/ ({robots} at zero until then)",
         file=sys.stderr,
         flush=True,
     )
@@ -423,36 +500,34 @@ def _inline(fn):
 
 
 def run(args: argparse.Namespace) -> int:
-    node = build_node(args)
+    nodes = build_nodes(args)
+    ids = robot_ids(args)
+    name = f"cbfmix agent {ids[0]}" if len(ids) == 1 else f"cbfmix agents {ids[0]}-{ids[-1]}"
     from cbfmix import viz
 
     try:
         sink = viz.parse_sink(args.rerun)
     except viz.VizError as exc:
-        print(f"cbfmix agent {args.robot}: {exc}", file=sys.stderr)
+        print(f"{name}: {exc}", file=sys.stderr)
         return 2
     logger = None
     if sink.enabled:
         if sink.kind == "serve":
-            print(
-                f"cbfmix agent {args.robot}: --rerun serve: an agent logs with connect:URL",
-                file=sys.stderr,
-            )
+            print(f"{name}: --rerun serve: an agent logs with connect:URL", file=sys.stderr)
             return 2
-        rid = args.recording_id or f"cbfmix-agent-{args.robot}"
-        logger = viz.AgentLogger(sink, rid, args.robot, hz=args.rerun_hz)
-        node.on_telemetry = logger.submit
-    node.telemetry_h = logger is not None or bool(getattr(args, "telemetry_h", False))
-    node.telemetry_every = int(getattr(args, "telemetry_every", 1))
+        rec_id = args.recording_id or f"cbfmix-agent-{ids[0]}"
+        logger = viz.AgentLogger(sink, rec_id, ids, hz=args.rerun_hz)
+    for node in nodes:
+        if logger is not None:
+            node.on_telemetry = logger.submit
+        node.telemetry_h = logger is not None or bool(getattr(args, "telemetry_h", False))
+        node.telemetry_every = int(getattr(args, "telemetry_every", 1))
     sys.setswitchinterval(0.0005)  # callbacks wait less for the GIL (5 ms by default)
-    agent = ZenohAgent(node, transport.session_config(args))
-    _say_what_it_waits_for(node, agent.config)
+    agent = ZenohAgent(nodes, transport.session_config(args))
+    _say_what_it_waits_for(agent, agent.config)
     # --parent-pid: the parent's exit stops the agent as SIGTERM does (cbfmix.signals)
     watch = signals.watch_parent(
-        args.parent_pid,
-        agent.stop,
-        exit_after=signals.PARENT_GRACE,
-        name=f"cbfmix agent {args.robot}",
+        args.parent_pid, agent.stop, exit_after=signals.PARENT_GRACE, name=name
     )
     try:
         with signals.on_signals(agent.stop):

@@ -92,8 +92,16 @@ class TickReport:
     pose_lag_us: float | None = None  # the pose's mocap publication -> its receipt here [us]
 
 
+_PLAIN_SCALARS = frozenset((float, int, str, bool, type(None)))
+
+
 def _plain(v):
     """msgpack-safe plain data (numpy scalars and arrays converted)."""
+    t = type(v)  # the common cases first, by identity (this runs on every solver message)
+    if t in _PLAIN_SCALARS:
+        return v
+    if t is np.ndarray and v.dtype != object:
+        return v.tolist()  # nested lists of Python scalars already
     if isinstance(v, dict):
         return {str(k): _plain(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
@@ -109,6 +117,27 @@ def _plain(v):
     if v is None or isinstance(v, str):
         return v
     raise TypeError(f"not plain data: {type(v).__name__}")
+
+
+INPUT_KINDS = ("pose", "clock", "state", "solver", "solvers", "human", "extra", "frame")
+Decoded = tuple  # (kind, ids, msg): a validated sample, as :func:`decode_sample` returns it
+
+
+def decode_sample(
+    keys: Keys, key: str, payload: bytes, valid_ids: range
+) -> Decoded | ProtocolError:
+    """(kind, ids, msg) of one received sample, or the ProtocolError that refuses it (returned,
+    not raised: a process hosting several nodes decodes a sample once and hands the result,
+    either one, to each node it is for). Any failure of the decoder counts as "invalid"."""
+    try:
+        kind, ids = keys.parse(key)
+        if kind not in INPUT_KINDS:
+            raise ProtocolError("unexpected key", key)
+        return kind, ids, decode(kind, payload, key_ids=ids, valid_ids=valid_ids)
+    except ProtocolError as exc:
+        return exc
+    except Exception:  # noqa: BLE001 - a payload must never take the process down
+        return ProtocolError("invalid")
 
 
 class AgentNode:
@@ -291,12 +320,16 @@ class AgentNode:
 
     def ingest(self, key: str, payload: bytes, now: float) -> None:
         """Validate and store one received sample; anything refused is counted, never raised."""
+        self.accept(decode_sample(self.keys, key, payload, self.valid_ids), now)
+
+    def accept(self, sample: Decoded | ProtocolError, now: float) -> None:
+        """Store one sample :func:`decode_sample` made (the same decoded sample may go to
+        several nodes of one process: it is never modified); a refused one is counted."""
+        if isinstance(sample, ProtocolError):
+            self.drops.drop(sample.reason)
+            return
         try:
-            kind, ids = self.keys.parse(key)
-            if kind not in ("pose", "clock", "state", "solver", "solvers", "human", "extra",
-                            "frame"):  # fmt: skip
-                raise ProtocolError("unexpected key", key)
-            msg = decode(kind, payload, key_ids=ids, valid_ids=self.valid_ids)
+            kind, ids, msg = sample
             getattr(self, "_on_" + kind)(msg, ids, now)
         except ProtocolError as exc:
             self.drops.drop(exc.reason)

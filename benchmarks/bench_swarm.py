@@ -7,6 +7,7 @@
     python benchmarks/bench_swarm.py --json out.json   # also keep the raw summaries
     python benchmarks/bench_swarm.py --zenoh-mode peer # the processes' Zenoh topology
     python benchmarks/bench_swarm.py --security both   # secured and --insecure side by side
+    python benchmarks/bench_swarm.py --cases tree21 --hosting 1 auto  # agents per process
 
 Each row is one ``cbfmix swarm SCENARIO --method M [--iterations 5] --duration D --record
 TMP`` run as a subprocess (router, simulator, mocap bridge, operator, N agents, all separate
@@ -14,7 +15,8 @@ processes on 127.0.0.1), read back from its ``summary.json``. ``--security`` pic
 ``secured`` (the swarm's default: mutual TLS, router access control, every process a client of
 the router), ``insecure`` (``--insecure``: plain TCP, ``--zenoh-mode`` as given, by default
 agents linked to their graph neighbours) or ``both`` (the default: each case twice, secured
-row first):
+row first). ``--hosting`` runs each case with the given ``--agents-per-process`` values side by
+side (one process per robot, ``1``, against the default packing, ``auto``):
 
 - ``rate``: commanded ticks per second of wall time per agent (min / median over agents);
   50 Hz nominal. An agent that falls behind jumps to the newest clock, so its rate drops.
@@ -152,10 +154,11 @@ def run_case(
     timeout: float,
     zenoh_mode: str = "auto",
     secured: bool = True,
+    per_process: str = "auto",
 ) -> dict:
     if secured and zenoh_mode != "client":
         zenoh_mode = "auto"  # a secured swarm runs in client mode (direct links are refused)
-    rec = tmp / f"{scen.stem}-{method}-{zenoh_mode}-{'tls' if secured else 'tcp'}"
+    rec = tmp / f"{scen.stem}-{method}-{zenoh_mode}-{'tls' if secured else 'tcp'}-{per_process}"
     cmd = [
         sys.executable,
         "-m",
@@ -172,6 +175,8 @@ def run_case(
         str(timeout),
         "--zenoh-mode",
         zenoh_mode,
+        "--agents-per-process",
+        per_process,
         *([] if secured else ["--insecure"]),
     ]
     t0 = time.monotonic()
@@ -245,6 +250,14 @@ def row(case: str, method: str, s: dict) -> str:
     )
 
 
+def hosting_label(m: str, s: dict) -> str:
+    """``, 4 agent processes (auto)``: how the run packed its agents."""
+    blocks = s.get("agent_processes") or []
+    if not blocks:
+        return f", --agents-per-process {m}"
+    return f", {len(blocks)} agent processes ({m})"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="N = 5 only, 5 s runs")
@@ -267,6 +280,14 @@ def main(argv: list[str] | None = None) -> int:
         choices=("both", "secured", "insecure"),
         default="both",
         help="secured runs (the default of cbfmix swarm), --insecure runs, or both side by side",
+    )
+    ap.add_argument(
+        "--hosting",
+        nargs="+",
+        default=["auto"],
+        metavar="M",
+        help="cbfmix swarm --agents-per-process values to run side by side (default: auto;"
+        " e.g. --hosting 1 auto: one process per robot next to the default packing)",
     )
     args = ap.parse_args(argv)
     modes = {"both": (True, False), "secured": (True,), "insecure": (False,)}[args.security]
@@ -300,15 +321,18 @@ def main(argv: list[str] | None = None) -> int:
         for case in cases:
             for method in args.methods:
                 for secured in modes:
-                    s = run_case(paths[case], method, duration, tmp, env, args.startup_timeout,
-                                 args.zenoh_mode, secured)  # fmt: skip
-                    label = f"{LABELS.get(method, method)}, {'secured' if secured else 'insecure'}"
-                    print(row(case, label, s), flush=True)
-                    if s.get("_error"):
-                        print(f"<!-- {case} {method} failed: {s['_error'][-400:]!r} -->")
-                    results.append(
-                        {"case": case, "method": method, "secured": secured, "summary": s}
-                    )
+                    for m in args.hosting:
+                        s = run_case(paths[case], method, duration, tmp, env,
+                                     args.startup_timeout, args.zenoh_mode, secured, m)  # fmt: skip
+                        label = (
+                            f"{LABELS.get(method, method)}, {'secured' if secured else 'insecure'}"
+                        )
+                        label += hosting_label(m, s)
+                        print(row(case, label, s), flush=True)
+                        if s.get("_error"):
+                            print(f"<!-- {case} {method} failed: {s['_error'][-400:]!r} -->")
+                        results.append({"case": case, "method": method, "secured": secured,
+                                        "agents_per_process": m, "summary": s})  # fmt: skip
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     return 0

@@ -59,6 +59,25 @@ def count(lo: int = 0, hi: int | None = None) -> Callable[[str], int]:
     return parse
 
 
+def robot_range(hi: int) -> Callable[[str], tuple[int, ...]]:
+    """``I`` or ``A-B`` (A < B): robot ids in [1, hi], as a tuple."""
+    one = count(1, hi)
+
+    def parse(text: str) -> tuple[int, ...]:
+        if len(text) > MAX_TEXT:
+            raise argparse.ArgumentTypeError(f"must be I or A-B, got {len(text)} characters")
+        if "-" not in text:
+            return (one(text),)
+        a, _, b = text.partition("-")
+        lo, hi_ = one(a), one(b)
+        if lo >= hi_:
+            raise argparse.ArgumentTypeError(f"A-B needs A < B, got {text}")
+        return tuple(range(lo, hi_ + 1))
+
+    parse.__name__ = "robot ids"
+    return parse
+
+
 def _bounds(x, lo, hi, open_lo, open_hi, unit, text) -> None:
     u = f" {unit}" if unit else ""
     if lo is not None and (x < lo or (open_lo and x == lo)):

@@ -81,6 +81,11 @@ class Keys:
         {kind}`` that lists ``rid``, and its own :meth:`wake` and :meth:`forward` keys."""
         return f"{self.ns}/agent/*/to/**/{rid}/**"
 
+    def host_inbox(self) -> str:
+        """Everything under ``agent/*/to/``: the inbox of a process that hosts several agents
+        (it routes each message to the hosted destinations: cbfmix.agent.main.ZenohAgent)."""
+        return f"{self.ns}/agent/*/to/**"
+
     def wake(self, rid: int | str) -> str:
         """Session-local only: agent ``rid``'s timer wakes its own loop (empty payload)."""
         return f"{self.ns}/agent/{rid}/to/{rid}/wake"
@@ -210,43 +215,60 @@ PART = {"dst": "i", "tick": "i", "round": "i", "kind": "s", "data": "d"}  # a "s
 MAX_PARTS = 64  # destinations of one "solvers" message
 
 
+# Validation runs on every received message (a fifth of an agent's CPU per tick before these
+# fast paths): type() identity instead of isinstance chains, and lists of numbers checked by
+# C-level map() calls. msgpack decodes to exact int/float/str/bool/list/dict, never subclasses.
+_NUMBERS = frozenset((int, float))
+_isfinite = math.isfinite
+
+
+def _numbers(value: Any) -> bool:
+    """A list of finite numbers (no bools)."""
+    return type(value) is list and set(map(type, value)) <= _NUMBERS and all(map(_isfinite, value))
+
+
 def _check(tag: str, value: Any) -> bool:
+    t = type(value)
     if tag == "f":
-        return (
-            isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-        )
+        return (t is float and _isfinite(value)) or t is int
     if tag == "i":
-        return isinstance(value, int) and not isinstance(value, bool)
+        return t is int
     if tag == "s":
-        return isinstance(value, str)
+        return t is str
     if tag == "b":
-        return isinstance(value, bool)
+        return t is bool
     if tag == "d":
-        return isinstance(value, dict) and _finite_tree(value)
+        return t is dict and _finite_tree(value)
     if tag == "F":
-        return isinstance(value, list) and all(_check("f", x) for x in value)
+        return _numbers(value)
     if tag == "L":
-        return isinstance(value, list) and 0 < len(value) <= MAX_PARTS and all(
-            isinstance(p, dict) and all(k in p and _check(t, p[k]) for k, t in PART.items())
-            for p in value
+        return (
+            t is list
+            and 0 < len(value) <= MAX_PARTS
+            and all(
+                type(p) is dict and all(k in p and _check(pt, p[k]) for k, pt in PART.items())
+                for p in value
+            )
         )
     return False
 
 
 def _finite_tree(v: Any, depth: int = 0) -> bool:
-    """Plain data only (numbers finite, strings, lists, maps), nesting bounded."""
+    """Plain data only (numbers finite, strings, bools, None, lists, maps), nesting bounded
+    (nothing deeper than 4 levels below the top)."""
     if depth > 4:
         return False
-    if isinstance(v, bool) or v is None or isinstance(v, str):
+    t = type(v)
+    if t is float:
+        return _isfinite(v)
+    if t is int or t is str or t is bool or v is None:
         return True
-    if isinstance(v, int):
-        return True
-    if isinstance(v, float):
-        return math.isfinite(v)
-    if isinstance(v, list):
+    if t is list:
+        if depth < 4 and set(map(type, v)) <= _NUMBERS:  # the common case: a vector
+            return all(map(_isfinite, v))
         return all(_finite_tree(x, depth + 1) for x in v)
-    if isinstance(v, dict):
-        return all(isinstance(k, str) and _finite_tree(x, depth + 1) for k, x in v.items())
+    if t is dict:
+        return all(type(k) is str and _finite_tree(x, depth + 1) for k, x in v.items())
     return False
 
 

@@ -57,7 +57,8 @@ CA_FILE, CERT_FILE, KEY_FILE, ACL_FILE = "ca.pem", "cert.pem", "key.pem", "acl.j
 FIXED_ROLES = ("router", "launcher", "sim", "mocap", "operator")
 VALID_DAYS = 365  # a lab's identities; a run's live as long as the run (they are deleted)
 ROLE_RE = re.compile(
-    r"^(router|launcher|sim|mocap|operator|driver|monitor|agent-[1-9][0-9]*|bridge-[1-9][0-9]*)$"
+    r"^(router|launcher|sim|mocap|operator|driver|monitor|agent-[1-9][0-9]*|bridge-[1-9][0-9]*"
+    r"|agents-[1-9][0-9]*-[1-9][0-9]*)$"
 )
 LAB_ROLES = ("driver", "monitor")  # a lab's processes that cbfmix swarm does not start
 # cbfmix driver's default cmd_vel key (cbfmix.driver.DEFAULT_TEMPLATE): the keys the driver may
@@ -82,12 +83,32 @@ def agent_role(rid: int) -> str:
     return f"agent-{int(rid)}"
 
 
-def roles_for(n_robots: int, *, operator: bool = True) -> list[str]:
-    """Every identity a run (or lab) with ``n_robots`` robots needs."""
+def host_role(first: int, last: int) -> str:
+    """One process hosting the agents of robots ``first``..``last`` (``cbfmix agent --id A-B``)."""
+    return f"agents-{int(first)}-{int(last)}"
+
+
+def hosted_robots(role: str) -> tuple[int, ...]:
+    """The robots an ``agent-i`` or ``agents-a-b`` role acts for (empty for other roles)."""
+    if role.startswith("agent-"):
+        return (int(role.split("-", 1)[1]),)
+    if role.startswith("agents-"):
+        a, b = role.split("-")[1:]
+        return tuple(range(int(a), int(b) + 1))
+    return ()
+
+
+def roles_for(
+    n_robots: int, *, operator: bool = True, hosts: list[tuple[int, int]] | None = None
+) -> list[str]:
+    """Every identity a run (or lab) with ``n_robots`` robots needs; ``hosts`` are the
+    ``(first, last)`` robot blocks that share a process (one ``agents-a-b`` identity each)."""
     if n_robots < 1:
         raise SecurityError(f"a team needs at least one robot, got {n_robots}")
     fixed = [r for r in FIXED_ROLES if operator or r != "operator"]
-    return fixed + [agent_role(i) for i in range(1, n_robots + 1)]
+    if hosts is None:
+        hosts = [(i, i) for i in range(1, n_robots + 1)]
+    return fixed + [agent_role(a) if a == b else host_role(a, b) for a, b in hosts]
 
 
 # ------------------------------------------------------------------ certificates
@@ -125,10 +146,14 @@ def create_identities(
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-    bad = [r for r in roles if not ROLE_RE.match(r)]
+    bad = [
+        r
+        for r in roles
+        if not ROLE_RE.match(r) or (r.startswith("agents-") and len(hosted_robots(r)) < 2)
+    ]
     if bad:
         raise SecurityError(f"not a role name: {bad[0]!r} (router, launcher, sim, mocap, operator,"
-                            " agent-N)")  # fmt: skip
+                            " agent-N, agents-A-B with A < B)")  # fmt: skip
     root = Path(directory)
     root.mkdir(parents=True, exist_ok=True, mode=0o700)
     now = datetime.datetime.now(datetime.UTC)
@@ -352,21 +377,24 @@ def grants(
     robot ``{id}``'s Twist key (the driver's output, a ROS 2 bridge's input)."""
     k = keys
     out: dict[str, Grant] = {}
-    robots = sorted(int(r.split("-", 1)[1]) for r in roles if r.startswith("agent-"))
+    robots = sorted(i for r in roles for i in hosted_robots(r))
 
     def cmd_vel(i: int) -> str:
         return cmd_vel_template.replace("{id}", str(i))
 
     for role in roles:
-        if role.startswith("agent-"):
-            i = int(role.split("-", 1)[1])
+        if role.startswith("agent-") or role.startswith("agents-"):
+            # agent i publishes as robot i only; a host of several robots as each of them, and
+            # it reads every solver message (its one inbox; it routes them to its robots)
+            ids = hosted_robots(role)
+            inbox = (k.host_inbox(),) if len(ids) > 1 else (k.solver("*", ids[0]), k.inbox(ids[0]))
             out[role] = Grant(
-                publish=(k.cmd(i), f"{k.ns}/agent/{i}/**"),
+                publish=tuple(x for i in ids for x in (k.cmd(i), f"{k.ns}/agent/{i}/**")),
                 subscribe=(
-                    k.clock(), k.frame(), k.pose(i), k.human(i), k.extra("*"), k.state("*"),
-                    k.solver("*", i), k.inbox(i), k.control(),
+                    k.clock(), k.frame(), *(k.pose(i) for i in ids), *(k.human(i) for i in ids),
+                    k.extra("*"), k.state("*"), *inbox, k.control(),
                 ),
-                tokens=(k.alive("agent", i),),
+                tokens=tuple(k.alive("agent", i) for i in ids),
             )  # fmt: skip
         elif role == "sim":
             out[role] = Grant(
@@ -522,9 +550,12 @@ def require_tls(endpoints, flag: str) -> list[str]:
 def role_of(args) -> str:
     """The identity a process command uses (from the parsed arguments)."""
     module = getattr(args, "module", None)
-    if module == "cbfmix.agent.main":  # --id I (dest "robot"; "id" before)
-        rid = getattr(args, "robot", None)
-        return agent_role(rid if rid is not None else args.id)
+    if module == "cbfmix.agent.main":  # --id I or A-B (dest "robots"; "robot", "id" before)
+        ids = getattr(args, "robots", None)
+        if ids is None:
+            rid = getattr(args, "robot", None)
+            ids = (rid if rid is not None else args.id,)
+        return agent_role(ids[0]) if len(ids) == 1 else host_role(ids[0], ids[-1])
     if module in MODULE_ROLES:
         return MODULE_ROLES[module]
     raise SecurityError(f"--security: {module} has no identity role yet (run it with --insecure)")

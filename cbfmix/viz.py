@@ -586,14 +586,17 @@ class AgentLogger:
     """
 
     def __init__(
-        self, sink: Sink, recording_id: str, rid: int, *, hz: float = DEFAULT_HZ,
+        self, sink: Sink, recording_id: str, rid: int | tuple[int, ...], *, hz: float = DEFAULT_HZ,
         batch_s: float = 1.0,
     ):  # fmt: skip
         import threading
 
         self.sink = sink
         self.enabled = sink.enabled
-        self.rid = int(rid)
+        # one logger (one stream, one file) for every robot a process hosts, each robot under
+        # its own entities and with its own rate limit
+        self.rids = tuple(int(r) for r in rid) if isinstance(rid, (tuple, list)) else (int(rid),)
+        self.rid = self.rids[0]
         self.logged = 0
         self.errors = 0
         self.rec = None
@@ -601,18 +604,21 @@ class AgentLogger:
             return
         self.rr = __import__("rerun")
         self.rec = open_stream(sink, recording_id)
-        self.limiter = RateLimiter(hz)
+        self.limiters = {r: RateLimiter(hz) for r in self.rids}
         self.batch_s = float(batch_s)
         self._lock = threading.Lock()
         self._pending: list[dict] = []
         self._stop = threading.Event()
-        self._series: dict[str, tuple[str, ...]] = {}
-        self._thread = threading.Thread(target=self._run, name=f"rerun-agent-{rid}", daemon=True)
+        self._series: dict[tuple[int, str], tuple[str, ...]] = {}
+        self._thread = threading.Thread(
+            target=self._run, name=f"rerun-agent-{self.rid}", daemon=True
+        )
         self._thread.start()
 
     def submit(self, report: dict) -> None:
         """Keep one tick's telemetry fields (a plain dict); never blocks on Rerun."""
-        if self.enabled and self.limiter.due():
+        lim = self.limiters.get(report.get("id", self.rid)) if self.enabled else None
+        if lim is not None and lim.due():
             with self._lock:
                 self._pending.append(report)
 
@@ -635,7 +641,14 @@ class AgentLogger:
                 print(f"cbfmix agent {self.rid}: rerun logging failed: {exc}", file=sys.stderr)
 
     def _columns(self, batch: list[dict]) -> None:
-        rr, rec, base = self.rr, self.rec, f"agents/{self.rid}"
+        by_robot: dict[int, list[dict]] = {}
+        for r in batch:
+            by_robot.setdefault(int(r.get("id", self.rid)), []).append(r)
+        for rid, reports in by_robot.items():
+            self._robot_columns(rid, reports)
+
+    def _robot_columns(self, rid: int, batch: list[dict]) -> None:
+        rr, rec, base = self.rr, self.rec, f"agents/{rid}"
         ticks = np.array([int(r.get("tick", 0)) for r in batch], dtype=np.int64)
         stamps = np.array([float(r.get("stamp", 0.0)) for r in batch])
 
@@ -669,9 +682,9 @@ class AgentLogger:
             )
             for fam, cols in fams.items():
                 labels = tuple(key[c].partition(":")[2] for c in cols)
-                if self._series.get(fam) != labels:
+                if self._series.get((rid, fam)) != labels:
                     rec.log(f"{base}/h/{fam}", rr.SeriesLines(names=list(labels)), static=True)
-                    self._series[fam] = labels
+                    self._series[(rid, fam)] = labels
                 send(f"{base}/h/{fam}", vals[:, cols], keep)
 
         def scalar(fn) -> tuple[np.ndarray, np.ndarray]:

@@ -139,3 +139,64 @@ def test_a_solvers_bundle_names_its_destinations_in_its_key_and_its_parts():
             decode("solvers", pl, key_ids=(2, 1, 3, 4), valid_ids=range(1, 6))
     with pytest.raises(ProtocolError, match="unknown robot"):
         decode("solvers", payload([part(1), part(9)]), key_ids=(2, 1, 9), valid_ids=range(1, 6))
+
+
+# ---- the validators' fast paths against the plain recursive definition (the oracle)
+
+
+def _plain_finite_tree(v, depth=0):
+    if depth > 4:
+        return False
+    if isinstance(v, bool) or v is None or isinstance(v, str) or isinstance(v, int):
+        return True
+    if isinstance(v, float):
+        return math.isfinite(v)
+    if isinstance(v, list):
+        return all(_plain_finite_tree(x, depth + 1) for x in v)
+    if isinstance(v, dict):
+        return all(isinstance(k, str) and _plain_finite_tree(x, depth + 1) for k, x in v.items())
+    return False
+
+
+_scalars = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(-(2**63), 2**63 - 1),
+    st.booleans(),
+    st.none(),
+    st.text(max_size=3),
+    st.binary(max_size=3),
+)
+_trees = st.recursive(
+    _scalars,
+    lambda kids: st.one_of(
+        st.lists(kids, max_size=4), st.dictionaries(st.text(max_size=2), kids, max_size=3)
+    ),
+    max_leaves=25,
+)
+
+
+@given(_trees)
+def test_the_tree_check_agrees_with_the_plain_recursive_one(tree):
+    from cbfmix.protocol import _finite_tree
+
+    # through msgpack, as on the wire (tuples become lists, keys stay strings)
+    wire = msgpack.unpackb(msgpack.packb(tree), raw=False, strict_map_key=False)
+    assert _finite_tree(wire) == _plain_finite_tree(wire)
+
+
+@given(st.lists(_scalars, max_size=8))
+def test_the_number_list_check_refuses_bools_and_non_finite(values):
+    from cbfmix.protocol import _check
+
+    plain = all(
+        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in values
+    )
+    assert _check("F", values) == plain
+    assert _check("f", values[0] if values else 0.0) == (
+        not values
+        or (
+            isinstance(values[0], (int, float))
+            and not isinstance(values[0], bool)
+            and math.isfinite(values[0])
+        )
+    )

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from cbfmix import cliargs
 from cbfmix.core.distributed.registry import MAX_ITERATIONS, names
+from cbfmix.scenario import MAX_ROBOTS
 from cbfmix.swarm.config import CMD_TIMEOUT_PERIODS, DEFAULT_STARTUP_TIMEOUT
 
 
@@ -81,6 +82,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         " the processes mesh through gossip (N^2 links, Zenoh's default transport)",
     )
     p.add_argument(
+        "--agents-per-process",
+        type=_agents_per_process,
+        default="auto",
+        metavar="M|auto",
+        help="robots whose agents share one process (one Zenoh session and loop; each robot"
+        " keeps its own agent node, keys and fail-safe): 1 is one process per robot, as on the"
+        " robots of a lab; auto (the default): 1 up to 8 robots, else two agent processes per"
+        " core",
+    )
+    p.add_argument(
         "--startup-timeout",
         type=cliargs.seconds(3600.0),
         default=DEFAULT_STARTUP_TIMEOUT,
@@ -135,3 +146,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no progress lines, no summary")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
+
+
+def _agents_per_process(text: str) -> int | str:
+    if text == "auto":
+        return text
+    return cliargs.count(1, MAX_ROBOTS)(text)

@@ -23,7 +23,7 @@ from cbfmix.swarm.config import LOG_TAIL
 
 @dataclass
 class Child:
-    name: str  # "router", "sim", "mocap", "operator", "agent-3"
+    name: str  # "router", "sim", "mocap", "operator", "agent-3", "agents-4-6"
     kind: str  # liveliness kind
     ident: int  # liveliness id
     argv: list[str]
@@ -31,6 +31,7 @@ class Child:
     proc: subprocess.Popen | None = None
     started: float = 0.0
     killed: bool = False  # we sent SIGKILL
+    robots: tuple[int, ...] = ()  # an agent process: the robots it hosts (one token each)
 
     @property
     def pid(self) -> int | None:
@@ -39,6 +40,13 @@ class Child:
     @property
     def token(self) -> str:
         return f"{self.kind}/{self.ident}"
+
+    @property
+    def tokens(self) -> tuple[str, ...]:
+        """Every liveliness token the process declares (an agent process: one per robot)."""
+        if self.robots:
+            return tuple(f"{self.kind}/{r}" for r in self.robots)
+        return (self.token,)
 
     def start(self, env: dict) -> None:
         with open(self.log, "wb") as out:

@@ -178,11 +178,11 @@ class Launcher(SwarmPlan):
 
     def _wait_alive(self, col: Collector, wanted: list[Child], timeout: float) -> None:
         end = time.monotonic() + timeout
-        need = {c.token: c for c in wanted}
+        need = {tok: c for c in wanted for tok in c.tokens}
         last_report = time.monotonic()
         while True:
             seen = col.ever_alive()
-            missing = [c for tok, c in need.items() if tok not in seen]
+            missing = list({id(c): c for tok, c in need.items() if tok not in seen}.values())
             if not missing:
                 return
             self._show_startup(seen, missing)
@@ -209,7 +209,7 @@ class Launcher(SwarmPlan):
         """The start-up progress line (on a terminal only): who is up, who is awaited."""
         if not self.progress.enabled:
             return
-        up = sum(1 for c in self.children if c.token in seen)
+        up = sum(1 for c in self.children if all(t in seen for t in c.tokens))
         line = startup_line(
             up,
             len(self.children),
@@ -466,6 +466,7 @@ class Launcher(SwarmPlan):
         rec.extra_summary.update(
             {
                 "processes": self.processes(),
+                "agent_processes": [list(b) for b in self.hosts],
                 "failure": self.failure_public(),
                 "stopped": "running",
                 "recording_id": self.recording_id,
@@ -485,7 +486,7 @@ class Launcher(SwarmPlan):
         return trust_summary(col.data, col.truth_check.source, human)
 
     def _agent_alive(self, i: int) -> bool:
-        c = next((c for c in self.children if c.kind == "agent" and c.ident == i), None)
+        c = next((c for c in self.children if c.kind == "agent" and i in c.robots), None)
         return c is not None and c.poll() is None
 
     def _viz_frame(self, viz, data: Collected, builder, lt: Truth) -> None:
@@ -557,15 +558,20 @@ class Launcher(SwarmPlan):
         timing = timing_summary(self.scn, data, self.ticks, self.wall0, self.wall1)
         per_agent = timing.pop("per_agent")
         res = self.res1 or {}
+        hosts = {i: c for c in self.children if c.kind == "agent" for i in c.robots}
         for a in per_agent:
-            r = res.get(f"agent-{a['id']}", {})
-            a["cpu_percent"] = r.get("cpu_percent")
-            a["rss_mb"] = r.get("rss_mb")
-            a["pss_mb"] = r.get("pss_mb")
+            c = hosts.get(a["id"])
+            r = res.get(c.name, {}) if c is not None else {}
+            k = len(c.robots) if c is not None else 1
+            # a process that hosts k robots: each agent's share is 1/k of it
+            a["process"] = c.name if c is not None else None
+            for f in ("cpu_percent", "rss_mb", "pss_mb"):
+                a[f] = r.get(f) / k if r.get(f) is not None else None
         rec.extra_summary.update(timing)
         rec.extra_summary.update(
             {
                 "processes": self.processes(),
+                "agent_processes": [list(b) for b in self.hosts],
                 "per_agent": per_agent,
                 "resources": {
                     k: {kk: vv for kk, vv in v.items() if kk != "t"} for k, v in res.items()

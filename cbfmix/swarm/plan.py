@@ -29,7 +29,13 @@ from cbfmix.procs import free_port
 from cbfmix.protocol import Keys
 from cbfmix.scenario import load_scenario
 from cbfmix.swarm.children import Child
-from cbfmix.swarm.config import CMD_TIMEOUT_PERIODS, TELEMETRY_EVERY, write_client_config
+from cbfmix.swarm.config import (
+    AUTO_ONE_PER_ROBOT,
+    AUTO_PROCESSES_PER_CORE,
+    CMD_TIMEOUT_PERIODS,
+    TELEMETRY_EVERY,
+    write_client_config,
+)
 
 
 class SwarmPlan:
@@ -84,10 +90,14 @@ class SwarmPlan:
         if self.zenoh_mode == "auto":
             self.zenoh_mode = "neighbours"
         self.zenoh_file = self._zenoh_config()
-        self.agent_ports: dict[int, int] = {}  # neighbours mode: agent id -> listen port
+        # the agent processes: blocks (first, last) of robots, one process each
+        self.hosts = agent_blocks(self.scn.n, getattr(args, "agents_per_process", 1))
+        self.host_of = {i: h for h, (a, b) in enumerate(self.hosts) for i in range(a, b + 1)}
+        self.agent_ports: dict[int, int] = {}  # neighbours mode: agent id -> its process's port
         self.hub_ports: dict[str, int] = {}  # neighbours mode: sim, mocap -> listen port
         if self.zenoh_mode == "neighbours":
-            self.agent_ports = {i: free_port() for i in range(1, self.scn.n + 1)}
+            ports = [free_port() for _ in self.hosts]
+            self.agent_ports = {i: ports[h] for i, h in self.host_of.items()}
             # the launcher too: it receives the truth, every command and all telemetry
             self.hub_ports = {"sim": free_port(), "mocap": free_port(), "launcher": free_port()}
 
@@ -110,7 +120,7 @@ class SwarmPlan:
             if name == "mocap":  # started last: it links to the simulator (its truth source;
                 # the router does not forward peer to peer) and to every agent, all listening
                 out += ["--connect", f"{self.scheme}/127.0.0.1:{self.hub_ports['sim']}"]
-                for _, port in sorted(self.agent_ports.items()):
+                for port in dict.fromkeys(p for _, p in sorted(self.agent_ports.items())):
                     out += ["--connect", f"{self.scheme}/127.0.0.1:{port}"]
         elif self.zenoh_file is not None:
             out += ["--zenoh-config", str(self.zenoh_file)]
@@ -127,16 +137,22 @@ class SwarmPlan:
         return out
 
     def _agent_links(self, i: int) -> list[str]:
-        """Neighbours mode: agent i listens on its port and links to each graph neighbour with
-        a smaller id (one link per edge) and to the simulator; gossip off (the mocap bridge
-        links to every agent).
+        """Neighbours mode: the process of agent i (and of the robots it hosts with i) listens
+        on its port and links to the process of each graph neighbour of a hosted robot with a
+        smaller first id (one link per pair of processes) and to the simulator; gossip off (the
+        mocap bridge links to every agent process).
         The router does not forward between two peers (measured: a peer mocap bridge got no
         truth from a peer simulator through it), so every pair of peers that exchanges
         messages is linked directly; clients (operator, launcher) reach peers through it."""
-        out = ["--listen", f"{self.scheme}/127.0.0.1:{self.agent_ports[i]}", "--no-gossip"]
-        for j in sorted(self._graph_neighbours(i)):
-            if j < i:
-                out += ["--connect", f"{self.scheme}/127.0.0.1:{self.agent_ports[j]}"]
+        h = self.host_of[i]
+        a, b = self.hosts[h]
+        out = ["--listen", f"{self.scheme}/127.0.0.1:{self.agent_ports[a]}", "--no-gossip"]
+        linked = sorted({self.host_of[j] for r in range(a, b + 1)
+                         for j in self._graph_neighbours(r)} - {h})  # fmt: skip
+        for g in linked:
+            if g < h:
+                port = self.agent_ports[self.hosts[g][0]]
+                out += ["--connect", f"{self.scheme}/127.0.0.1:{port}"]
         # the commands go to the simulator (started before the agents) over a direct link;
         # the mocap bridge (started last) links to every agent itself
         out += ["--connect", f"{self.scheme}/127.0.0.1:{self.hub_ports['sim']}"]
@@ -182,7 +198,9 @@ class SwarmPlan:
         if self.secrets is not None:  # made already (a plan before the run)
             return
         if self.args.security is None:
-            roles = security.roles_for(self.scn.n, operator=self.scn.human is not None)
+            roles = security.roles_for(
+                self.scn.n, operator=self.scn.human is not None, hosts=self.hosts
+            )
             self.secrets = security.RunSecrets(roles, acl=security.acl_config(roles, self.keys))
             what = "per-run CA and identities, removed at the end"
         else:
@@ -247,8 +265,10 @@ class SwarmPlan:
                     d / "operator.log",
                 )
             )
-        for i in range(1, scn.n + 1):
-            argv = ["agent", s, "--id", str(i), "--method", self.method]
+        for a, b in self.hosts:
+            i, ids = a, (str(a) if a == b else f"{a}-{b}")
+            name = f"agent-{a}" if a == b else f"agents-{a}-{b}"
+            argv = ["agent", s, "--id", ids, "--method", self.method]
             argv += ["--schedule", self.schedule, "--telemetry-every", str(TELEMETRY_EVERY)]
             if self.args.iterations is not None:
                 argv += ["--iterations", str(self.args.iterations)]
@@ -258,11 +278,12 @@ class SwarmPlan:
                 argv += ["--state-timeout", repr(float(self.args.state_timeout))]
             kids.append(
                 Child(
-                    f"agent-{i}",
+                    name,
                     "agent",
                     i,
-                    argv + self._common(f"agent-{i}", agent=i),
-                    d / f"agent-{i}.log",
+                    argv + self._common(name, agent=i),
+                    d / f"{name}.log",
+                    robots=tuple(range(a, b + 1)),
                 )
             )
         kids.append(
@@ -289,3 +310,15 @@ class SwarmPlan:
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             env.setdefault(var, "1")
         return env
+
+
+def agent_blocks(n: int, per_process: int | str, cores: int | None = None) -> list[tuple[int, int]]:
+    """Robots 1..n in consecutive blocks ``(first, last)``, one agent process each:
+    ``per_process`` robots per block (the last may be smaller), or ``"auto"``: one robot per
+    process up to ``AUTO_ONE_PER_ROBOT`` robots, else ``AUTO_PROCESSES_PER_CORE`` processes
+    per core (``cores``: this machine's by default)."""
+    if per_process == "auto":
+        procs = AUTO_PROCESSES_PER_CORE * max(1, cores or os.cpu_count() or 1)
+        per_process = 1 if n <= AUTO_ONE_PER_ROBOT else -(-n // procs)
+    m = max(1, int(per_process))
+    return [(a, min(a + m - 1, n)) for a in range(1, n + 1, m)]

@@ -240,7 +240,15 @@ def format_swarm(s: dict) -> str:
     pr = s.get("processes", {})
     agents = pr.get("agent", [])
     names = [f"{k} {v}" for k, v in pr.items() if k not in ("agent", "rerun") and v is not None]
-    lines = [f"  processes: {len(names) + len(agents)} ({', '.join(names)}, agents {agents})"]
+    blocks = s.get("agent_processes") or []
+    hosting = ""
+    if any(a != b for a, b in blocks):  # several robots' agents per process
+        hosting = " hosting robots " + ", ".join(
+            f"{a}-{b}" if a != b else f"{a}" for a, b in blocks
+        )
+    lines = [
+        f"  processes: {len(names) + len(agents)} ({', '.join(names)}, agents {agents}{hosting})"
+    ]
     r = s.get("control_rate_hz", {})
     lines.append(
         f"  control rate: min {_fmt(r.get('min'), 'Hz')}, median {_fmt(r.get('median'), 'Hz')}"
@@ -261,7 +269,8 @@ def format_swarm(s: dict) -> str:
             f"    at the agents (pose published -> command published): p50"
             f" {_fmt(ag.get('p50'), 'ms', 2)}, p99 {_fmt(ag.get('p99'), 'ms', 2)}"
         )
-    st, steps, n = s.get("statuses") or {}, s.get("steps") or 0, len(agents)
+    st, steps = s.get("statuses") or {}, s.get("steps") or 0
+    n = len(s.get("per_agent") or []) or len(agents)  # robots (a process may host several)
     if steps and n:
         total = steps * n
         miss = s.get("missing_commands") or 0

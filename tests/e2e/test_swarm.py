@@ -581,6 +581,25 @@ def test_pipelined_swarm_is_the_default_and_safe_from_its_first_tick(tmp_path, s
     assert survivors(la) == []
 
 
+def test_agents_sharing_processes_run_secured_and_safe(tmp_path, scratch_env):
+    """--agents-per-process 2 on k5: processes for robots 1-2, 3-4 and 5, each with its own
+    identity (agents-1-2 may command robots 1 and 2 only); every robot is commanded, and the
+    run is SAFE from its first tick."""
+    rc, s, la = _run(tmp_path, scratch_env, "--method", "admm", "--agents-per-process", "2")
+    assert s["violations"] == 0, violation_report(s)
+    assert rc == 0, la.stderr()
+    assert s["agent_processes"] == [[1, 2], [3, 4], [5, 5]]
+    assert len(s["processes"]["agent"]) == 3
+    assert [a["process"] for a in s["per_agent"]] == ["agents-1-2"] * 2 + ["agents-3-4"] * 2 + [
+        "agent-5"
+    ]
+    tr = np.load(tmp_path / "rec" / "trace.npz")
+    assert tr["cmd_received"][10:].mean(axis=0).min() > 0.9, "every robot commanded"
+    assert "hosting robots 1-2, 3-4, 5" in la.stdout()
+    assert s["agents_dropped"] == {}, s["agents_dropped"]
+    assert survivors(la) == []
+
+
 @pytest.mark.parametrize("schedule", ["pipelined", "lockstep"])
 def test_a_swarm_that_cannot_keep_up_degrades_but_never_violates(tmp_path, scratch_env, schedule):
     """Two busy loops on this 2-core machine next to the nine processes: late states, late
@@ -610,12 +629,13 @@ TREE21 = ROOT / "config" / "scenarios" / "s13b_k21_tree.yaml"
 
 
 def test_the_21_robot_tree_cannot_keep_up_on_two_cores_and_never_violates(tmp_path, scratch_env):
-    """25 processes on 2 cores: the agents run at a fraction of 50 Hz, commands go missing and
-    partners' messages come late while the tree is pulled in (CM rows from h = -193) and the
-    human drags its lower arm (from t = 5 s). It degrades, reported (STALLED, exit 4), and
-    violates no counted row: before the shortfall price of the pipelined budget rows was
-    1 / |h|, robots in the line gave up counted rows to pull uncounted ones in (12 to 66
-    violating ticks per 20 s run, cm:4-5 down to -0.61)."""
+    """21 agents (by default four processes of up to six) next to the simulator, mocap bridge,
+    operator, router and launcher on 2 cores: the agents run at a fraction of 50 Hz, commands
+    go missing and partners' messages come late while the tree is pulled in (CM rows from
+    h = -193) and the human drags its lower arm (from t = 5 s). It degrades, reported
+    (STALLED, exit 4), and violates no counted row: before the shortfall price of the
+    pipelined budget rows was 1 / |h|, robots in the line gave up counted rows to pull
+    uncounted ones in (12 to 66 violating ticks per 20 s run, cm:4-5 down to -0.61)."""
     rec = tmp_path / "rec"
     la = Launch(tmp_path, str(TREE21), "--method", "admm", "--duration", "10", "--record", str(rec),
                 env=scratch_env)  # fmt: skip

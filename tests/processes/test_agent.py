@@ -856,6 +856,68 @@ def test_zenoh_team_of_agents_commands_what_the_in_process_controller_computes(
         assert a.node.drops.total == 0 and a.node.skipped == 0
 
 
+def _heard(node: AgentNode, k: int) -> bool:
+    """Every coupling neighbour's message of tick k (or later) has reached the node."""
+    return all(node.progress.get(j, (-1, -1))[0] >= k for j in node.coupling)
+
+
+@pytest.mark.parametrize("method", [m for m in ("admm", "consensus") if m in METHODS])
+def test_two_processes_hosting_the_team_command_what_the_in_process_controller_computes(
+    k5, zenoh_hub, method
+):
+    """Robots 1-3 on one session and 4-5 on another (``cbfmix agent --id A-B``), pipelined:
+    the co-hosted nodes' messages stay inside their process, the others cross Zenoh, and
+    every command equals the in-memory team's bit for bit."""
+    tap = Tap(zenoh_hub.session)
+    hosts = [
+        ZenohAgent(
+            [AgentNode(k5, i, method=method, schedule="pipelined") for i in ids],
+            connect_cfg(zenoh_hub.endpoint),
+        )
+        for ids in ((1, 2, 3), (4, 5))
+    ]
+    threads = [threading.Thread(target=h.serve, daemon=True) for h in hosts]
+    for t in threads:
+        t.start()
+    try:
+        assert all(h.ready.wait(WAIT) for h in hosts), "a host did not start"
+        assert hosts[0].inbox_key == KEYS.host_inbox()
+        tap.put(*human_msg(5, 0, U_HUMAN(0)))
+        assert wait_until(lambda: all(h.matched() for h in hosts), WAIT)
+        ctl = DistributedController(k5, method, schedule="pipelined")
+        for k in range(8):
+            p = team_positions(k5, k)
+            tap.put(*human_msg(5, k, U_HUMAN(k)))
+            tap.put(*frame_msg(k, p))
+            cmds = [tap.at(KEYS.cmd(i + 1), k) for i in range(k5.n)]
+            assert all(c is not None for c in cmds), f"tick {k}: missing commands"
+            ref = ctl.tick(k, k / RATE, p, None, U_HUMAN(k), None)
+            np.testing.assert_array_equal(np.array([[c["vx"], c["vy"]] for c in cmds]), ref.u)
+            assert [c["status"] for c in cmds] == ref.status.tolist()
+            # the next frame only once every bundle of this tick is in (lock step, as the
+            # in-memory team runs): a robot's tick-k messages are used at tick k + 1
+            assert wait_until(
+                lambda k=k: all(_heard(n, k) for h in hosts for n in h.nodes), WAIT
+            ), f"tick {k}: a bundle did not arrive"
+        # a message for robots no process here hosts, and junk on a hosted robot's key: the
+        # first is counted as not ours, the second refused by that robot's node only
+        junk = KEYS.solvers(4, [9])
+        tap.put(junk, b"\x00")
+        tap.put(KEYS.solvers(4, [1]), b"\x00")
+        assert wait_until(lambda: hosts[0].unrouted >= 1, WAIT)
+        assert wait_until(lambda: hosts[0].nodes[0].drops.total == 1, WAIT)
+        assert [n.drops.total for n in hosts[0].nodes[1:] + hosts[1].nodes] == [0, 0, 0, 0]
+    finally:
+        for h in hosts:
+            h.stop()
+        for t in threads:
+            t.join(WAIT)
+    assert not any(t.is_alive() for t in threads)
+    for i in range(k5.n):  # every robot's fail-safe zero command went out at the stop
+        last = tap.of(KEYS.cmd(i + 1))[-1]
+        assert (last["vx"], last["vy"]) == (0.0, 0.0)
+
+
 def test_zenoh_agent_drops_malformed_payloads_counts_them_and_keeps_its_command(
     k5, zenoh_hub, agents
 ):

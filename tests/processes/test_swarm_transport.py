@@ -119,3 +119,98 @@ def test_a_labs_identities_are_used_as_they_are_and_kept(tmp_path):
         assert _values(c.argv, "--security") == [str(lab)], c.name
     la._remove_secrets()
     assert sorted(p.name for p in lab.iterdir()) == sorted(roles)
+
+
+# ------------------------------------------------------------------ agents sharing processes
+
+from hypothesis import given  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from cbfmix.swarm.plan import agent_blocks  # noqa: E402
+
+TREE21 = ROOT / "config" / "scenarios" / "s13b_k21_tree.yaml"
+
+
+@given(
+    st.integers(1, 300),
+    st.one_of(st.just("auto"), st.integers(1, 300)),
+    st.integers(1, 16),
+)
+def test_agent_blocks_partition_the_robots_in_order(n, per, cores):
+    blocks = agent_blocks(n, per, cores)
+    ids = [i for a, b in blocks for i in range(a, b + 1)]
+    assert ids == list(range(1, n + 1))
+    assert all(a <= b for a, b in blocks)
+    if per == "auto":
+        if n <= 8:  # one process per robot, as on a lab's robots
+            assert len(blocks) == n
+        else:
+            assert len(blocks) <= 2 * cores
+    else:
+        assert all(b - a + 1 <= per for a, b in blocks)
+
+
+def test_hosted_agents_link_process_to_process_along_the_graph(tmp_path):
+    p = argparse.ArgumentParser()
+    swarm.add_arguments(p)
+    args = p.parse_args([str(TREE21), "--log-dir", str(tmp_path), "--agents-per-process", "6"])
+    la = swarm.Launcher(args)
+    assert la.hosts == [(1, 6), (7, 12), (13, 18), (19, 21)]
+    la._make_secrets()
+    try:
+        kids = {c.name: c for c in la._plan()}
+        hosts = [kids[n] for n in ("agents-1-6", "agents-7-12", "agents-13-18", "agents-19-21")]
+        assert [c.argv[c.argv.index("--id") + 1] for c in hosts] == ["1-6", "7-12", "13-18",
+                                                                       "19-21"]  # fmt: skip
+        assert [c.tokens for c in hosts][3] == ("agent/19", "agent/20", "agent/21")
+        assert not any(n.startswith("agent-") for n in kids)
+        # the processes' own identities: one per process, named by its robots
+        for c in hosts:
+            assert (la.secrets.directory / c.name / "key.pem").is_file()
+        # one link per pair of processes whose robots share a graph edge, from the later one
+        port = {h: la.agent_ports[a] for h, (a, _) in enumerate(la.hosts)}
+        edges = {
+            tuple(sorted((la.host_of[i], la.host_of[j])))
+            for i in range(1, 22)
+            for j in la._graph_neighbours(i)
+            if la.host_of[i] != la.host_of[j]
+        }
+        for h, c in enumerate(hosts):
+            links = {int(e.rsplit(":", 1)[1]) for e in _values(c.argv, "--connect")}
+            want = {port[g] for g, k in edges if k == h}
+            assert want <= links and not ({port[g] for g in port} - want - {port[h]}) & links
+            assert _values(c.argv, "--listen") == [f"tls/127.0.0.1:{port[h]}"]
+        mocap = {int(e.rsplit(":", 1)[1]) for e in _values(kids["mocap"].argv, "--connect")}
+        assert set(port.values()) <= mocap
+    finally:
+        la._remove_secrets()
+
+
+def test_a_host_identity_publishes_as_its_robots_only():
+    from cbfmix import security
+    from cbfmix.protocol import Keys
+
+    k = Keys("cbfmix")
+    roles = security.roles_for(5, hosts=[(1, 1), (2, 4), (5, 5)])
+    assert roles[-3:] == ["agent-1", "agents-2-4", "agent-5"]
+    g = security.grants(roles, k)["agents-2-4"]
+    assert set(g.publish) == {k.cmd(i) for i in (2, 3, 4)} | {f"cbfmix/agent/{i}/**" for i in
+                                                              (2, 3, 4)}  # fmt: skip
+    assert set(g.tokens) == {k.alive("agent", i) for i in (2, 3, 4)}
+    assert k.host_inbox() in g.subscribe and k.human(5) not in g.subscribe
+    assert security.hosted_robots("agents-2-4") == (2, 3, 4)
+    assert security.grants(roles, k)["agent-5"].publish == (k.cmd(5), "cbfmix/agent/5/**")
+    with pytest.raises(security.SecurityError, match="agents-4-2"):
+        security.create_identities("/nonexistent/never-made", ["agents-4-2"])
+
+
+def test_the_agent_command_takes_one_robot_or_a_range():
+    from cbfmix.cli import build_parser
+
+    p = build_parser("agent")
+    k5 = str(ROOT / "config" / "scenarios" / "k5_huil.yaml")
+    assert p.parse_args(["agent", k5, "--id", "3"]).robots == (3,)
+    assert p.parse_args(["agent", k5, "--id", "2-4"]).robots == (2, 3, 4)
+    for bad in ("4-2", "0-3", "a-b", "2-", "3-3"):
+        with pytest.raises(SystemExit):
+            p.parse_args(["agent", k5, "--id", bad])
