@@ -80,6 +80,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     rec = simulate(
         scn,
         method=method,
+        cmd_latency=args.cmd_latency,
         duration=args.duration,
         seed=args.seed,
         progress=None if not args.quiet else False,
@@ -199,6 +200,14 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         type=cliargs.probability,
         default=0.0,
         help="bus: probability a message is one round late",
+    )
+    p.add_argument(
+        "--cmd-latency",
+        type=cliargs.seconds(1.0, zero=True),
+        default=0.0,
+        metavar="S",
+        help="[s] each command reaches its robot a random time in [0, S] after its tick, as in"
+        " a swarm (the robot holds its previous one; older than two periods: zero)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.add_argument("--json", action="store_true", help="with --quiet: print the summary as JSON")

@@ -44,13 +44,20 @@ def simulate(
     progress: bool | None = None,
     controller: TeamController | None = None,
     record_dir: str | None = None,
+    cmd_latency: float = 0.0,
     **options: object,
 ) -> Record:
     """Run ``scenario`` closed-loop in this process and return its :class:`Record`.
 
-    ``record_dir``: write the record there as the run goes, and finished at the end."""
+    ``record_dir``: write the record there as the run goes, and finished at the end.
+    ``cmd_latency`` [s]: the swarm's timing, in process: each robot's command of tick k reaches
+    the plant a uniform random time in [0, cmd_latency] after the tick (seeded, per robot and
+    tick; at the plant's step resolution), the robot holds its newest received command until
+    then, and a held command older than two control periods (by the stamp of the tick it was
+    computed at) is not applied: zero, as the simulator process does (``--cmd-max-age``)."""
     method = method or scenario.control.method
     ctl = controller or make_controller(scenario, method, **options)
+    late = _LateCommands(scenario, cmd_latency, seed) if cmd_latency > 0 else None
     mixer = Mixer(scenario)
     plant = Plant(scenario, seed=seed)
     builder = RowBuilder(scenario)
@@ -94,8 +101,13 @@ def simulate(
         rec["solve"][k] = out.solve_time_s
         for key, val in out.extras.items():
             extra_series.setdefault(key, []).append(val)
-        for _ in range(scenario.substeps):
-            plant.step(out.u)
+        if late is None:
+            for _ in range(scenario.substeps):
+                plant.step(out.u)
+        else:
+            late.send(t, out.u)
+            for s in range(scenario.substeps):
+                plant.step(late.applied(t + s / scenario.sim.rate_hz))
         if writer is not None and (writer.due() or k == T - 1):
             part = _record(scenario, method, rec, names, k + 1)
             chunk = {key: val[written : k + 1] for key, val in part.arrays().items()}
@@ -119,6 +131,36 @@ def simulate(
     if writer is not None:
         writer.finish(out)
     return out
+
+
+class _LateCommands:
+    """Commands reaching the plant late (``simulate(cmd_latency=...)``), held as the simulator
+    process holds them."""
+
+    MAX_AGE_PERIODS = 2.0  # as sim.main.CMD_MAX_AGE_PERIODS
+
+    def __init__(self, scenario: Scenario, latency: float, seed: int | None):
+        n = scenario.n
+        self.latency = float(latency)
+        self.max_age = self.MAX_AGE_PERIODS / scenario.control.rate_hz
+        self.rng = np.random.default_rng(np.random.SeedSequence([0 if seed is None else seed, 7]))
+        self.pending: list[list[tuple[float, float, np.ndarray]]] = [[] for _ in range(n)]
+        self.held = np.zeros((n, 2))
+        self.stamp = np.full(n, -np.inf)
+        self.eps = 1e-9
+
+    def send(self, t: float, u: np.ndarray) -> None:
+        for i, a in enumerate(self.rng.uniform(0.0, self.latency, len(self.pending))):
+            self.pending[i].append((t + a, t, np.array(u[i], dtype=float)))
+
+    def applied(self, now: float) -> np.ndarray:
+        for i, box in enumerate(self.pending):
+            arrived = [m for m in box if m[0] <= now + self.eps]
+            if arrived:
+                _, self.stamp[i], self.held[i] = max(arrived, key=lambda m: m[0])
+                self.pending[i] = [m for m in box if m[0] > now + self.eps]
+        ok = (now - self.stamp) <= self.max_age + self.eps
+        return np.where(ok[:, None], self.held, 0.0)
 
 
 def _record(scenario: Scenario, method: str, rec: dict, names: list[str], k: int) -> Record:

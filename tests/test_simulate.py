@@ -159,3 +159,53 @@ def test_a_reader_that_leaves_early_gets_no_traceback():
     err = p.stderr.read().decode(errors="replace")
     assert p.wait(120) == 141, err
     assert "Traceback" not in err, err
+
+
+# ---- commands that reach the robots late (the swarm's timing, in process)
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
+
+
+def test_late_commands_are_held_until_they_arrive_and_expire_after_two_periods():
+    from cbfmix.sim.main import CMD_MAX_AGE_PERIODS
+
+    from cbfmix.simulate import _LateCommands
+
+    scn = load_scenario(SCENARIOS / "k5_huil.yaml")
+    assert _LateCommands.MAX_AGE_PERIODS == CMD_MAX_AGE_PERIODS, "as the simulator process"
+    late = _LateCommands(scn, 0.015, seed=3)
+    u0, u1 = np.full((scn.n, 2), 0.1), np.full((scn.n, 2), 0.2)
+    late.send(0.0, u0)
+    arrive = np.array([m[0] for box in late.pending for m in box])
+    assert ((arrive >= 0.0) & (arrive <= 0.015)).all()
+    got = late.applied(0.0)
+    np.testing.assert_array_equal(got, np.where((arrive <= 1e-9)[:, None], u0, 0.0))
+    np.testing.assert_array_equal(late.applied(0.016), u0)  # every one has arrived
+    late.send(0.02, u1)
+    np.testing.assert_array_equal(late.applied(0.036), u1)
+    np.testing.assert_array_equal(late.applied(0.02 + 0.04), u1)  # two periods: still held
+    np.testing.assert_array_equal(late.applied(0.02 + 0.0401), 0.0)  # then zero
+    again = _LateCommands(scn, 0.015, seed=3)
+    again.send(0.0, u0)
+    assert [m[0] for box in again.pending for m in box] == arrive.tolist(), "seeded"
+
+
+@pytest.mark.parametrize("name", ["k5_huil", "s6_sml_k5_huil", "s8_sml_k5_extra"])
+def test_commands_applied_within_a_period_of_their_pose_keep_the_team_safe(name):
+    """Latency up to 15 ms (of a 20 ms period; the k5 swarm's p99 is about 10 ms): every
+    robot holds its previous command until its new one lands, and no counted row breaks."""
+    scn = load_scenario(SCENARIOS / f"{name}.yaml")
+    s = simulate(scn, method="admm", duration=10, cmd_latency=0.015, seed=1, progress=False)
+    assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known limit (docs/distributed.md, 'Command latency'): the distributed certificate"
+    " assumes every robot applies its tick's command within a period of the pose; commands"
+    " landing up to two periods late mix ticks and break rows",
+)
+def test_commands_landing_up_to_two_periods_late_keep_the_team_safe():
+    scn = load_scenario(SCENARIOS / "k5_huil.yaml")
+    s = simulate(scn, method="admm", duration=20, cmd_latency=0.039, seed=1, progress=False)
+    assert s.summary()["violations"] == 0

@@ -177,6 +177,20 @@ def test_timing_counts_the_commands_received_inside_the_wall_window(scn):
     assert timing_summary(scn, d, 10, None, None)["control_rate_hz"]["min"] is None
 
 
+def test_commands_later_than_one_period_are_counted_and_the_summary_says_so(scn):
+    d = collected(scn, 10)
+    for k in (3, 4):  # robot 2's commands of two ticks arrive 25 ms after their pose (> 20 ms)
+        c = d.cmd[(2, k)]
+        d.cmd[(2, k)] = Command(c.vx, c.vy, c.status, c.pose_wall + 0.025, c.pose_wall)
+    t = timing_summary(scn, d, 10, 100.0, 100.2)
+    assert t["latency_ms"]["pose_to_cmd"]["over_one_period"] == 2
+    text = format_swarm({**t, "processes": {"agent": [1]}, "steps": 10})
+    assert "2 commands (4.0 %) arrived more than one control period after their pose" in text
+    on_time = timing_summary(scn, collected(scn, 10), 10, 100.0, 100.2)
+    assert on_time["latency_ms"]["pose_to_cmd"]["over_one_period"] == 0
+    assert "control period" not in format_swarm({**on_time, "processes": {"agent": [1]}})
+
+
 def test_the_human_commands_are_held_until_the_next_and_summarised(scn):
     d = collected(scn, 6)
     d.human = [HumanCommand(0.05, 0.3, 0.0), HumanCommand(0.0, 0.1, 0.2)]  # out of order

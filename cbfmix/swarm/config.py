@@ -23,11 +23,11 @@ STALL_TIMEOUT = 10.0  # [s] wall without sim time advancing: the run has failed
 LOOP_HUNG_S = 3 * STALL_TIMEOUT
 FINAL_WAIT = 0.5  # [s] wall: after the last tick, wait this long for its commands
 LOG_TAIL = 12
-# --agents-per-process auto: one process per robot up to AUTO_ONE_PER_ROBOT robots (a lab's
-# shape; k5 keeps its latency: co-hosted nodes run one after the other), and for bigger teams
-# AUTO_PROCESSES_PER_CORE agent processes per core, the robots in consecutive blocks. Each
-# process costs a Zenoh session, an interpreter and its wake-ups; measured side by side in
-# benchmarks/bench_swarm.py --hosting (README, "Swarm scale")
+# --agents-per-process auto (opt-in; the default is one process per robot): one process per
+# robot up to AUTO_ONE_PER_ROBOT robots (k5 keeps its latency: co-hosted nodes run one after
+# the other), and for bigger teams AUTO_PROCESSES_PER_CORE agent processes per core, the robots
+# in consecutive blocks. Each process costs a Zenoh session, an interpreter and its wake-ups;
+# measured side by side in benchmarks/bench_swarm.py --hosting (README, "Swarm scale")
 AUTO_ONE_PER_ROBOT = 8
 AUTO_PROCESSES_PER_CORE = 2
 PEER_MAX_AGENTS = 8  # before neighbours mode: --zenoh-mode auto meshed up to this many agents

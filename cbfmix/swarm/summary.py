@@ -177,6 +177,7 @@ def timing_summary(
 ) -> dict:
     """Achieved control rate, tick time and pose-to-command latency from the received traffic."""
     N = scn.n
+    period_ms = 1e3 / scn.control.rate_hz
     rates, tick_ms, lat_all, per_agent, at_agent = [], [], [], [], []
     span = (wall1 - wall0) if (wall0 is not None and wall1 is not None) else None
     for i in range(1, N + 1):
@@ -219,6 +220,10 @@ def timing_summary(
                 "p99": _pct(lat_all, 99),
                 "max": _pct(lat_all, 100),
                 "samples": len(lat_all),
+                # commands received more than one control period after their pose: outside
+                # what the distributed certificate covers (docs/distributed.md, "Command
+                # latency")
+                "over_one_period": int(sum(1 for x in lat_all if x > period_ms)),
             },
             # at the agent: the pose's publication -> the command's (no observer in the path)
             "pose_to_cmd_at_agent": {
@@ -268,6 +273,15 @@ def format_swarm(s: dict) -> str:
         lines.append(
             f"    at the agents (pose published -> command published): p50"
             f" {_fmt(ag.get('p50'), 'ms', 2)}, p99 {_fmt(ag.get('p99'), 'ms', 2)}"
+        )
+    late = lat.get("over_one_period") or 0
+    if late:
+        share = 100.0 * late / max(1, lat.get("samples") or 1)
+        lines.append(
+            f"  note: {late} commands ({share:.1f} %) arrived more than one control period after"
+            " their pose:\n        the distributed certificate covers commands applied within"
+            " a period of their pose;\n        later ones can break a row (docs/distributed.md,"
+            " 'Command latency')"
         )
     st, steps = s.get("statuses") or {}, s.get("steps") or 0
     n = len(s.get("per_agent") or []) or len(agents)  # robots (a process may host several)

@@ -629,8 +629,8 @@ TREE21 = ROOT / "config" / "scenarios" / "s13b_k21_tree.yaml"
 
 
 def test_the_21_robot_tree_cannot_keep_up_on_two_cores_and_never_violates(tmp_path, scratch_env):
-    """21 agents (by default four processes of up to six) next to the simulator, mocap bridge,
-    operator, router and launcher on 2 cores: the agents run at a fraction of 50 Hz, commands
+    """21 agent processes next to the simulator, mocap bridge, operator, router and launcher
+    on 2 cores: the agents run at a fraction of 50 Hz, commands
     go missing and partners' messages come late while the tree is pulled in (CM rows from
     h = -193) and the human drags its lower arm (from t = 5 s). It degrades, reported
     (STALLED, exit 4), and violates no counted row: before the shortfall price of the
