@@ -214,3 +214,15 @@ def test_the_agent_command_takes_one_robot_or_a_range():
     for bad in ("4-2", "0-3", "a-b", "2-", "3-3"):
         with pytest.raises(SystemExit):
             p.parse_args(["agent", k5, "--id", bad])
+
+
+def test_the_swarm_takes_agents_per_process_as_a_count_or_auto():
+    p = argparse.ArgumentParser()
+    swarm.add_arguments(p)
+    k5 = str(ROOT / "config" / "scenarios" / "k5_huil.yaml")
+    assert p.parse_args([k5]).agents_per_process == 1, "one process per robot by default"
+    assert p.parse_args([k5, "--agents-per-process", "auto"]).agents_per_process == "auto"
+    assert p.parse_args([k5, "--agents-per-process", "3"]).agents_per_process == 3
+    for bad in ("0", "-1", "many", "1.5"):
+        with pytest.raises(SystemExit):
+            p.parse_args([k5, "--agents-per-process", bad])
