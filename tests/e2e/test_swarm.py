@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[2]
 K5 = ROOT / "config" / "scenarios" / "k5_huil.yaml"
 RUN_TIMEOUT = 150.0  # [s] wall for one launcher (start-up on a loaded machine is the slow part)
 SHUTDOWN_WITHIN = 2.0  # [s] the launcher's own promise
-STARTUP_S = 1.0  # [s] start-up transient of the known K5 start-up issue (see the main test)
+STARTUP_S = 1.0  # [s] the lockstep schedule's known K5 start-up transient (docs/distributed.md)
 
 
 class Launch:
@@ -179,20 +179,10 @@ def k5_run(tmp_path_factory, scratch_env):
 def test_swarm_k5_run_is_safe_with_at_least_six_processes_and_exits_0(k5_run):
     la: Launch = k5_run["launch"]
     s = json.loads((k5_run["rec"] / "summary.json").read_text())
-    # Known, reported start-up issue (issue 4 note, docs/protocol.md): K5 HuIL starts with
-    # cm:2-3 exactly at h = 0 and robot 2's local QP infeasible; under load a DEGRADED partner
-    # does not compensate its relaxed row and h dips in the first 0.1-0.4 s (about 1 run in 5 at
-    # load average 4-7). What must hold: no violation after the start-up transient, and none
-    # that is silent (a fallback status is reported at or just before every violating tick).
-    from cbfmix.record import counted, load_trace
-
-    tr = load_trace(k5_run["rec"])
-    bad = (counted(tr["h"]) & (tr["h"] < -s["tolerance"])).any(axis=1)
-    late = tr["t"][bad & (tr["t"] > STARTUP_S)]
-    assert late.size == 0, violation_report(s)
-    for k in np.flatnonzero(bad):
-        assert (tr["status"][max(k - 5, 0) : k + 1] != 0).any(), f"silent violation at tick {k}"
-    assert k5_run["rc"] == (0 if s["violations"] == 0 else 1), f"{la.stdout()}\n{la.stderr()}"
+    # No start-up allowance: cm:2-3 starts exactly at h = 0, and the pipelined schedule's
+    # tick 0 (no solver message yet) is the half split at both ends of every edge.
+    assert s["violations"] == 0, violation_report(s)
+    assert k5_run["rc"] == 0, f"{la.stdout()}\n{la.stderr()}"
     assert s["steps"] == 200 and s["method"] == "admm" and s["schedule"] == "pipelined"
     pr = s["processes"]
     assert len(pr["agent"]) == 5

@@ -21,7 +21,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 zenoh = pytest.importorskip("zenoh")
@@ -332,7 +331,6 @@ def test_a_direct_peer_link_is_checked_by_the_receiving_process(lab):
 
 ROOT = Path(__file__).resolve().parents[2]
 SWARM_TIMEOUT = 180.0  # [s] wall: start-up on a loaded 2-core machine is the slow part
-STARTUP_DIP_S = 1.0  # [s] sim time: the known k5 start-up transient (as tests/e2e/test_swarm.py)
 
 
 def test_a_default_swarm_run_is_secured_safe_refuses_outsiders_and_leaves_no_secret(tmp_path):
@@ -363,19 +361,10 @@ def test_a_default_swarm_run_is_secured_safe_refuses_outsiders_and_leaves_no_sec
             os.killpg(p.pid, signal.SIGKILL)
             p.wait()
     text = err.read_text()
-    # SAFE as before: the k5 start-up dip of docs/distributed.md (cm:2-3 starts at h = 0; under
-    # load, about 1 run in 5, secured or not) may make the first ticks VIOLATED, reported with
-    # a fallback status; nothing after the start-up transient, and never silently
-    from cbfmix.record import counted, load_trace
-
+    # SAFE from the first tick (the pipelined default: no start-up allowance)
     summary = json.loads((tmp_path / "rec" / "summary.json").read_text())
-    assert p.returncode == (0 if summary["violations"] == 0 else 1), text
-    assert summary["verdict"] in ("SAFE", "VIOLATED"), summary["verdict"]
-    tr = load_trace(tmp_path / "rec")
-    bad = (counted(tr["h"]) & (tr["h"] < -summary["tolerance"])).any(axis=1)
-    assert not (bad & (tr["t"] > STARTUP_DIP_S)).any(), out.decode()
-    for k in np.flatnonzero(bad):
-        assert (tr["status"][max(k - 5, 0) : k + 1] != 0).any(), f"silent violation at tick {k}"
+    assert summary["violations"] == 0 and summary["verdict"] == "SAFE", text
+    assert p.returncode == 0, text
     child_logs = sorted(logs.glob("*.log"))
     assert len(child_logs) >= 8
     secrets = set()
