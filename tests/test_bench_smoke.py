@@ -69,3 +69,15 @@ def test_transport_floor_benchmark_runs_its_smallest_case(variant):
     assert r["n"] == 5 and r["exchanges"] == 2 and r["variant"] == variant
     assert np.isfinite([r["tick_p50"], r["tick_p99"], r["ex_p50"], r["cpu"]]).all()
     assert 0.0 <= r["missed"] <= 1.0 and r["tick_p50"] > 0.0
+
+
+def test_the_latency_benchmark_runs_and_its_on_time_baseline_is_safe(capsys):
+    path = BENCH.parent / "bench_latency.py"
+    spec = importlib.util.spec_from_file_location("cbfmix_bench_latency", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    argv = ["--cases", "k5_huil", "--methods", "admm", "--latencies", "0", "0.015"]
+    assert mod.main([*argv, "--seeds", "1", "--duration", "3"]) == 0
+    rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| k5_huil")]
+    assert len(rows) == 2
+    assert rows[0].split("|")[4].strip() == "0", rows[0]  # on time: no violating tick

@@ -1,0 +1,76 @@
+"""What late commands do to the distributed certificate: ``cbfmix simulate --cmd-latency``
+side by side with the on-time run (docs/distributed.md, "Command latency").
+
+    python benchmarks/bench_latency.py                     # admm and dual, the default cases
+    python benchmarks/bench_latency.py --methods admm --latencies 0 0.015 0.039
+    python benchmarks/bench_latency.py --cases k5_huil --seeds 1 2 3 --duration 10
+
+Each run is ``simulate(scenario, method, cmd_latency=L, seed=s)``: every robot's command of
+tick k reaches its plant a seeded uniform random time in [0, L] after the tick, the robot
+holds its newest received command until then, and a command older than two control periods
+is not applied (zero), as the simulator process does. L = 0 is the on-time baseline. Per row:
+violating ticks (counted rows, summed over seeds), the rows that broke, min h per family (over
+seeds) and the robot-ticks with a fallback status. Deterministic: no timings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from cbfmix.scenario import load_scenario
+from cbfmix.simulate import simulate
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
+CASES = ("k5_huil", "s6_sml_k5_huil", "s8_sml_k5_extra", "s13b_k21_tree")
+LATENCIES = (0.0, 0.01, 0.015, 0.02, 0.03, 0.039)
+
+
+def run(case: str, method: str, latency: float, seeds, duration: float | None) -> dict:
+    scn = load_scenario(SCENARIOS / f"{case}.yaml")
+    viol, rows, fallbacks, min_h = 0, set(), 0, {}
+    for seed in seeds:
+        s = simulate(
+            scn, method=method, duration=duration, cmd_latency=latency, seed=seed, progress=False
+        ).summary()
+        viol += s["violations"]
+        rows |= set(s["violated_rows"])
+        fallbacks += s["fallbacks"]
+        for fam, v in s["min_h"].items():
+            min_h[fam] = min(v, min_h.get(fam, v))
+    return {"violations": viol, "rows": sorted(rows), "fallbacks": fallbacks, "min_h": min_h}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
+    ap.add_argument("--methods", nargs="+", default=["admm", "dual"])
+    ap.add_argument("--latencies", nargs="+", type=float, default=list(LATENCIES), metavar="S")
+    ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--duration", type=float, default=20.0, help="[s] sim time per run")
+    args = ap.parse_args(argv)
+    print(
+        f"{args.duration:g} s of sim time per run, seeds {args.seeds}, 50 Hz control"
+        " (period 20 ms)\n"
+    )
+    print(
+        "| case | method | latency up to [ms] | violating ticks | broken rows | min h | fallbacks |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for case in args.cases:
+        for method in args.methods:
+            for lat in args.latencies:
+                r = run(case, method, lat, args.seeds, args.duration)
+                mh = ", ".join(f"{k} {v:+.3f}" for k, v in r["min_h"].items())
+                rows = ", ".join(r["rows"][:4]) + (" ..." if len(r["rows"]) > 4 else "")
+                print(
+                    f"| {case} | {method} | {1e3 * lat:g} | {r['violations']} | {rows or '-'} |"
+                    f" {mh} | {r['fallbacks']} |",
+                    flush=True,
+                )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
