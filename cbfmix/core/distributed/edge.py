@@ -12,6 +12,7 @@ the stiffness-weighted repair, and the settle rounds that hand a shortfall over
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -76,6 +77,16 @@ def _floats(data: dict, key: str, n: int) -> list[float] | None:
     return out if all(math.isfinite(x) for x in out) else None
 
 
+@functools.lru_cache(maxsize=64)
+def _pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(m, k=1)``, made once per size (a quarter of :func:`exact_2d`'s time on
+    the 21-robot tree under message loss went to building them)."""
+    ii, jj = np.triu_indices(m, k=1)
+    ii.setflags(write=False)
+    jj.setflags(write=False)
+    return ii, jj
+
+
 def exact_2d(q: np.ndarray, G: np.ndarray, b: np.ndarray, vmax: float | None) -> np.ndarray | None:
     """LOCAL HELPER (exact): argmin |u - q|^2 s.t. G u + b >= 0 and |u_x|, |u_y| <= vmax.
 
@@ -116,7 +127,7 @@ def exact_2d(q: np.ndarray, G: np.ndarray, b: np.ndarray, vmax: float | None) ->
     X1 = X1[viol < 0.0]
     cand = X1[feasible(X1)] if len(X1) else X1
     if len(cand) == 0:
-        ii, jj = np.triu_indices(len(b), k=1)
+        ii, jj = _pairs(len(b))
         a, c = G[ii], G[jj]
         det = a[:, 0] * c[:, 1] - a[:, 1] * c[:, 0]
         ok = np.abs(det) > 1e-12 * gn[ii] * gn[jj]
