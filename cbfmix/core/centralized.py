@@ -237,7 +237,9 @@ class CentralizedFilter:
         self._boxes: dict[int, tuple] = {}
         self._lam_row = self._lam_box = None  # daqp multipliers of this tick's last round
         self._H_cache: dict[int, np.ndarray] = {}  # daqp's Hessian per size (uniform weights)
-        self._unpolished: list = []  # (rows, two-robot rows, robots) solved by PIQP this round
+        self._unpolished: list = []  # (rows, two-robot rows, robots) to polish, PIQP answers
+        self._ip = np.zeros(n, dtype=bool)  # components path: robots with an unpolished answer
+        self._used_piqp = False  # this round solved a component with PIQP
         # Small-team path (daqp, dense, every candidate row): buffers sized for every row.
         # A small team's QP goes to daqp whole: pruning its rows costs more than it saves.
         self._small = sparse is None and n <= SMALL_TEAM
@@ -322,6 +324,13 @@ class CentralizedFilter:
                 return FilterResult(u, status, out_rows, info={"qp_rows": 0, "rounds": 0})
             c = self._c_scale * u_ref.reshape(-1)
             work = lhs < -ADD_TOL
+            # Lean rounds (default back end, while every component goes to daqp): each robot's
+            # worst row first, then only violated rows join and slack rows leave. Cheap rounds
+            # with small components. Once a component needs PIQP (one round costs about as much
+            # as many daqp rounds), the rounds add the nearly violated rows too and drop none.
+            lean = use_sparse is None
+            if lean:
+                work = self._seed(rows, kp, lhs, work)
             # daqp's multipliers: warm starts for the next round, seeded with the last tick's
             self._lam_row = np.zeros(m)
             box = self._lam_box
@@ -339,15 +348,18 @@ class CentralizedFilter:
                         self._lam_box = box
             fresh = work
             near = None
+            self._ip = np.zeros(n, dtype=bool)  # robots holding an unpolished PIQP answer
             while rounds < MAX_ROUNDS:
                 sub = work.nonzero()[0]
                 kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
                 self._unpolished = []
+                self._used_piqp = False
                 x, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fresh.take(sub))
                 iters += it
                 rounds += 1
                 if not ok:
                     break
+                lean = lean and not self._used_piqp
                 lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL and self._unpolished:
                     # Polish once the working set looks complete; the polished point is checked
@@ -356,13 +368,21 @@ class CentralizedFilter:
                     lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL:
                     break
-                if near is None:
-                    near = self._near(rows, kp)
-                new = lhs < near  # the violated rows, and the nearly violated ones, which
+                if lean:
+                    new = lhs < -ADD_TOL
+                else:
+                    if near is None:
+                        near = self._near(rows, kp)
+                    new = lhs < near  # the violated rows, and the nearly violated ones, which
                 new &= ~work  # the next solution tends to violate (fewer rounds; still exact)
                 if not (new & (lhs < -ADD_TOL)).any():
                     break  # only working-set rows below -ADD_TOL: judged by the check below
-                work = work | new
+                if lean:  # rows slack at x leave: x still solves the QP on the rows kept
+                    work = work & (lhs < BINDING_TOL)
+                    work |= new
+                    x = self._reset_free(rows, kp, work, x, u)  # robots left without rows
+                else:
+                    work = work | new
                 fresh = new
             else:
                 sub = None  # too many rounds: solve with every row at once
@@ -470,6 +490,48 @@ class CentralizedFilter:
         return FilterResult(
             x.reshape(n, 2), status, out_rows, iterations=iters, info={"qp_rows": m, "rounds": 1}
         )
+
+    def _reset_free(self, rows: Rows, kp: int, work: np.ndarray, x: np.ndarray, u: np.ndarray):
+        """``x`` with every robot outside the rows ``work`` set to ``u`` (clip(u_ref))."""
+        sub = work.nonzero()[0]
+        held = np.zeros(self.n, dtype=bool)
+        held[rows.i.take(sub)] = True
+        held[rows.j.take(sub[sub < kp])] = True
+        if held.all():
+            return x
+        free = ~held
+        self._ip[free] = False
+        x = x.copy()
+        x[free] = u[free]
+        return x
+
+    def _seed(self, rows: Rows, kp: int, lhs: np.ndarray, viol: np.ndarray) -> np.ndarray:
+        """The first working set: of the violated rows ``viol``, each robot's most violated one.
+
+        Violation is measured relative to ``|gi|_1 + |gj|_1`` (how far a unit command moves the
+        row). Any subset of the rows is a valid first working set (the rounds add what it
+        misses); this one keeps the first QP's components small: in a crowd the rows violated at
+        clip(u_ref) link most robots into one component, while each robot's worst row alone
+        links few, and is mostly active at the optimum.
+        """
+        vi = viol.nonzero()[0]
+        ag = np.abs(rows.gi.take(vi, axis=0))
+        l1 = ag[:, 0] + ag[:, 1]
+        two = vi < kp
+        l1[two] *= 2.0  # |gj|_1 = |gi|_1 on the builder's pair rows (a guess on hand-made rows)
+        rel = lhs.take(vi) / np.maximum(l1, 1e-300)
+        worst = np.full(self.n, np.inf)
+        ri = rows.i.take(vi)
+        np.minimum.at(worst, ri, rel)
+        vt = vi[two]
+        rj = rows.j.take(vt)
+        rt = rel[two]
+        np.minimum.at(worst, rj, rt)
+        pick = rel <= worst.take(ri)
+        pick[two] |= rt <= worst.take(rj)
+        work = np.zeros(len(rows), dtype=bool)
+        work[vi[pick]] = True
+        return work
 
     def _near(self, rows: Rows, kp: int) -> np.ndarray | float:
         """The "nearly violated" threshold per row (see NEAR_FRAC)."""
@@ -722,6 +784,7 @@ class CentralizedFilter:
                 iters += it
                 if flag == 1:
                     u[glob] = x.reshape(-1, 2)
+                    self._ip[glob] = False
                     continue
                 if flag == DAQP_INFEASIBLE:
                     return u, False, iters  # a component infeasible: the whole QP is
@@ -731,6 +794,19 @@ class CentralizedFilter:
             if not ok:
                 return u, False, iters
             u[glob] = x.reshape(-1, 2)
+            self._ip[glob] = True
+            self._used_piqp = True
+        # Every component whose robots hold an interior-point answer, solved in this round or
+        # an earlier one (a clean component keeps its answer), is polished once the working set
+        # looks complete: with the rows it has now (a subset of those it was solved with, all
+        # rows dropped since being slack, so the QP's optimum is the same).
+        ipi = self._ip.take(involved)
+        if ipi.any():
+            rl = lab.take(li)
+            for q in np.unique(lab[ipi]):
+                rq = (rl == q).nonzero()[0]
+                kt = int(np.searchsorted(rq, kw))
+                self._unpolished.append((sub.take(rq), kt, involved[lab == q]))
         return u, True, iters
 
     def _daqp(self, nq, a_i, a_j, gi, gj, b, cols, c, pos) -> tuple[np.ndarray, int, int]:
@@ -810,8 +886,6 @@ class CentralizedFilter:
         x = solver.result.x.copy()
         iters = int(solver.result.info.iter)
         ok = st == piqp.PIQP_SOLVED and math.isfinite(x.dot(x))
-        if ok:
-            self._unpolished.append((sub, kw, glob))
         return x, ok, iters
 
     def _polish_all(self, rows: Rows, u: np.ndarray, c: np.ndarray) -> np.ndarray:

@@ -29,7 +29,7 @@ import numpy as np
 from cbfmix.core import barriers as bar
 from cbfmix.scenario import Safety, Scenario
 
-KDTREE_MIN_ROBOTS = 40  # all-pairs OA above this many robots: candidate pairs from a KD-tree
+KDTREE_MIN_ROBOTS = 400  # all-pairs OA above this many robots: candidate pairs from a KD-tree
 
 
 @dataclass

@@ -393,6 +393,31 @@ def test_any_crowded_team_on_the_box_faces_is_exact_to_1e_8(n, seed, sparse):
     assert np.abs(res.u).max() <= CROWD_VMAX and rows.lhs(res.u).min() >= -1e-12
 
 
+def test_rounds_that_drop_slack_rows_stay_exact_with_piqp_components(monkeypatch):
+    """The working-set rounds drop the rows slack at a round's solution and re-solve only the
+    components that gained rows. With every component of more than 3 robots on PIQP (whose
+    answers are then polished to rounding level), a component left clean in the last round
+    must be polished all the same, and a robot whose rows were all dropped must go back to
+    clip(u_ref): either slip leaves an interior-point answer, 1e-10 to 1e-6 off."""
+    import cbfmix.core.centralized as cen
+
+    monkeypatch.setattr(cen, "DAQP_MAX_ROBOTS", 3)
+    monkeypatch.setattr(cen, "BATCH_ROBOTS", 3)
+    monkeypatch.setattr(cen, "COMPONENT_MIN_ROBOTS", 3)
+    n = 60
+    for seed in range(8):
+        scn, p, u_ref = crowded_team(n, 300 + seed)
+        f = CentralizedFilter(scn)
+        res = f.step(p, None, u_ref)
+        assert (res.status == Status.OK).all() and not res.relaxed
+        assert res.info["rounds"] >= 2
+        rows = f.builder.build(p, None)
+        x, flag = _daqp_all_rows(rows, n, u_ref, CROWD_VMAX)
+        assert flag == 1
+        assert np.abs(res.u - x).max() <= 1e-11, seed
+        assert rows.lhs(res.u).min() >= -1e-12
+
+
 def test_warm_starts_across_ticks_change_no_answer_in_a_crowd():
     """The working set and daqp's multipliers carried from tick to tick are only guesses: a
     filter kept alive over correlated ticks answers exactly as a fresh one at every tick."""
