@@ -94,6 +94,7 @@ DENSE_MAX_ROBOTS = 40  # above this many robots in the QP the sparse back end is
 SMALL_TEAM = 24  # default back end: a team this small sends every candidate row in one QP
 COMPONENT_MIN_ROBOTS = 16  # a working set on at most this many robots is one QP, not split
 DAQP_MAX_ROBOTS = 120  # default back end: components up to this many robots go to daqp
+LEAN_PIQP_ROBOTS = 1000  # rounds stay lean while no component solved by PIQP is bigger
 BATCH_ROBOTS = 16  # small components are solved together, up to this many robots per QP
 DAQP_INF = 1e30  # daqp's "no upper bound"
 DAQP_INFEASIBLE = -1  # daqp exit flag: primal infeasible
@@ -239,7 +240,7 @@ class CentralizedFilter:
         self._H_cache: dict[int, np.ndarray] = {}  # daqp's Hessian per size (uniform weights)
         self._unpolished: list = []  # (rows, two-robot rows, robots) to polish, PIQP answers
         self._ip = np.zeros(n, dtype=bool)  # components path: robots with an unpolished answer
-        self._used_piqp = False  # this round solved a component with PIQP
+        self._piqp_max = 0  # robots in this round's biggest component solved by PIQP
         # Small-team path (daqp, dense, every candidate row): buffers sized for every row.
         # A small team's QP goes to daqp whole: pruning its rows costs more than it saves.
         self._small = sparse is None and n <= SMALL_TEAM
@@ -349,17 +350,35 @@ class CentralizedFilter:
             fresh = work
             near = None
             self._ip = np.zeros(n, dtype=bool)  # robots holding an unpolished PIQP answer
+            shrunk = False
             while rounds < MAX_ROUNDS:
                 sub = work.nonzero()[0]
                 kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
                 self._unpolished = []
-                self._used_piqp = False
-                x, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fresh.take(sub))
+                self._piqp_max = 0
+                fs = fresh.take(sub)
+                x1, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fs, lean)
+                if x1 is None:
+                    # A lean round whose rows make a component too big for daqp (tested before
+                    # solving): the rows just added (or the first working set with the last
+                    # tick's rows) are cut to each robot's worst violated one, once; if that
+                    # is still too big, PIQP takes the component and the rounds stop being lean.
+                    if shrunk:  # still too big: PIQP may take the big components this time
+                        x1, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fs)
+                    else:
+                        shrunk = True
+                        keep = self._seed(rows, kp, lhs, fresh & (lhs < -ADD_TOL))
+                        work = (work & ~fresh) | keep
+                        fresh = keep
+                        x = self._reset_free(rows, kp, work, x, u)
+                        continue
+                shrunk = False
+                x = x1
                 iters += it
                 rounds += 1
                 if not ok:
                     break
-                lean = lean and not self._used_piqp
+                lean = lean and self._piqp_max <= LEAN_PIQP_ROBOTS
                 lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL and self._unpolished:
                     # Polish once the working set looks complete; the polished point is checked
@@ -649,10 +668,13 @@ class CentralizedFilter:
         c: np.ndarray,
         sparse: bool | None,
         fresh: np.ndarray | None,
-    ) -> tuple[np.ndarray, bool, int]:
+        daqp_only: bool = False,
+    ) -> tuple[np.ndarray | None, bool, int]:
         """Solve the QP on rows ``sub`` (sorted, the first ``kw`` two-robot rows).
 
-        Returns the team's command (N, 2), ok, iterations. Only the robots in these rows are
+        Returns the team's command (N, 2), ok, iterations; with ``daqp_only`` (default back end
+        only), ``(None, False, 0)`` before anything is solved if a component to solve has more
+        than ``DAQP_MAX_ROBOTS`` robots. Only the robots in these rows are
         variables; the others keep ``u0``, which is clip(u_ref) (their exact optimum, since the
         cost is separable and their box is then their only constraint) or, for robots of a
         component without ``fresh`` rows, the previous round's solution of that same component.
@@ -668,7 +690,7 @@ class CentralizedFilter:
         pos[involved] = self._ar[:ni]
         li, lj = pos.take(ri), pos.take(rj)
         if sparse is None:
-            return self._solve_components(rows, sub, kw, involved, li, lj, u0, c, fresh)
+            return self._solve_components(rows, sub, kw, involved, li, lj, u0, c, fresh, daqp_only)
         cols = self._cols.take(involved, axis=0).reshape(-1)
         c_loc = c.take(cols)
         if sparse:
@@ -718,7 +740,8 @@ class CentralizedFilter:
         u0: np.ndarray,
         c: np.ndarray,
         fresh: np.ndarray | None,
-    ) -> tuple[np.ndarray, bool, int]:
+        daqp_only: bool = False,
+    ) -> tuple[np.ndarray | None, bool, int]:
         """The working-set QP split into its connected components, each solved exactly.
 
         The cost is separable by robot, so robots linked by no chain of rows are independent
@@ -729,8 +752,10 @@ class CentralizedFilter:
         """
         ni = len(involved)
         k = len(sub)
-        if ni <= COMPONENT_MIN_ROBOTS or kw == 0:
+        if ni <= COMPONENT_MIN_ROBOTS:
             nc, lab = 1, np.zeros(ni, dtype=np.int64)
+        elif kw == 0:  # one-robot rows only: every robot is a component
+            nc, lab = ni, self._ar[:ni]
         else:
             nc, lab = _components(ni, li[:kw], lj)
         u = u0.copy()
@@ -739,6 +764,8 @@ class CentralizedFilter:
         b = rows.b.take(sub)
         iters = 0
         if nc == 1:
+            if daqp_only and ni > DAQP_MAX_ROBOTS:
+                return None, False, 0
             groups = [(self._ar[:ni], np.arange(k), np.arange(ni))]
         else:
             rl = lab.take(li)
@@ -749,6 +776,8 @@ class CentralizedFilter:
             # components get group -1 and are not solved again.
             size = np.bincount(lab, minlength=nc)
             dq = dirty.nonzero()[0]
+            if daqp_only and size.take(dq).max(initial=0) > DAQP_MAX_ROBOTS:
+                return None, False, 0
             small = size.take(dq) <= BATCH_ROBOTS
             sq, bq = dq[small], dq[~small]
             gid = np.full(nc, -1, dtype=np.int64)
@@ -795,7 +824,7 @@ class CentralizedFilter:
                 return u, False, iters
             u[glob] = x.reshape(-1, 2)
             self._ip[glob] = True
-            self._used_piqp = True
+            self._piqp_max = max(self._piqp_max, len(glob))
         # Every component whose robots hold an interior-point answer, solved in this round or
         # an earlier one (a clean component keeps its answer), is polished once the working set
         # looks complete: with the rows it has now (a subset of those it was solved with, all
