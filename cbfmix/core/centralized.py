@@ -241,6 +241,7 @@ class CentralizedFilter:
         self._unpolished: list = []  # (rows, two-robot rows, robots) to polish, PIQP answers
         self._ip = np.zeros(n, dtype=bool)  # components path: robots with an unpolished answer
         self._piqp_max = 0  # robots in this round's biggest component solved by PIQP
+        self._cc: tuple | None = None  # (rows, count, labels): the last components computed
         # Small-team path (daqp, dense, every candidate row): buffers sized for every row.
         # A small team's QP goes to daqp whole: pruning its rows costs more than it saves.
         self._small = sparse is None and n <= SMALL_TEAM
@@ -756,8 +757,11 @@ class CentralizedFilter:
             nc, lab = 1, np.zeros(ni, dtype=np.int64)
         elif kw == 0:  # one-robot rows only: every robot is a component
             nc, lab = ni, self._ar[:ni]
+        elif self._cc is not None and self._cc[0] is sub:  # the same rows as the dry run
+            nc, lab = self._cc[1], self._cc[2]
         else:
             nc, lab = _components(ni, li[:kw], lj)
+            self._cc = (sub, nc, lab)
         u = u0.copy()
         gi = rows.gi.take(sub, axis=0)
         gj = rows.gj.take(sub[:kw], axis=0)

@@ -418,6 +418,49 @@ def test_rounds_that_drop_slack_rows_stay_exact_with_piqp_components(monkeypatch
         assert rows.lhs(res.u).min() >= -1e-12
 
 
+def grid_team(side: int, spacing: float = 1.0):
+    """A side x side 4-neighbour grid, CM 1.5 / OA 0.5 on its edges, an arena, max_speed 1 (as
+    benchmarks/bench_filter.py's grid cases)."""
+    k = np.arange(side * side)
+    pts = np.stack([k % side, k // side], axis=1) * spacing
+    edges = [[a + 1, a + 2] for a in k if (a + 1) % side] + [
+        [a + 1, a + side + 1] for a in k[:-side]
+    ]
+    box = {"x": [-1.0, side * spacing], "y": [-1.0, side * spacing]}
+    d = base_dict(side * side, communication={"radius": 1.5}, collision={"radius": 0.5},
+                  arena=box, max_speed=1.0)  # fmt: skip
+    d["robots"]["start"] = pts.tolist()
+    d["formation"] = {"shape": pts.tolist(), "edges": edges}
+    return parse_scenario(d), pts.astype(float)
+
+
+@pytest.mark.parametrize("daqp_max", [120, 6, 2])
+def test_grid_rounds_that_cut_their_rows_stay_exact(monkeypatch, daqp_max):
+    """Lean rounds test their components before solving: one too big for daqp cuts the rows
+    just added (or the first working set with the last tick's binding rows, here from another
+    state) to each robot's worst violated row, then lets PIQP take what is still too big. With
+    small daqp limits every branch runs; the answers must stay the exact QP solution."""
+    import cbfmix.core.centralized as cen
+
+    monkeypatch.setattr(cen, "DAQP_MAX_ROBOTS", daqp_max)
+    monkeypatch.setattr(cen, "BATCH_ROBOTS", min(16, daqp_max))
+    monkeypatch.setattr(cen, "COMPONENT_MIN_ROBOTS", min(16, daqp_max))
+    scn, shape = grid_team(10)
+    n = scn.n
+    f = CentralizedFilter(scn)
+    rng = np.random.default_rng(daqp_max)
+    for _ in range(4):  # independent states: the carried-over rows are a poor guess
+        p = shape + rng.normal(0.0, 0.1, shape.shape)
+        u_ref = rng.normal(0.0, 0.6, shape.shape)
+        res = f.step(p, None, u_ref)
+        assert (res.status == Status.OK).all() and not res.relaxed
+        rows = f.builder.build(p, None)
+        x, flag = _daqp_all_rows(rows, n, u_ref, 1.0)
+        assert flag == 1
+        assert np.abs(res.u - x).max() <= 1e-8
+        assert rows.lhs(res.u).min() >= -1e-12 and np.abs(res.u).max() <= 1.0
+
+
 def test_warm_starts_across_ticks_change_no_answer_in_a_crowd():
     """The working set and daqp's multipliers carried from tick to tick are only guesses: a
     filter kept alive over correlated ticks answers exactly as a fresh one at every tick."""
