@@ -18,15 +18,34 @@ Working set (exact, and what keeps large teams cheap): of the rows that survive 
 few are active at the optimum (for 1000 robots with all-pairs collision avoidance, about ten
 of ten thousand in a formation, one per robot in a crowd). The filter first checks
 ``clip(u_ref)``, the optimum without rows: if it satisfies every row it is the answer.
-Otherwise it solves the QP on a working set (the rows ``clip(u_ref)`` violates, plus the rows
-that were binding at the previous tick), checks every row at that solution, adds the violated
-ones (by more than ``ADD_TOL`` = 1e-10) together with the nearly violated ones (within
-``NEAR_FRAC`` of the most a box command can move them: they tend to be violated next) and
-solves again, until nothing is violated. The last
-QP is a relaxation of the full one whose solution satisfies every row, so it is the full QP's
-solution (the QP is strictly convex, so that solution is unique). Each round adds at least one
-row; after ``MAX_ROUNDS`` the full row set is solved at once. ``CentralizedFilter.working_set =
-False`` sends every candidate row in one QP instead (for comparisons).
+Otherwise it solves the QP on a working set of rows, checks every row at that solution, adds
+the violated ones (by more than ``ADD_TOL`` = 1e-10) and solves again, until nothing is
+violated. The last QP is a relaxation of the full one whose solution satisfies every row, so
+it is the full QP's solution (the QP is strictly convex, so that solution is unique). Each
+round adds at least one violated row, and it may drop working-set rows that are slack at the
+round's solution x (``A x + b >= BINDING_TOL``): x still solves the QP on the rows kept, so the
+next QP's optimal value is strictly higher (it adds a row x violates), no working set comes
+back and the rounds end (for an interior-point x, slack only up to PIQP's accuracy: the
+answer is still checked against every row). After ``MAX_ROUNDS`` the full row set is solved
+at once.
+``CentralizedFilter.working_set = False`` sends every candidate row in one QP instead (for
+comparisons). Two ways of choosing the rows, both exact:
+
+- lean rounds (default back end, while the components fit daqp): the first working set is
+  each robot's worst violated row (relative to ``|gi|_1 + |gj|_1``) plus the rows binding at
+  the previous tick; later rounds add only the violated rows and drop the slack ones (robots
+  left without rows go back to clip(u_ref), their exact optimum). This keeps the components
+  small: in a crowd the rows violated at clip(u_ref) link most robots into one component, and
+  on the degree-4 grid they did too, while the active set splits into components of at most
+  ~170 robots at N = 10 000. A lean round tests its components before solving: one bigger
+  than ``DAQP_MAX_ROBOTS`` cuts the rows just added (or the first working set) to each robot's
+  worst violated row, once; if that is still too big, PIQP takes it, and the rounds stay lean
+  while no PIQP component has more than ``LEAN_PIQP_ROBOTS`` robots;
+- otherwise (PIQP back ends, or a giant PIQP component): the rows violated at clip(u_ref)
+  plus the previous tick's binding rows first; later rounds add the violated rows together
+  with the nearly violated ones (within ``NEAR_FRAC`` of the most a box command can move
+  them: they tend to be violated next) and drop none, since a PIQP round on a big QP costs
+  as much as many daqp rounds.
 
 Components (default back end): the cost is separable by robot, so the working-set QP splits
 into the connected components of its rows' robot graph, each an independent QP. A component
@@ -34,7 +53,8 @@ of at most ``DAQP_MAX_ROBOTS`` robots goes to daqp (small ones batched, ``BATCH_
 per call), warm-started with the previous round's multipliers; a bigger one goes to sparse
 PIQP, whose interior-point answer is then polished (:meth:`CentralizedFilter._polish`): the
 equality-constrained QP on its active rows and box faces is solved exactly and kept when it
-passes the KKT check. Components the round did not change keep their solution. Why two
+passes the KKT check. Components the round did not change keep their solution (and a PIQP
+answer kept that way is polished with the others at the end). Why two
 solvers: daqp is exact (active set) and has no interior-point overhead, which made it 2-5x
 faster than PIQP up to 100 robots in a crowd, but it is dense (its cost per iteration grows
 with the square of the component's size), while PIQP's sparse factorization scales to
@@ -104,11 +124,14 @@ POLISH_ACTIVE = 1e-6  # polish: rows with A x + b below this, box faces closer t
 POLISH_DUAL_TOL = 1e-9  # polish: multipliers above -this count as nonnegative
 MAX_ROUNDS = 25  # working-set rounds before the full row set is solved at once
 ADD_TOL = 1e-10  # a row outside the working set violated by more than this joins it
-# ... and, when one does, so do the rows with A u + b below NEAR_FRAC times the most a command
-# in the speed box can move them, max_speed (|gi|_1 + |gj|_1) (NEAR_TOL without a speed box)
+# ... and, when one does and the rounds are not lean, so do the rows with A u + b below NEAR_FRAC
+# times the most a command in the speed box can move them, max_speed (|gi|_1 + |gj|_1) (NEAR_TOL
+# without a speed box)
 NEAR_FRAC = 0.2
 NEAR_TOL = 0.3
-BINDING_TOL = 1e-7  # rows with A u + b below this at the solution seed the next working set
+# Rows with A u + b below this at the solution seed the next tick's working set; a lean round
+# keeps them (and drops the other working-set rows, slack at its solution).
+BINDING_TOL = 1e-7
 
 
 def configure(settings) -> None:
