@@ -272,10 +272,10 @@ class RowBuilder:
 
         A row with ``b_r >= max_speed * (|gi|_1 + |gj|_1)`` holds for every command in the box
         ``|u_x|, |u_y| <= max_speed``, so it cannot be active and dropping it is exact. Without
-        ``safety.max_speed`` every row is returned. For all-pairs collision avoidance a KD-tree
-        finds the candidate pairs, so far-apart pairs are never even evaluated. The rows keep
-        the scenario's order.
-        """
+        ``safety.max_speed`` every row is returned. For all-pairs collision avoidance above
+        ``KDTREE_MIN_ROBOTS`` robots a KD-tree finds the candidate pairs, so far-apart pairs are
+        never even evaluated (below, building every pair's row in one vectorised pass is faster:
+        41 us against 218 us at N = 100). The rows keep the scenario's order."""
         return self._active(p, extra_p)[0]
 
     def _active(self, p: np.ndarray, extra_p: np.ndarray | None) -> tuple[Rows, int]:

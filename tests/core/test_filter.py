@@ -105,6 +105,27 @@ def test_row_names_follow_the_record_contract():
     )
 
 
+def test_kdtree_candidate_pairs_give_the_full_builds_pruned_rows(monkeypatch):
+    """Above KDTREE_MIN_ROBOTS robots the all-pairs rows come from a KD-tree's candidate pairs;
+    below, from one pass over every pair: the same pruned rows, bitwise, in the same order."""
+    import cbfmix.core.rows as rows_mod
+
+    _, p, _ = crowded_team(80, seed=5)
+    d = base_dict(80, communication={"radius": 3.0}, collision={"radius": CROWD_R, "pairs": "all"},
+                  arena={"x": [-1.0, 12.0], "y": [-1.0, 12.0]}, max_speed=CROWD_VMAX)  # fmt: skip
+    d["robots"]["start"] = p.tolist()
+    d["formation"] = {"shape": p.tolist(), "edges": [[k, k + 1] for k in range(1, 80)]}
+    scn = parse_scenario(d)
+    full = RowBuilder(scn)
+    monkeypatch.setattr(rows_mod, "KDTREE_MIN_ROBOTS", 10)
+    tree = RowBuilder(scn)
+    assert tree._use_kdtree and not full._use_kdtree
+    a, b = full.build_active(p), tree.build_active(p)
+    assert len(a) == len(b) > 0
+    for name in ("index", "family", "i", "j", "gi", "gj", "h", "b"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
 def test_extra_row_uses_the_robust_term_and_margin_shifts_every_row():
     d = base_dict(1)
     d["formation"]["edges"] = []
