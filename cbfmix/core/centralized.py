@@ -31,21 +31,22 @@ at once.
 ``CentralizedFilter.working_set = False`` sends every candidate row in one QP instead (for
 comparisons). Two ways of choosing the rows, both exact:
 
-- lean rounds (default back end, while the components fit daqp): the first working set is
-  each robot's worst violated row (relative to ``|gi|_1 + |gj|_1``) plus the rows binding at
-  the previous tick; later rounds add only the violated rows and drop the slack ones (robots
-  left without rows go back to clip(u_ref), their exact optimum). This keeps the components
-  small: in a crowd the rows violated at clip(u_ref) link most robots into one component, and
-  on the degree-4 grid they did too, while the active set splits into components of at most
-  ~170 robots at N = 10 000. A lean round tests its components before solving: one bigger
-  than ``DAQP_MAX_ROBOTS`` cuts the rows just added (or the first working set) to each robot's
-  worst violated row, once; if that is still too big, PIQP takes it, and the rounds stay lean
-  while no PIQP component has more than ``LEAN_PIQP_ROBOTS`` robots;
-- otherwise (PIQP back ends, or a giant PIQP component): the rows violated at clip(u_ref)
-  plus the previous tick's binding rows first; later rounds add the violated rows together
-  with the nearly violated ones (within ``NEAR_FRAC`` of the most a box command can move
-  them: they tend to be violated next) and drop none, since a PIQP round on a big QP costs
-  as much as many daqp rounds.
+- full rounds: the rows violated at clip(u_ref) plus the previous tick's binding rows first;
+  later rounds add the violated rows together with the nearly violated ones (within
+  ``NEAR_FRAC`` of the most a box command can move them: they tend to be violated next) and
+  drop none. Few rounds: what the PIQP back ends do, and the default back end when that first
+  working set has no component of more than ``LEAN_ROBOTS`` robots (tested before solving);
+- lean rounds (default back end otherwise): the first working set is each robot's worst
+  violated row (relative to ``|gi|_1 + |gj|_1``) plus the rows binding at the previous tick;
+  later rounds add only the violated rows and drop the slack ones (robots left without rows
+  go back to clip(u_ref), their exact optimum). More rounds, on small components: in a crowd
+  of 100 the rows violated at clip(u_ref) link most robots into one component, and on the
+  degree-4 grid they link thousands, while the active set splits into components of at most
+  ~170 robots at N = 10 000. Every lean round tests its components before solving: one bigger
+  than ``DAQP_MAX_ROBOTS`` cuts the rows just added (or the first working set: first without
+  the last tick's rows) to each robot's worst violated row; if that is still too big, PIQP
+  takes it, and the rounds stay lean while no PIQP component has more than
+  ``LEAN_PIQP_ROBOTS`` robots (a PIQP round on a giant QP costs as much as many daqp rounds).
 
 Components (default back end): the cost is separable by robot, so the working-set QP splits
 into the connected components of its rows' robot graph, each an independent QP. A component
@@ -115,6 +116,7 @@ SMALL_TEAM = 24  # default back end: a team this small sends every candidate row
 COMPONENT_MIN_ROBOTS = 16  # a working set on at most this many robots is one QP, not split
 DAQP_MAX_ROBOTS = 120  # default back end: components up to this many robots go to daqp
 LEAN_PIQP_ROBOTS = 1000  # rounds stay lean while no component solved by PIQP is bigger
+LEAN_ROBOTS = 70  # default back end: a first working set with a bigger component goes lean
 BATCH_ROBOTS = 16  # small components are solved together, up to this many robots per QP
 DAQP_INF = 1e30  # daqp's "no upper bound"
 DAQP_INFEASIBLE = -1  # daqp exit flag: primal infeasible
@@ -348,21 +350,14 @@ class CentralizedFilter:
                     self._binding = self._binding[:0]
                 return FilterResult(u, status, out_rows, info={"qp_rows": 0, "rounds": 0})
             c = self._c_scale * u_ref.reshape(-1)
-            work = lhs < -ADD_TOL
-            # Lean rounds (default back end, while every component goes to daqp): each robot's
-            # worst row first, then only violated rows join and slack rows leave. Cheap rounds
-            # with small components. Once a component needs PIQP (one round costs about as much
-            # as many daqp rounds), the rounds add the nearly violated rows too and drop none.
-            lean = use_sparse is None
-            if lean:
-                work = self._seed(rows, kp, lhs, work)
+            viol = lhs < -ADD_TOL
             # daqp's multipliers: warm starts for the next round, seeded with the last tick's
             self._lam_row = np.zeros(m)
             box = self._lam_box
             self._lam_box = np.zeros(2 * n)
+            warm = None
             if len(self._binding):
                 warm = self._warm(rows)
-                work |= warm
                 if self._binding_lam is not None and warm.any():
                     at = warm.nonzero()[0]
                     k = np.searchsorted(self._binding, rows.index.take(at))
@@ -371,32 +366,25 @@ class CentralizedFilter:
                     self._lam_row[at[hit]] = self._binding_lam.take(k[hit])
                     if hit.any() and box is not None:  # the rows carried over: their faces too
                         self._lam_box = box
-            fresh = work
-            near = None
+            # The first working sets to try, in turn, as (rows, lean, component limit): each is
+            # tested before solving and the next one taken if a component to solve has more
+            # robots than the limit (None: no limit, PIQP takes what daqp cannot).
+            tries = self._first_sets(rows, kp, lhs, viol, warm, use_sparse is None)
+            near = kept = None
             self._ip = np.zeros(n, dtype=bool)  # robots holding an unpolished PIQP answer
-            shrunk = False
             while rounds < MAX_ROUNDS:
-                sub = work.nonzero()[0]
-                kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
-                self._unpolished = []
-                self._piqp_max = 0
-                fs = fresh.take(sub)
-                x1, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fs, lean)
-                if x1 is None:
-                    # A lean round whose rows make a component too big for daqp (tested before
-                    # solving): the rows just added (or the first working set with the last
-                    # tick's rows) are cut to each robot's worst violated one, once; if that
-                    # is still too big, PIQP takes the component and the rounds stop being lean.
-                    if shrunk:  # still too big: PIQP may take the big components this time
-                        x1, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fs)
-                    else:
-                        shrunk = True
-                        keep = self._seed(rows, kp, lhs, fresh & (lhs < -ADD_TOL))
-                        work = (work & ~fresh) | keep
-                        fresh = keep
-                        x = self._reset_free(rows, kp, work, x, u)
-                        continue
-                shrunk = False
+                for work, lean, limit in tries:  # noqa: B007 (the try taken sets lean)
+                    sub = work.nonzero()[0]
+                    kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
+                    self._unpolished = []
+                    self._piqp_max = 0
+                    x = self._reset_free(rows, kp, work, x, u)  # robots left without rows
+                    fresh = work if kept is None else work & ~kept  # components to solve again
+                    x1, ok, it = self._solve_exact(
+                        rows, sub, kw, x, c, use_sparse, fresh.take(sub), limit
+                    )
+                    if x1 is not None:
+                        break
                 x = x1
                 iters += it
                 rounds += 1
@@ -421,12 +409,11 @@ class CentralizedFilter:
                 if not (new & (lhs < -ADD_TOL)).any():
                     break  # only working-set rows below -ADD_TOL: judged by the check below
                 if lean:  # rows slack at x leave: x still solves the QP on the rows kept
-                    work = work & (lhs < BINDING_TOL)
-                    work |= new
-                    x = self._reset_free(rows, kp, work, x, u)  # robots left without rows
+                    kept = work & (lhs < BINDING_TOL)
+                    tries = self._next_sets(rows, kp, lhs, kept, new)
                 else:
-                    work = work | new
-                fresh = new
+                    kept = work
+                    tries = [(work | new, False, None)]
             else:
                 sub = None  # too many rounds: solve with every row at once
         if sub is None:
@@ -547,6 +534,35 @@ class CentralizedFilter:
         x = x.copy()
         x[free] = u[free]
         return x
+
+    def _first_sets(self, rows, kp, lhs, viol, warm, lean):
+        """The first working sets to try, in turn: (rows, lean rounds, component limit).
+
+        Without lean rounds (PIQP back ends): the violated rows and the last tick's binding ones.
+        With them: those same rows while no component has more than ``LEAN_ROBOTS`` robots (the
+        rounds are then not lean: few rounds on small components); else each robot's worst
+        violated row with the last tick's rows, then without them, while no component has more
+        than ``DAQP_MAX_ROBOTS``; else the worst rows with no limit (PIQP on what is too big).
+        """
+        full = viol if warm is None else viol | warm
+        if not lean:
+            yield full, False, None
+            return
+        yield full, False, LEAN_ROBOTS
+        top = self._seed(rows, kp, lhs, viol)
+        if warm is not None:
+            yield top | warm, True, DAQP_MAX_ROBOTS
+        yield top, True, DAQP_MAX_ROBOTS
+        yield top, True, None
+
+    def _next_sets(self, rows, kp, lhs, kept, new):
+        """A lean round's working sets to try: the rows kept and every violated row ``new``;
+        else (a component too big for daqp) only each robot's worst row of ``new``; else that
+        with no limit."""
+        yield kept | new, True, DAQP_MAX_ROBOTS
+        cut = kept | self._seed(rows, kp, lhs, new)
+        yield cut, True, DAQP_MAX_ROBOTS
+        yield cut, True, None
 
     def _seed(self, rows: Rows, kp: int, lhs: np.ndarray, viol: np.ndarray) -> np.ndarray:
         """The first working set: of the violated rows ``viol``, each robot's most violated one.
@@ -692,13 +708,13 @@ class CentralizedFilter:
         c: np.ndarray,
         sparse: bool | None,
         fresh: np.ndarray | None,
-        daqp_only: bool = False,
+        limit: int | None = None,
     ) -> tuple[np.ndarray | None, bool, int]:
         """Solve the QP on rows ``sub`` (sorted, the first ``kw`` two-robot rows).
 
-        Returns the team's command (N, 2), ok, iterations; with ``daqp_only`` (default back end
+        Returns the team's command (N, 2), ok, iterations; with a ``limit`` (default back end
         only), ``(None, False, 0)`` before anything is solved if a component to solve has more
-        than ``DAQP_MAX_ROBOTS`` robots. Only the robots in these rows are
+        than ``limit`` robots. Only the robots in these rows are
         variables; the others keep ``u0``, which is clip(u_ref) (their exact optimum, since the
         cost is separable and their box is then their only constraint) or, for robots of a
         component without ``fresh`` rows, the previous round's solution of that same component.
@@ -714,7 +730,7 @@ class CentralizedFilter:
         pos[involved] = self._ar[:ni]
         li, lj = pos.take(ri), pos.take(rj)
         if sparse is None:
-            return self._solve_components(rows, sub, kw, involved, li, lj, u0, c, fresh, daqp_only)
+            return self._solve_components(rows, sub, kw, involved, li, lj, u0, c, fresh, limit)
         cols = self._cols.take(involved, axis=0).reshape(-1)
         c_loc = c.take(cols)
         if sparse:
@@ -764,7 +780,7 @@ class CentralizedFilter:
         u0: np.ndarray,
         c: np.ndarray,
         fresh: np.ndarray | None,
-        daqp_only: bool = False,
+        limit: int | None = None,
     ) -> tuple[np.ndarray | None, bool, int]:
         """The working-set QP split into its connected components, each solved exactly.
 
@@ -791,7 +807,7 @@ class CentralizedFilter:
         b = rows.b.take(sub)
         iters = 0
         if nc == 1:
-            if daqp_only and ni > DAQP_MAX_ROBOTS:
+            if limit is not None and ni > limit:
                 return None, False, 0
             groups = [(self._ar[:ni], np.arange(k), np.arange(ni))]
         else:
@@ -803,7 +819,7 @@ class CentralizedFilter:
             # components get group -1 and are not solved again.
             size = np.bincount(lab, minlength=nc)
             dq = dirty.nonzero()[0]
-            if daqp_only and size.take(dq).max(initial=0) > DAQP_MAX_ROBOTS:
+            if limit is not None and size.take(dq).max(initial=0) > limit:
                 return None, False, 0
             small = size.take(dq) <= BATCH_ROBOTS
             sq, bq = dq[small], dq[~small]

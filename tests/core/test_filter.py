@@ -425,6 +425,7 @@ def test_rounds_that_drop_slack_rows_stay_exact_with_piqp_components(monkeypatch
     monkeypatch.setattr(cen, "DAQP_MAX_ROBOTS", 3)
     monkeypatch.setattr(cen, "BATCH_ROBOTS", 3)
     monkeypatch.setattr(cen, "COMPONENT_MIN_ROBOTS", 3)
+    monkeypatch.setattr(cen, "LEAN_ROBOTS", 3)  # lean rounds: they drop rows
     n = 60
     for seed in range(8):
         scn, p, u_ref = crowded_team(n, 300 + seed)
@@ -455,15 +456,20 @@ def grid_team(side: int, spacing: float = 1.0):
     return parse_scenario(d), pts.astype(float)
 
 
-@pytest.mark.parametrize("daqp_max", [120, 6, 2])
-def test_grid_rounds_that_cut_their_rows_stay_exact(monkeypatch, daqp_max):
-    """Lean rounds test their components before solving: one too big for daqp cuts the rows
-    just added (or the first working set with the last tick's binding rows, here from another
-    state) to each robot's worst violated row, then lets PIQP take what is still too big. With
-    small daqp limits every branch runs; the answers must stay the exact QP solution."""
+@pytest.mark.parametrize(
+    ("daqp_max", "lean_robots"), [(120, 70), (120, 200), (6, 70), (2, 70), (6, 6)]
+)
+def test_grid_rounds_that_cut_their_rows_stay_exact(monkeypatch, daqp_max, lean_robots):
+    """The first working set and every lean round are tested before solving: a component above
+    LEAN_ROBOTS makes the rounds lean, one too big for daqp cuts the rows just added (or the
+    first working set with the last tick's binding rows, here from another state) to each
+    robot's worst violated row, then lets PIQP take what is still too big. With these limits
+    every branch runs (full rounds on daqp, lean rounds, cuts, PIQP in either); the answers
+    must stay the exact QP solution."""
     import cbfmix.core.centralized as cen
 
     monkeypatch.setattr(cen, "DAQP_MAX_ROBOTS", daqp_max)
+    monkeypatch.setattr(cen, "LEAN_ROBOTS", lean_robots)
     monkeypatch.setattr(cen, "BATCH_ROBOTS", min(16, daqp_max))
     monkeypatch.setattr(cen, "COMPONENT_MIN_ROBOTS", min(16, daqp_max))
     scn, shape = grid_team(10)
