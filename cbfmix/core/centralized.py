@@ -186,23 +186,25 @@ def _all_finite(p, u_ref, extra_p) -> bool:
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of the graph on ``n`` nodes with edges (a, b): (count, labels).
 
-    Vectorized union-find: every edge hooks the larger of its two roots onto the smaller, then
-    pointers jump until every node points at its root; repeated until no edge joins two roots.
-    (scipy's connected_components is as exact, but its matrix checks cost ~0.2 ms a call.)
+    Vectorized label propagation: every node points at a node of its component with a smaller
+    or equal index; each sweep points the labels at both ends of every edge at the smaller of
+    the two, then jumps pointers twice. At a sweep that changes nothing every label is a root
+    (it points at itself) and both ends of every edge have the same one. Components are
+    numbered by their smallest node. (scipy's connected_components is as exact, but its matrix
+    checks cost ~0.2 ms a call.)
     """
     lab = np.arange(n)
     while True:
         la, lb = lab.take(a), lab.take(b)
-        join = la != lb
-        if not join.any():
+        low = np.minimum(la, lb)
+        new = lab.copy()
+        np.minimum.at(new, la, low)
+        np.minimum.at(new, lb, low)
+        new = new.take(new)
+        new = new.take(new)
+        if (new == lab).all():
             break
-        la, lb = la[join], lb[join]
-        np.minimum.at(lab, np.maximum(la, lb), np.minimum(la, lb))
-        while True:
-            nxt = lab.take(lab)
-            if np.array_equal(nxt, lab):
-                break
-            lab = nxt
+        lab = new
     root = lab == np.arange(n)
     ids = np.cumsum(root) - 1
     return int(ids[-1]) + 1 if n else 0, ids.take(lab)
@@ -927,8 +929,9 @@ class CentralizedFilter:
         if warm and flag != 1 and flag != DAQP_INFEASIBLE:  # a bad warm start: start cold
             x, _, flag, info = daqp.solve(H, f, A, bu, bl, **DAQP_SETTINGS)
         x = np.asarray(x)
-        if self.vmax is not None:  # daqp may overshoot a face by an ulp
-            np.clip(x, -self.vmax, self.vmax, out=x)
+        if self.vmax is not None:  # daqp may overshoot a face by an ulp (two ufuncs: np.clip's
+            np.minimum(x, self.vmax, out=x)  # wrappers cost more than the clipping here)
+            np.maximum(x, -self.vmax, out=x)
         if flag == 1:
             if not math.isfinite(x.dot(x)):
                 flag = 0

@@ -613,3 +613,29 @@ def test_daqp_failure_falls_back_to_piqp_on_the_same_qp(monkeypatch, n):
     got = CentralizedFilter(scn).step(p, None, u_ref)
     assert (got.status == Status.OK).all() and not got.relaxed
     np.testing.assert_allclose(got.u, want.u, atol=1e-8)
+
+
+@given(n=st.integers(1, 60), seed=st.integers(0, 2**31 - 1), density=st.floats(0.0, 3.0))
+@settings(max_examples=60, deadline=None)
+def test_component_labels_match_scipy(n, seed, density):
+    """The filter's vectorized connected components: the same partition as scipy's, numbered by
+    each component's smallest node."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from cbfmix.core.centralized import _components
+
+    rng = np.random.default_rng(seed)
+    m = int(density * n)
+    a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+    count, lab = _components(n, a, b)
+    ref_count, ref = connected_components(
+        sp.coo_matrix((np.ones(m), (a, b)), shape=(n, n)), directed=False
+    )
+    assert count == ref_count
+    assert (lab.take(a) == lab.take(b)).all()
+    # the same partition: labels map one to one
+    pairs = set(zip(lab.tolist(), ref.tolist(), strict=True))
+    assert len(pairs) == count
+    first = np.array([np.flatnonzero(lab == q)[0] for q in range(count)])
+    assert (np.diff(first) > 0).all()
