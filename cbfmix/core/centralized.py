@@ -380,7 +380,8 @@ class CentralizedFilter:
                     kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
                     self._unpolished = []
                     self._piqp_max = 0
-                    x = self._reset_free(rows, kp, work, x, u)  # robots left without rows
+                    if kept is not None:  # robots left without rows: back to clip(u_ref)
+                        x = self._reset_free(rows, kp, work, x, u)
                     fresh = work if kept is None else work & ~kept  # components to solve again
                     x1, ok, it = self._solve_exact(
                         rows, sub, kw, x, c, use_sparse, fresh.take(sub), limit
