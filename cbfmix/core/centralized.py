@@ -568,13 +568,14 @@ class CentralizedFilter:
         yield cut, True, None
 
     def _seed(self, rows: Rows, kp: int, lhs: np.ndarray, viol: np.ndarray) -> np.ndarray:
-        """The first working set: of the violated rows ``viol``, each robot's most violated one.
+        """Of the violated rows ``viol``, each robot's most violated one (a lean first working
+        set, or the cut of a lean round's new rows).
 
         Violation is measured relative to ``|gi|_1 + |gj|_1`` (how far a unit command moves the
-        row). Any subset of the rows is a valid first working set (the rounds add what it
-        misses); this one keeps the first QP's components small: in a crowd the rows violated at
-        clip(u_ref) link most robots into one component, while each robot's worst row alone
-        links few, and is mostly active at the optimum.
+        row). Any subset of the rows is a valid working set (the rounds add what it misses);
+        this one keeps the QP's components small: in a crowd the rows violated at clip(u_ref)
+        link most robots into one component, while each robot's worst row alone links few, and
+        is mostly active at the optimum.
         """
         vi = viol.nonzero()[0]
         ag = np.abs(rows.gi.take(vi, axis=0))
