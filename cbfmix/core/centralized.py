@@ -18,15 +18,35 @@ Working set (exact, and what keeps large teams cheap): of the rows that survive 
 few are active at the optimum (for 1000 robots with all-pairs collision avoidance, about ten
 of ten thousand in a formation, one per robot in a crowd). The filter first checks
 ``clip(u_ref)``, the optimum without rows: if it satisfies every row it is the answer.
-Otherwise it solves the QP on a working set (the rows ``clip(u_ref)`` violates, plus the rows
-that were binding at the previous tick), checks every row at that solution, adds the violated
-ones (by more than ``ADD_TOL`` = 1e-10) together with the nearly violated ones (within
-``NEAR_FRAC`` of the most a box command can move them: they tend to be violated next) and
-solves again, until nothing is violated. The last
-QP is a relaxation of the full one whose solution satisfies every row, so it is the full QP's
-solution (the QP is strictly convex, so that solution is unique). Each round adds at least one
-row; after ``MAX_ROUNDS`` the full row set is solved at once. ``CentralizedFilter.working_set =
-False`` sends every candidate row in one QP instead (for comparisons).
+Otherwise it solves the QP on a working set of rows, checks every row at that solution, adds
+the violated ones (by more than ``ADD_TOL`` = 1e-10) and solves again, until nothing is
+violated. The last QP is a relaxation of the full one whose solution satisfies every row, so
+it is the full QP's solution (the QP is strictly convex, so that solution is unique). Each
+round adds at least one violated row, and it may drop working-set rows that are slack at the
+round's solution x (``A x + b >= BINDING_TOL``): x still solves the QP on the rows kept, so the
+next QP's optimal value is strictly higher (it adds a row x violates), no working set comes
+back and the rounds end (for an interior-point x, slack only up to PIQP's accuracy: the
+answer is still checked against every row). After ``MAX_ROUNDS`` the full row set is solved
+at once.
+``CentralizedFilter.working_set = False`` sends every candidate row in one QP instead (for
+comparisons). Two ways of choosing the rows, both exact:
+
+- full rounds: the rows violated at clip(u_ref) plus the previous tick's binding rows first;
+  later rounds add the violated rows together with the nearly violated ones (within
+  ``NEAR_FRAC`` of the most a box command can move them: they tend to be violated next) and
+  drop none. Few rounds: what the PIQP back ends do, and the default back end when that first
+  working set has no component of more than ``LEAN_ROBOTS`` robots (tested before solving);
+- lean rounds (default back end otherwise): the first working set is each robot's worst
+  violated row (relative to ``|gi|_1 + |gj|_1``) plus the rows binding at the previous tick;
+  later rounds add only the violated rows and drop the slack ones (robots left without rows
+  go back to clip(u_ref), their exact optimum). More rounds, on small components: in a crowd
+  of 100 the rows violated at clip(u_ref) link most robots into one component, and on the
+  degree-4 grid they link thousands, while the active set splits into components of at most
+  ~170 robots at N = 10 000. Every lean round tests its components before solving: one bigger
+  than ``DAQP_MAX_ROBOTS`` cuts the rows just added (or the first working set: first without
+  the last tick's rows) to each robot's worst violated row; if that is still too big, PIQP
+  takes it, and the rounds stay lean while no PIQP component has more than
+  ``LEAN_PIQP_ROBOTS`` robots (a PIQP round on a giant QP costs as much as many daqp rounds).
 
 Components (default back end): the cost is separable by robot, so the working-set QP splits
 into the connected components of its rows' robot graph, each an independent QP. A component
@@ -34,7 +54,8 @@ of at most ``DAQP_MAX_ROBOTS`` robots goes to daqp (small ones batched, ``BATCH_
 per call), warm-started with the previous round's multipliers; a bigger one goes to sparse
 PIQP, whose interior-point answer is then polished (:meth:`CentralizedFilter._polish`): the
 equality-constrained QP on its active rows and box faces is solved exactly and kept when it
-passes the KKT check. Components the round did not change keep their solution. Why two
+passes the KKT check. Components the round did not change keep their solution (and a PIQP
+answer kept that way is polished with the others at the end). Why two
 solvers: daqp is exact (active set) and has no interior-point overhead, which made it 2-5x
 faster than PIQP up to 100 robots in a crowd, but it is dense (its cost per iteration grows
 with the square of the component's size), while PIQP's sparse factorization scales to
@@ -94,6 +115,8 @@ DENSE_MAX_ROBOTS = 40  # above this many robots in the QP the sparse back end is
 SMALL_TEAM = 24  # default back end: a team this small sends every candidate row in one QP
 COMPONENT_MIN_ROBOTS = 16  # a working set on at most this many robots is one QP, not split
 DAQP_MAX_ROBOTS = 120  # default back end: components up to this many robots go to daqp
+LEAN_PIQP_ROBOTS = 1000  # rounds stay lean while no component solved by PIQP is bigger
+LEAN_ROBOTS = 70  # default back end: a first working set with a bigger component goes lean
 BATCH_ROBOTS = 16  # small components are solved together, up to this many robots per QP
 DAQP_INF = 1e30  # daqp's "no upper bound"
 DAQP_INFEASIBLE = -1  # daqp exit flag: primal infeasible
@@ -103,11 +126,14 @@ POLISH_ACTIVE = 1e-6  # polish: rows with A x + b below this, box faces closer t
 POLISH_DUAL_TOL = 1e-9  # polish: multipliers above -this count as nonnegative
 MAX_ROUNDS = 25  # working-set rounds before the full row set is solved at once
 ADD_TOL = 1e-10  # a row outside the working set violated by more than this joins it
-# ... and, when one does, so do the rows with A u + b below NEAR_FRAC times the most a command
-# in the speed box can move them, max_speed (|gi|_1 + |gj|_1) (NEAR_TOL without a speed box)
+# ... and, when one does and the rounds are not lean, so do the rows with A u + b below NEAR_FRAC
+# times the most a command in the speed box can move them, max_speed (|gi|_1 + |gj|_1) (NEAR_TOL
+# without a speed box)
 NEAR_FRAC = 0.2
 NEAR_TOL = 0.3
-BINDING_TOL = 1e-7  # rows with A u + b below this at the solution seed the next working set
+# Rows with A u + b below this at the solution seed the next tick's working set; a lean round
+# keeps them (and drops the other working-set rows, slack at its solution).
+BINDING_TOL = 1e-7
 
 
 def configure(settings) -> None:
@@ -160,23 +186,25 @@ def _all_finite(p, u_ref, extra_p) -> bool:
 def _components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[int, np.ndarray]:
     """Connected components of the graph on ``n`` nodes with edges (a, b): (count, labels).
 
-    Vectorized union-find: every edge hooks the larger of its two roots onto the smaller, then
-    pointers jump until every node points at its root; repeated until no edge joins two roots.
-    (scipy's connected_components is as exact, but its matrix checks cost ~0.2 ms a call.)
+    Vectorized label propagation: every node points at a node of its component with a smaller
+    or equal index; each sweep points the labels at both ends of every edge at the smaller of
+    the two, then jumps pointers twice. At a sweep that changes nothing every label is a root
+    (it points at itself) and both ends of every edge have the same one. Components are
+    numbered by their smallest node. (scipy's connected_components is as exact, but its matrix
+    checks cost ~0.2 ms a call.)
     """
     lab = np.arange(n)
     while True:
         la, lb = lab.take(a), lab.take(b)
-        join = la != lb
-        if not join.any():
+        low = np.minimum(la, lb)
+        new = lab.copy()
+        np.minimum.at(new, la, low)
+        np.minimum.at(new, lb, low)
+        new = new.take(new)
+        new = new.take(new)
+        if (new == lab).all():
             break
-        la, lb = la[join], lb[join]
-        np.minimum.at(lab, np.maximum(la, lb), np.minimum(la, lb))
-        while True:
-            nxt = lab.take(lab)
-            if np.array_equal(nxt, lab):
-                break
-            lab = nxt
+        lab = new
     root = lab == np.arange(n)
     ids = np.cumsum(root) - 1
     return int(ids[-1]) + 1 if n else 0, ids.take(lab)
@@ -237,7 +265,10 @@ class CentralizedFilter:
         self._boxes: dict[int, tuple] = {}
         self._lam_row = self._lam_box = None  # daqp multipliers of this tick's last round
         self._H_cache: dict[int, np.ndarray] = {}  # daqp's Hessian per size (uniform weights)
-        self._unpolished: list = []  # (rows, two-robot rows, robots) solved by PIQP this round
+        self._unpolished: list = []  # (rows, two-robot rows, robots) to polish, PIQP answers
+        self._ip = np.zeros(n, dtype=bool)  # components path: robots with an unpolished answer
+        self._piqp_max = 0  # robots in this round's biggest component solved by PIQP
+        self._cc: tuple | None = None  # (rows, count, labels): the last components computed
         # Small-team path (daqp, dense, every candidate row): buffers sized for every row.
         # A small team's QP goes to daqp whole: pruning its rows costs more than it saves.
         self._small = sparse is None and n <= SMALL_TEAM
@@ -321,14 +352,14 @@ class CentralizedFilter:
                     self._binding = self._binding[:0]
                 return FilterResult(u, status, out_rows, info={"qp_rows": 0, "rounds": 0})
             c = self._c_scale * u_ref.reshape(-1)
-            work = lhs < -ADD_TOL
+            viol = lhs < -ADD_TOL
             # daqp's multipliers: warm starts for the next round, seeded with the last tick's
             self._lam_row = np.zeros(m)
             box = self._lam_box
             self._lam_box = np.zeros(2 * n)
+            warm = None
             if len(self._binding):
                 warm = self._warm(rows)
-                work |= warm
                 if self._binding_lam is not None and warm.any():
                     at = warm.nonzero()[0]
                     k = np.searchsorted(self._binding, rows.index.take(at))
@@ -337,17 +368,32 @@ class CentralizedFilter:
                     self._lam_row[at[hit]] = self._binding_lam.take(k[hit])
                     if hit.any() and box is not None:  # the rows carried over: their faces too
                         self._lam_box = box
-            fresh = work
-            near = None
+            # The first working sets to try, in turn, as (rows, lean, component limit): each is
+            # tested before solving and the next one taken if a component to solve has more
+            # robots than the limit (None: no limit, PIQP takes what daqp cannot).
+            tries = self._first_sets(rows, kp, lhs, viol, warm, use_sparse is None)
+            near = kept = None
+            self._ip = np.zeros(n, dtype=bool)  # robots holding an unpolished PIQP answer
             while rounds < MAX_ROUNDS:
-                sub = work.nonzero()[0]
-                kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
-                self._unpolished = []
-                x, ok, it = self._solve_exact(rows, sub, kw, x, c, use_sparse, fresh.take(sub))
+                for work, lean, limit in tries:  # noqa: B007 (the try taken sets lean)
+                    sub = work.nonzero()[0]
+                    kw = int(np.count_nonzero(work[:kp]))  # sub's two-robot rows come first
+                    self._unpolished = []
+                    self._piqp_max = 0
+                    if kept is not None:  # robots left without rows: back to clip(u_ref)
+                        x = self._reset_free(rows, kp, work, x, u)
+                    fresh = work if kept is None else work & ~kept  # components to solve again
+                    x1, ok, it = self._solve_exact(
+                        rows, sub, kw, x, c, use_sparse, fresh.take(sub), limit
+                    )
+                    if x1 is not None:
+                        break
+                x = x1
                 iters += it
                 rounds += 1
                 if not ok:
                     break
+                lean = lean and self._piqp_max <= LEAN_PIQP_ROBOTS
                 lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL and self._unpolished:
                     # Polish once the working set looks complete; the polished point is checked
@@ -356,14 +402,21 @@ class CentralizedFilter:
                     lhs = self._lhs(rows, kp, antisym, x)
                 if lhs.min() >= -ADD_TOL:
                     break
-                if near is None:
-                    near = self._near(rows, kp)
-                new = lhs < near  # the violated rows, and the nearly violated ones, which
+                if lean:
+                    new = lhs < -ADD_TOL
+                else:
+                    if near is None:
+                        near = self._near(rows, kp)
+                    new = lhs < near  # the violated rows, and the nearly violated ones, which
                 new &= ~work  # the next solution tends to violate (fewer rounds; still exact)
                 if not (new & (lhs < -ADD_TOL)).any():
                     break  # only working-set rows below -ADD_TOL: judged by the check below
-                work = work | new
-                fresh = new
+                if lean:  # rows slack at x leave: x still solves the QP on the rows kept
+                    kept = work & (lhs < BINDING_TOL)
+                    tries = self._next_sets(rows, kp, lhs, kept, new)
+                else:
+                    kept = work
+                    tries = [(work | new, False, None)]
             else:
                 sub = None  # too many rounds: solve with every row at once
         if sub is None:
@@ -470,6 +523,78 @@ class CentralizedFilter:
         return FilterResult(
             x.reshape(n, 2), status, out_rows, iterations=iters, info={"qp_rows": m, "rounds": 1}
         )
+
+    def _reset_free(self, rows: Rows, kp: int, work: np.ndarray, x: np.ndarray, u: np.ndarray):
+        """``x`` with every robot outside the rows ``work`` set to ``u`` (clip(u_ref))."""
+        sub = work.nonzero()[0]
+        held = np.zeros(self.n, dtype=bool)
+        held[rows.i.take(sub)] = True
+        held[rows.j.take(sub[sub < kp])] = True
+        if held.all():
+            return x
+        free = ~held
+        self._ip[free] = False
+        x = x.copy()
+        x[free] = u[free]
+        return x
+
+    def _first_sets(self, rows, kp, lhs, viol, warm, lean):
+        """The first working sets to try, in turn: (rows, lean rounds, component limit).
+
+        Without lean rounds (PIQP back ends): the violated rows and the last tick's binding ones.
+        With them: those same rows while no component has more than ``LEAN_ROBOTS`` robots (the
+        rounds are then not lean: few rounds on small components); else each robot's worst
+        violated row with the last tick's rows, then without them, while no component has more
+        than ``DAQP_MAX_ROBOTS``; else the worst rows with no limit (PIQP on what is too big).
+        """
+        full = viol if warm is None else viol | warm
+        if not lean:
+            yield full, False, None
+            return
+        yield full, False, LEAN_ROBOTS
+        top = self._seed(rows, kp, lhs, viol)
+        if warm is not None:
+            yield top | warm, True, DAQP_MAX_ROBOTS
+        yield top, True, DAQP_MAX_ROBOTS
+        yield top, True, None
+
+    def _next_sets(self, rows, kp, lhs, kept, new):
+        """A lean round's working sets to try: the rows kept and every violated row ``new``;
+        else (a component too big for daqp) only each robot's worst row of ``new``; else that
+        with no limit."""
+        yield kept | new, True, DAQP_MAX_ROBOTS
+        cut = kept | self._seed(rows, kp, lhs, new)
+        yield cut, True, DAQP_MAX_ROBOTS
+        yield cut, True, None
+
+    def _seed(self, rows: Rows, kp: int, lhs: np.ndarray, viol: np.ndarray) -> np.ndarray:
+        """Of the violated rows ``viol``, each robot's most violated one (a lean first working
+        set, or the cut of a lean round's new rows).
+
+        Violation is measured relative to ``|gi|_1 + |gj|_1`` (how far a unit command moves the
+        row). Any subset of the rows is a valid working set (the rounds add what it misses);
+        this one keeps the QP's components small: in a crowd the rows violated at clip(u_ref)
+        link most robots into one component, while each robot's worst row alone links few, and
+        is mostly active at the optimum.
+        """
+        vi = viol.nonzero()[0]
+        ag = np.abs(rows.gi.take(vi, axis=0))
+        l1 = ag[:, 0] + ag[:, 1]
+        two = vi < kp
+        l1[two] *= 2.0  # |gj|_1 = |gi|_1 on the builder's pair rows (a guess on hand-made rows)
+        rel = lhs.take(vi) / np.maximum(l1, 1e-300)
+        worst = np.full(self.n, np.inf)
+        ri = rows.i.take(vi)
+        np.minimum.at(worst, ri, rel)
+        vt = vi[two]
+        rj = rows.j.take(vt)
+        rt = rel[two]
+        np.minimum.at(worst, rj, rt)
+        pick = rel <= worst.take(ri)
+        pick[two] |= rt <= worst.take(rj)
+        work = np.zeros(len(rows), dtype=bool)
+        work[vi[pick]] = True
+        return work
 
     def _near(self, rows: Rows, kp: int) -> np.ndarray | float:
         """The "nearly violated" threshold per row (see NEAR_FRAC)."""
@@ -587,10 +712,13 @@ class CentralizedFilter:
         c: np.ndarray,
         sparse: bool | None,
         fresh: np.ndarray | None,
-    ) -> tuple[np.ndarray, bool, int]:
+        limit: int | None = None,
+    ) -> tuple[np.ndarray | None, bool, int]:
         """Solve the QP on rows ``sub`` (sorted, the first ``kw`` two-robot rows).
 
-        Returns the team's command (N, 2), ok, iterations. Only the robots in these rows are
+        Returns the team's command (N, 2), ok, iterations; with a ``limit`` (default back end
+        only), ``(None, False, 0)`` before anything is solved if a component to solve has more
+        than ``limit`` robots. Only the robots in these rows are
         variables; the others keep ``u0``, which is clip(u_ref) (their exact optimum, since the
         cost is separable and their box is then their only constraint) or, for robots of a
         component without ``fresh`` rows, the previous round's solution of that same component.
@@ -606,7 +734,7 @@ class CentralizedFilter:
         pos[involved] = self._ar[:ni]
         li, lj = pos.take(ri), pos.take(rj)
         if sparse is None:
-            return self._solve_components(rows, sub, kw, involved, li, lj, u0, c, fresh)
+            return self._solve_components(rows, sub, kw, involved, li, lj, u0, c, fresh, limit)
         cols = self._cols.take(involved, axis=0).reshape(-1)
         c_loc = c.take(cols)
         if sparse:
@@ -656,7 +784,8 @@ class CentralizedFilter:
         u0: np.ndarray,
         c: np.ndarray,
         fresh: np.ndarray | None,
-    ) -> tuple[np.ndarray, bool, int]:
+        limit: int | None = None,
+    ) -> tuple[np.ndarray | None, bool, int]:
         """The working-set QP split into its connected components, each solved exactly.
 
         The cost is separable by robot, so robots linked by no chain of rows are independent
@@ -667,16 +796,23 @@ class CentralizedFilter:
         """
         ni = len(involved)
         k = len(sub)
-        if ni <= COMPONENT_MIN_ROBOTS or kw == 0:
+        if ni <= COMPONENT_MIN_ROBOTS:
             nc, lab = 1, np.zeros(ni, dtype=np.int64)
+        elif kw == 0:  # one-robot rows only: every robot is a component
+            nc, lab = ni, self._ar[:ni]
+        elif self._cc is not None and self._cc[0] is sub:  # the same rows as the dry run
+            nc, lab = self._cc[1], self._cc[2]
         else:
             nc, lab = _components(ni, li[:kw], lj)
+            self._cc = (sub, nc, lab)
         u = u0.copy()
         gi = rows.gi.take(sub, axis=0)
         gj = rows.gj.take(sub[:kw], axis=0)
         b = rows.b.take(sub)
         iters = 0
         if nc == 1:
+            if limit is not None and ni > limit:
+                return None, False, 0
             groups = [(self._ar[:ni], np.arange(k), np.arange(ni))]
         else:
             rl = lab.take(li)
@@ -687,6 +823,8 @@ class CentralizedFilter:
             # components get group -1 and are not solved again.
             size = np.bincount(lab, minlength=nc)
             dq = dirty.nonzero()[0]
+            if limit is not None and size.take(dq).max(initial=0) > limit:
+                return None, False, 0
             small = size.take(dq) <= BATCH_ROBOTS
             sq, bq = dq[small], dq[~small]
             gid = np.full(nc, -1, dtype=np.int64)
@@ -722,6 +860,7 @@ class CentralizedFilter:
                 iters += it
                 if flag == 1:
                     u[glob] = x.reshape(-1, 2)
+                    self._ip[glob] = False
                     continue
                 if flag == DAQP_INFEASIBLE:
                     return u, False, iters  # a component infeasible: the whole QP is
@@ -731,6 +870,19 @@ class CentralizedFilter:
             if not ok:
                 return u, False, iters
             u[glob] = x.reshape(-1, 2)
+            self._ip[glob] = True
+            self._piqp_max = max(self._piqp_max, len(glob))
+        # Every component whose robots hold an interior-point answer, solved in this round or
+        # an earlier one (a clean component keeps its answer), is polished once the working set
+        # looks complete: with the rows it has now (a subset of those it was solved with, all
+        # rows dropped since being slack, so the QP's optimum is the same).
+        ipi = self._ip.take(involved)
+        if ipi.any():
+            rl = lab.take(li)
+            for q in np.unique(lab[ipi]):
+                rq = (rl == q).nonzero()[0]
+                kt = int(np.searchsorted(rq, kw))
+                self._unpolished.append((sub.take(rq), kt, involved[lab == q]))
         return u, True, iters
 
     def _daqp(self, nq, a_i, a_j, gi, gj, b, cols, c, pos) -> tuple[np.ndarray, int, int]:
@@ -779,8 +931,9 @@ class CentralizedFilter:
         if warm and flag != 1 and flag != DAQP_INFEASIBLE:  # a bad warm start: start cold
             x, _, flag, info = daqp.solve(H, f, A, bu, bl, **DAQP_SETTINGS)
         x = np.asarray(x)
-        if self.vmax is not None:  # daqp may overshoot a face by an ulp
-            np.clip(x, -self.vmax, self.vmax, out=x)
+        if self.vmax is not None:  # daqp may overshoot a face by an ulp (two ufuncs: np.clip's
+            np.minimum(x, self.vmax, out=x)  # wrappers cost more than the clipping here)
+            np.maximum(x, -self.vmax, out=x)
         if flag == 1:
             if not math.isfinite(x.dot(x)):
                 flag = 0
@@ -810,8 +963,6 @@ class CentralizedFilter:
         x = solver.result.x.copy()
         iters = int(solver.result.info.iter)
         ok = st == piqp.PIQP_SOLVED and math.isfinite(x.dot(x))
-        if ok:
-            self._unpolished.append((sub, kw, glob))
         return x, ok, iters
 
     def _polish_all(self, rows: Rows, u: np.ndarray, c: np.ndarray) -> np.ndarray:

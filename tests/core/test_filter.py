@@ -105,6 +105,27 @@ def test_row_names_follow_the_record_contract():
     )
 
 
+def test_kdtree_candidate_pairs_give_the_full_builds_pruned_rows(monkeypatch):
+    """Above KDTREE_MIN_ROBOTS robots the all-pairs rows come from a KD-tree's candidate pairs;
+    below, from one pass over every pair: the same pruned rows, bitwise, in the same order."""
+    import cbfmix.core.rows as rows_mod
+
+    _, p, _ = crowded_team(80, seed=5)
+    d = base_dict(80, communication={"radius": 3.0}, collision={"radius": CROWD_R, "pairs": "all"},
+                  arena={"x": [-1.0, 12.0], "y": [-1.0, 12.0]}, max_speed=CROWD_VMAX)  # fmt: skip
+    d["robots"]["start"] = p.tolist()
+    d["formation"] = {"shape": p.tolist(), "edges": [[k, k + 1] for k in range(1, 80)]}
+    scn = parse_scenario(d)
+    full = RowBuilder(scn)
+    monkeypatch.setattr(rows_mod, "KDTREE_MIN_ROBOTS", 10)
+    tree = RowBuilder(scn)
+    assert tree._use_kdtree and not full._use_kdtree
+    a, b = full.build_active(p), tree.build_active(p)
+    assert len(a) == len(b) > 0
+    for name in ("index", "family", "i", "j", "gi", "gj", "h", "b"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
 def test_extra_row_uses_the_robust_term_and_margin_shifts_every_row():
     d = base_dict(1)
     d["formation"]["edges"] = []
@@ -393,6 +414,80 @@ def test_any_crowded_team_on_the_box_faces_is_exact_to_1e_8(n, seed, sparse):
     assert np.abs(res.u).max() <= CROWD_VMAX and rows.lhs(res.u).min() >= -1e-12
 
 
+def test_rounds_that_drop_slack_rows_stay_exact_with_piqp_components(monkeypatch):
+    """The working-set rounds drop the rows slack at a round's solution and re-solve only the
+    components that gained rows. With every component of more than 3 robots on PIQP (whose
+    answers are then polished to rounding level), a component left clean in the last round
+    must be polished all the same, and a robot whose rows were all dropped must go back to
+    clip(u_ref): either slip leaves an interior-point answer, 1e-10 to 1e-6 off."""
+    import cbfmix.core.centralized as cen
+
+    monkeypatch.setattr(cen, "DAQP_MAX_ROBOTS", 3)
+    monkeypatch.setattr(cen, "BATCH_ROBOTS", 3)
+    monkeypatch.setattr(cen, "COMPONENT_MIN_ROBOTS", 3)
+    monkeypatch.setattr(cen, "LEAN_ROBOTS", 3)  # lean rounds: they drop rows
+    n = 60
+    for seed in range(8):
+        scn, p, u_ref = crowded_team(n, 300 + seed)
+        f = CentralizedFilter(scn)
+        res = f.step(p, None, u_ref)
+        assert (res.status == Status.OK).all() and not res.relaxed
+        assert res.info["rounds"] >= 2
+        rows = f.builder.build(p, None)
+        x, flag = _daqp_all_rows(rows, n, u_ref, CROWD_VMAX)
+        assert flag == 1
+        assert np.abs(res.u - x).max() <= 1e-11, seed
+        assert rows.lhs(res.u).min() >= -1e-12
+
+
+def grid_team(side: int, spacing: float = 1.0):
+    """A side x side 4-neighbour grid, CM 1.5 / OA 0.5 on its edges, an arena, max_speed 1 (as
+    benchmarks/bench_filter.py's grid cases)."""
+    k = np.arange(side * side)
+    pts = np.stack([k % side, k // side], axis=1) * spacing
+    edges = [[a + 1, a + 2] for a in k if (a + 1) % side] + [
+        [a + 1, a + side + 1] for a in k[:-side]
+    ]
+    box = {"x": [-1.0, side * spacing], "y": [-1.0, side * spacing]}
+    d = base_dict(side * side, communication={"radius": 1.5}, collision={"radius": 0.5},
+                  arena=box, max_speed=1.0)  # fmt: skip
+    d["robots"]["start"] = pts.tolist()
+    d["formation"] = {"shape": pts.tolist(), "edges": edges}
+    return parse_scenario(d), pts.astype(float)
+
+
+@pytest.mark.parametrize(
+    ("daqp_max", "lean_robots"), [(120, 70), (120, 200), (6, 70), (2, 70), (6, 6)]
+)
+def test_grid_rounds_that_cut_their_rows_stay_exact(monkeypatch, daqp_max, lean_robots):
+    """The first working set and every lean round are tested before solving: a component above
+    LEAN_ROBOTS makes the rounds lean, one too big for daqp cuts the rows just added (or the
+    first working set with the last tick's binding rows, here from another state) to each
+    robot's worst violated row, then lets PIQP take what is still too big. With these limits
+    every branch runs (full rounds on daqp, lean rounds, cuts, PIQP in either); the answers
+    must stay the exact QP solution."""
+    import cbfmix.core.centralized as cen
+
+    monkeypatch.setattr(cen, "DAQP_MAX_ROBOTS", daqp_max)
+    monkeypatch.setattr(cen, "LEAN_ROBOTS", lean_robots)
+    monkeypatch.setattr(cen, "BATCH_ROBOTS", min(16, daqp_max))
+    monkeypatch.setattr(cen, "COMPONENT_MIN_ROBOTS", min(16, daqp_max))
+    scn, shape = grid_team(10)
+    n = scn.n
+    f = CentralizedFilter(scn)
+    rng = np.random.default_rng(daqp_max)
+    for _ in range(4):  # independent states: the carried-over rows are a poor guess
+        p = shape + rng.normal(0.0, 0.1, shape.shape)
+        u_ref = rng.normal(0.0, 0.6, shape.shape)
+        res = f.step(p, None, u_ref)
+        assert (res.status == Status.OK).all() and not res.relaxed
+        rows = f.builder.build(p, None)
+        x, flag = _daqp_all_rows(rows, n, u_ref, 1.0)
+        assert flag == 1
+        assert np.abs(res.u - x).max() <= 1e-8
+        assert rows.lhs(res.u).min() >= -1e-12 and np.abs(res.u).max() <= 1.0
+
+
 def test_warm_starts_across_ticks_change_no_answer_in_a_crowd():
     """The working set and daqp's multipliers carried from tick to tick are only guesses: a
     filter kept alive over correlated ticks answers exactly as a fresh one at every tick."""
@@ -518,3 +613,29 @@ def test_daqp_failure_falls_back_to_piqp_on_the_same_qp(monkeypatch, n):
     got = CentralizedFilter(scn).step(p, None, u_ref)
     assert (got.status == Status.OK).all() and not got.relaxed
     np.testing.assert_allclose(got.u, want.u, atol=1e-8)
+
+
+@given(n=st.integers(1, 60), seed=st.integers(0, 2**31 - 1), density=st.floats(0.0, 3.0))
+@settings(max_examples=60, deadline=None)
+def test_component_labels_match_scipy(n, seed, density):
+    """The filter's vectorized connected components: the same partition as scipy's, numbered by
+    each component's smallest node."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    from cbfmix.core.centralized import _components
+
+    rng = np.random.default_rng(seed)
+    m = int(density * n)
+    a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+    count, lab = _components(n, a, b)
+    ref_count, ref = connected_components(
+        sp.coo_matrix((np.ones(m), (a, b)), shape=(n, n)), directed=False
+    )
+    assert count == ref_count
+    assert (lab.take(a) == lab.take(b)).all()
+    # the same partition: labels map one to one
+    pairs = set(zip(lab.tolist(), ref.tolist(), strict=True))
+    assert len(pairs) == count
+    first = np.array([np.flatnonzero(lab == q)[0] for q in range(count)])
+    assert (np.diff(first) > 0).all()
