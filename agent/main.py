@@ -146,8 +146,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def robot_ids(args: argparse.Namespace) -> tuple[int, ...]:
     """The robots this process hosts (``--id I`` or ``--id A-B``)."""
-    ids = getattr(args, "robots", None)
-    return tuple(ids) if ids is not None else (int(args.robot),)
+    return tuple(args.robots)
 
 
 def build_nodes(args: argparse.Namespace, scenario=None) -> list[AgentNode]:
@@ -159,12 +158,11 @@ def build_nodes(args: argparse.Namespace, scenario=None) -> list[AgentNode]:
     return [build_node(args, scn, rid) for rid in ids]
 
 
-def build_node(args: argparse.Namespace, scenario=None, rid: int | None = None) -> AgentNode:
-    scn = scenario if scenario is not None else load_scenario(args.scenario)
+def build_node(args: argparse.Namespace, scn, rid: int) -> AgentNode:
     opts = {"certify": False} if getattr(args, "no_certify", False) else {}
     return AgentNode(
         scn,
-        rid if rid is not None else robot_ids(args)[0],
+        rid,
         method=args.method,
         iterations=args.iterations,
         schedule=getattr(args, "schedule", None),

@@ -26,6 +26,7 @@ from cbfmix.core.mixer import Mixer
 from cbfmix.core.rows import RowBuilder
 from cbfmix.record import Record, RecordWriter, geometry  # geometry: swarm imports it here
 from cbfmix.scenario import Scenario
+from cbfmix.sim.main import AGE_EPS, CMD_MAX_AGE_PERIODS
 from cbfmix.sim.plant import Plant
 from cbfmix.team import make_controller
 
@@ -137,7 +138,7 @@ class _LateCommands:
     """Commands reaching the plant late (``simulate(cmd_latency=...)``), held as the simulator
     process holds them."""
 
-    MAX_AGE_PERIODS = 2.0  # as sim.main.CMD_MAX_AGE_PERIODS
+    MAX_AGE_PERIODS = CMD_MAX_AGE_PERIODS  # the simulator process's --cmd-max-age default
 
     def __init__(self, scenario: Scenario, latency: float, seed: int | None):
         n = scenario.n
@@ -147,7 +148,7 @@ class _LateCommands:
         self.pending: list[list[tuple[float, float, np.ndarray]]] = [[] for _ in range(n)]
         self.held = np.zeros((n, 2))
         self.stamp = np.full(n, -np.inf)
-        self.eps = 1e-9
+        self.eps = AGE_EPS
 
     def send(self, t: float, u: np.ndarray) -> None:
         for i, a in enumerate(self.rng.uniform(0.0, self.latency, len(self.pending))):
