@@ -6,11 +6,14 @@ side by side with the on-time run (docs/distributed.md, "Command latency").
     python benchmarks/bench_latency.py --cases k5_huil --seeds 1 2 3 --duration 10
 
 Each run is ``simulate(scenario, method, cmd_latency=L, seed=s)``: every robot's command of
-tick k reaches its plant a seeded uniform random time in [0, L] after the tick, the robot
-holds its newest received command until then, and a command older than two control periods
-is not applied (zero), as the simulator process does. L = 0 is the on-time baseline. Per row:
-violating ticks (counted rows, summed over seeds), the rows that broke, min h per family (over
-seeds) and the robot-ticks with a fallback status. Deterministic: no timings.
+tick k reaches its plant a seeded uniform random time in [0, L] after the tick and applies only
+within its own control period (zero before it arrives and after), as the simulator process
+does. L = 0 is the on-time baseline. ``--standstill on off`` runs both share rules side by side
+(on, the default: every share within what a robot alone may use of its row wherever that is
+feasible; off: shares may count on a partner making room). Per row: violating ticks (counted
+rows, summed over seeds), the rows that broke, min h per family (over seeds), the robot-ticks
+with a fallback status, and the human-driven robot's path length (mean over seeds), the price
+of zero while a command is on its way. Deterministic: no timings.
 """
 
 from __future__ import annotations
@@ -19,27 +22,39 @@ import argparse
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from cbfmix.scenario import load_scenario
 from cbfmix.simulate import simulate
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
 CASES = ("k5_huil", "s6_sml_k5_huil", "s8_sml_k5_extra", "s13b_k21_tree")
-LATENCIES = (0.0, 0.01, 0.015, 0.02, 0.03, 0.039)
+LATENCIES = (0.0, 0.01, 0.02, 0.03, 0.039, 0.06, 0.1)
 
 
-def run(case: str, method: str, latency: float, seeds, duration: float | None) -> dict:
+def run(
+    case: str, method: str, latency: float, seeds, duration: float | None, standstill: bool
+) -> dict:
     scn = load_scenario(SCENARIOS / f"{case}.yaml")
-    viol, rows, fallbacks, min_h = 0, set(), 0, {}
+    viol, rows, fallbacks, min_h, path = 0, set(), 0, {}, 0.0
     for seed in seeds:
-        s = simulate(
-            scn, method=method, duration=duration, cmd_latency=latency, seed=seed, progress=False
-        ).summary()
+        rec = simulate(
+            scn, method=method, duration=duration, cmd_latency=latency, seed=seed, progress=False,
+            standstill=standstill,
+        )  # fmt: skip
+        s = rec.summary()
+        if scn.human is not None:
+            steps = np.diff(rec.p[:, scn.human.robot], axis=0)
+            path += float(np.linalg.norm(steps, axis=1).sum()) / len(seeds)
         viol += s["violations"]
         rows |= set(s["violated_rows"])
         fallbacks += s["fallbacks"]
         for fam, v in s["min_h"].items():
             min_h[fam] = min(v, min_h.get(fam, v))
-    return {"violations": viol, "rows": sorted(rows), "fallbacks": fallbacks, "min_h": min_h}
+    return {
+        "violations": viol, "rows": sorted(rows), "fallbacks": fallbacks, "min_h": min_h,
+        "path": path if scn.human is not None else None,
+    }  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -49,26 +64,33 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--latencies", nargs="+", type=float, default=list(LATENCIES), metavar="S")
     ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
     ap.add_argument("--duration", type=float, default=20.0, help="[s] sim time per run")
+    ap.add_argument(
+        "--standstill", nargs="+", choices=("on", "off"), default=["on", "off"],
+        help="share rules to compare (default both)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     print(
         f"{args.duration:g} s of sim time per run, seeds {args.seeds}, 50 Hz control"
         " (period 20 ms)\n"
     )
     print(
-        "| case | method | latency up to [ms] | violating ticks | broken rows | min h | fallbacks |"
+        "| case | method | standstill | latency up to [ms] | violating ticks | broken rows"
+        " | min h | fallbacks | human robot's path [m] |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|")
     for case in args.cases:
         for method in args.methods:
-            for lat in args.latencies:
-                r = run(case, method, lat, args.seeds, args.duration)
-                mh = ", ".join(f"{k} {v:+.3f}" for k, v in r["min_h"].items())
-                rows = ", ".join(r["rows"][:4]) + (" ..." if len(r["rows"]) > 4 else "")
-                print(
-                    f"| {case} | {method} | {1e3 * lat:g} | {r['violations']} | {rows or '-'} |"
-                    f" {mh} | {r['fallbacks']} |",
-                    flush=True,
-                )
+            for rule in args.standstill:
+                for lat in args.latencies:
+                    r = run(case, method, lat, args.seeds, args.duration, rule == "on")
+                    mh = ", ".join(f"{k} {v:+.3f}" for k, v in r["min_h"].items())
+                    rows = ", ".join(r["rows"][:4]) + (" ..." if len(r["rows"]) > 4 else "")
+                    path = "-" if r["path"] is None else f"{r['path']:.2f}"
+                    print(
+                        f"| {case} | {method} | {rule} | {1e3 * lat:g} | {r['violations']} |"
+                        f" {rows or '-'} | {mh} | {r['fallbacks']} | {path} |",
+                        flush=True,
+                    )
     return 0
 
 

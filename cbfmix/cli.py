@@ -207,7 +207,7 @@ def build_parser(selected: str | None = None) -> argparse.ArgumentParser:
         default=0.0,
         metavar="S",
         help="[s] each command reaches its robot a random time in [0, S] after its tick, as in"
-        " a swarm (the robot holds its previous one; older than two periods: zero)",
+        " a swarm (zero until it arrives; it applies only within its own control period)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.add_argument("--json", action="store_true", help="with --quiet: print the summary as JSON")

@@ -15,9 +15,10 @@ heading hold). The payload is CDR, little endian, with its 4-byte encapsulation 
 A zero Twist is published instead, for that robot:
 
 - every control period while its command is stale: none received for ``--cmd-timeout``
-  seconds (wall), or its stamp further than ``--cmd-max-age`` from the robot's newest pose
-  stamp (source time), or no pose of the robot for ``--pose-timeout`` seconds (its heading is
-  unknown, so the command cannot be rotated);
+  seconds (wall), or the robot's newest pose stamp not within ``[stamp, stamp +
+  --cmd-max-age)`` (source time; by default one control period, so a newer frame ends a
+  command), or no pose of the robot for ``--pose-timeout`` seconds (its heading is unknown,
+  so the command cannot be rotated);
 - at once for a command that is not finite or is outside ``safety.max_speed`` (counted);
 - to every robot on every stop path: SIGTERM/SIGINT, the parent gone (``--parent-pid``), a
   ``stop`` on ``Keys.control()``, and an error leaving the loop.
@@ -39,14 +40,20 @@ from pathlib import Path
 import numpy as np
 
 from cbfmix import cliargs, ros2
-from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode
+from cbfmix.protocol import (
+    CMD_WINDOW_PERIODS,
+    DropCounter,
+    Keys,
+    ProtocolError,
+    command_applies,
+    decode,
+)
 from cbfmix.scenario import Scenario, load_scenario
 from cbfmix.signals import stop_on_signals
 
 DEFAULT_TEMPLATE = "nexus{id}/cmd_vel"
 DEFAULT_CMD_TIMEOUT = 0.25  # [s] wall, as the simulator's watchdog
 DEFAULT_POSE_TIMEOUT = 0.5  # [s] wall
-CMD_MAX_AGE_PERIODS = 2.0  # default --cmd-max-age in control periods
 SPEED_RTOL = 1e-9
 
 
@@ -85,7 +92,7 @@ class DriverNode:
         self.cmd_max_age = float(
             cmd_max_age
             if cmd_max_age is not None
-            else CMD_MAX_AGE_PERIODS / scenario.control.rate_hz
+            else CMD_WINDOW_PERIODS / scenario.control.rate_hz
         )
         self.yaw = np.full(self.n, np.nan)
         self.pose_stamp = np.full(self.n, np.nan)
@@ -160,7 +167,7 @@ class DriverNode:
             return True
         if now - self.pose_wall[i] > self.pose_timeout or not math.isfinite(self.yaw[i]):
             return True
-        return not abs(self.cmd_stamp[i] - self.pose_stamp[i]) <= self.cmd_max_age + 1e-9
+        return not command_applies(self.pose_stamp[i] - self.cmd_stamp[i], self.cmd_max_age)
 
     def _zero(self, i: int) -> list[tuple[int, bytes]]:
         self.live[i] = False
@@ -226,8 +233,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )  # fmt: skip
     p.add_argument(
         "--cmd-max-age", type=cliargs.seconds(1e6), default=None, metavar="S",
-        help="refuse a command whose stamp is further than S from the robot's newest pose stamp"
-        " (default two control periods)",
+        help="a command applies while the robot's newest pose stamp is within S after the"
+        " command's (default one control period: a newer frame ends it)",
     )  # fmt: skip
     add_common_arguments(p)
 

@@ -24,6 +24,21 @@ DEFAULT_NAMESPACE = "cbfmix"
 MAX_PAYLOAD = 1 << 16  # bytes; every message we send is far smaller
 
 
+CMD_WINDOW_PERIODS = 1.0  # a command applies for this many control periods from its stamp
+STAMP_EPS = 1e-9  # [s] stamps and sim times are sums of k / rate: equal up to rounding
+
+
+def command_applies(age, window: float):
+    """Whether a command whose pose stamp is ``age`` seconds old (source time) may be applied:
+    ``0 <= age < window``, up to :data:`STAMP_EPS` (scalars or numpy arrays; NaN: no).
+
+    The window is the command's own control period by default (``CMD_WINDOW_PERIODS``): within
+    a period every robot applies either zero (its command not there yet) or its command of that
+    period, never one of an earlier tick, which the certificate does not cover
+    (docs/distributed.md, "Command latency")."""
+    return (age >= -STAMP_EPS) & (age < window - STAMP_EPS)
+
+
 class ProtocolError(CbfmixError):
     """A payload or key that does not validate; ``reason`` is a short counter label."""
 

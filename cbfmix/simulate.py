@@ -24,9 +24,9 @@ import numpy as np
 from cbfmix.controller import CentralizedController, TeamController, TickOutput
 from cbfmix.core.mixer import Mixer
 from cbfmix.core.rows import RowBuilder
+from cbfmix.protocol import CMD_WINDOW_PERIODS, STAMP_EPS, command_applies
 from cbfmix.record import Record, RecordWriter, geometry  # geometry: swarm imports it here
 from cbfmix.scenario import Scenario
-from cbfmix.sim.main import AGE_EPS, CMD_MAX_AGE_PERIODS
 from cbfmix.sim.plant import Plant
 from cbfmix.team import make_controller
 
@@ -53,9 +53,10 @@ def simulate(
     ``record_dir``: write the record there as the run goes, and finished at the end.
     ``cmd_latency`` [s]: the swarm's timing, in process: each robot's command of tick k reaches
     the plant a uniform random time in [0, cmd_latency] after the tick (seeded, per robot and
-    tick; at the plant's step resolution), the robot holds its newest received command until
-    then, and a held command older than two control periods (by the stamp of the tick it was
-    computed at) is not applied: zero, as the simulator process does (``--cmd-max-age``)."""
+    tick; at the plant's step resolution), and it applies a command only within its own
+    control period (by the stamp of the tick it was computed at), zero before it arrives and
+    after: as the simulator process does (``--cmd-max-age``,
+    :func:`cbfmix.protocol.command_applies`)."""
     method = method or scenario.control.method
     ctl = controller or make_controller(scenario, method, **options)
     late = _LateCommands(scenario, cmd_latency, seed) if cmd_latency > 0 else None
@@ -138,17 +139,16 @@ class _LateCommands:
     """Commands reaching the plant late (``simulate(cmd_latency=...)``), held as the simulator
     process holds them."""
 
-    MAX_AGE_PERIODS = CMD_MAX_AGE_PERIODS  # the simulator process's --cmd-max-age default
+    WINDOW_PERIODS = CMD_WINDOW_PERIODS  # the simulator process's --cmd-max-age default
 
     def __init__(self, scenario: Scenario, latency: float, seed: int | None):
         n = scenario.n
         self.latency = float(latency)
-        self.max_age = self.MAX_AGE_PERIODS / scenario.control.rate_hz
+        self.window = self.WINDOW_PERIODS / scenario.control.rate_hz
         self.rng = np.random.default_rng(np.random.SeedSequence([0 if seed is None else seed, 7]))
         self.pending: list[list[tuple[float, float, np.ndarray]]] = [[] for _ in range(n)]
         self.held = np.zeros((n, 2))
         self.stamp = np.full(n, -np.inf)
-        self.eps = AGE_EPS
 
     def send(self, t: float, u: np.ndarray) -> None:
         for i, a in enumerate(self.rng.uniform(0.0, self.latency, len(self.pending))):
@@ -156,11 +156,13 @@ class _LateCommands:
 
     def applied(self, now: float) -> np.ndarray:
         for i, box in enumerate(self.pending):
-            arrived = [m for m in box if m[0] <= now + self.eps]
+            arrived = [m for m in box if m[0] <= now + STAMP_EPS]
             if arrived:
-                _, self.stamp[i], self.held[i] = max(arrived, key=lambda m: m[0])
-                self.pending[i] = [m for m in box if m[0] > now + self.eps]
-        ok = (now - self.stamp) <= self.max_age + self.eps
+                _, stamp, u = max(arrived, key=lambda m: m[1])  # the newest stamp, as the simulator
+                if stamp >= self.stamp[i]:
+                    self.stamp[i], self.held[i] = stamp, u
+                self.pending[i] = [m for m in box if m[0] > now + STAMP_EPS]
+        ok = command_applies(now - self.stamp, self.window)
         return np.where(ok[:, None], self.held, 0.0)
 
 

@@ -6,10 +6,12 @@ with :class:`cbfmix.sim.plant.Plant` at ``sim.rate_hz`` paced by the wall clock 
 ``--realtime-factor``) and holds each robot's latest command. A held command is applied only
 while both of these hold, and zero is applied otherwise:
 
-- **source time**: its ``stamp`` (the source time of the pose it was computed from: the clock
-  stamp of its tick) is within ``--cmd-max-age`` seconds (default two control periods) of the
-  sim's own time, in either direction. A command cut off by this rule is counted once as
-  ``expired``;
+- **source time**: the sim's own time is within ``[stamp, stamp + --cmd-max-age)``, ``stamp``
+  being the source time of the pose it was computed from (the clock stamp of its tick) and the
+  window one control period by default: a command applies only within its own period, never
+  in a later one, where the distributed certificate does not cover it (docs/distributed.md,
+  "Command latency"). A command whose window ends before a newer one arrives is counted once
+  as ``expired``; one older than the held command is dropped (counted);
 - **wall clock**: it was received less than ``--cmd-timeout`` seconds ago (a real robot's
   watchdog).
 
@@ -45,14 +47,20 @@ import numpy as np
 from cbfmix.sim.plant import Plant
 
 from cbfmix import cliargs, realtime
-from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
+from cbfmix.protocol import (
+    CMD_WINDOW_PERIODS,
+    DropCounter,
+    Keys,
+    ProtocolError,
+    command_applies,
+    decode,
+    encode,
+)
 from cbfmix.scenario import Scenario, load_scenario
 from cbfmix.signals import stop_on_signals
 
 DEFAULT_CMD_TIMEOUT = 0.25  # [s] wall
-CMD_MAX_AGE_PERIODS = 2.0  # --cmd-max-age default, in control periods of the scenario
 SPEED_RTOL = 1e-9  # relative tolerance of the speed-box check
-AGE_EPS = 1e-9  # [s] stamps and sim times are k / rate sums
 MAX_LAG = 0.2  # [s] wall: further behind than this, the pacer rebases instead of bursting steps
 
 
@@ -77,7 +85,7 @@ class SimNode:
         self.cmd_max_age = float(
             cmd_max_age
             if cmd_max_age is not None
-            else CMD_MAX_AGE_PERIODS / scenario.control.rate_hz
+            else CMD_WINDOW_PERIODS / scenario.control.rate_hz
         )
         self.max_speed = scenario.safety.max_speed  # None: no speed box
         self.plant = Plant(scenario, seed=seed)
@@ -113,6 +121,9 @@ class SimNode:
         ms = self.max_speed
         if ms is not None and max(abs(vx), abs(vy)) > ms * (1.0 + SPEED_RTOL):
             self._refuse(i, now, float(msg["stamp"]))
+            return False
+        if float(msg["stamp"]) < self.stamp_latest[i]:
+            self.drops.drop("older than the held command")  # out of order: keep the newer one
             return False
         self.u_latest[i] = (vx, vy)
         self.t_latest[i] = now
@@ -173,13 +184,14 @@ class SimNode:
     # ---- step
     def commands(self, now: float) -> np.ndarray:
         """(N, 2) command applied now: the held one, zero where it is too old (wall clock) or
-        its stamp is more than ``cmd_max_age`` from sim time (source time)."""
+        sim time is outside ``[stamp, stamp + cmd_max_age)`` (source time; one control period
+        by default: :func:`cbfmix.protocol.command_applies`)."""
         return np.where(self.applicable(now)[:, None], self.u_latest, 0.0)
 
     def applicable(self, now: float) -> np.ndarray:
         """(N,) whether each robot's held command may be applied now."""
         with np.errstate(invalid="ignore"):
-            recent = np.abs(self.plant.t - self.stamp_latest) <= self.cmd_max_age + AGE_EPS
+            recent = command_applies(self.plant.t - self.stamp_latest, self.cmd_max_age)
         return ~self.stale(now) & recent
 
     def stale(self, now: float) -> np.ndarray:
@@ -192,7 +204,7 @@ class SimNode:
             return
         ok = self.applicable(now)
         with np.errstate(invalid="ignore"):
-            old = ~(np.abs(self.plant.t - self.stamp_latest) <= self.cmd_max_age + AGE_EPS)
+            old = ~command_applies(self.plant.t - self.stamp_latest, self.cmd_max_age)
         newly = old & np.isfinite(self.t_latest) & ~self._expired
         self.refused["expired"] += int(newly.sum())
         self._expired |= newly
@@ -230,8 +242,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         type=cliargs.seconds(1e6),
         default=None,
         metavar="S",
-        help="[s] source time: a command whose stamp is more than S from sim time is not"
-        f" applied (zero; counted expired; default {CMD_MAX_AGE_PERIODS:g} control periods)",
+        help="[s] source time: a command applies from its stamp for S of sim time, zero"
+        f" otherwise (counted expired; default {CMD_WINDOW_PERIODS:g} control period: longer"
+        " lets robots mix ticks, which the certificate does not cover)",
     )
     p.add_argument(
         "--autostart",

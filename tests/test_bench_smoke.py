@@ -77,7 +77,8 @@ def test_the_latency_benchmark_runs_and_its_on_time_baseline_is_safe(capsys):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     argv = ["--cases", "k5_huil", "--methods", "admm", "--latencies", "0", "0.015"]
-    assert mod.main([*argv, "--seeds", "1", "--duration", "3"]) == 0
+    assert mod.main([*argv, "--seeds", "1", "--duration", "3", "--standstill", "on"]) == 0
     rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| k5_huil")]
     assert len(rows) == 2
-    assert rows[0].split("|")[4].strip() == "0", rows[0]  # on time: no violating tick
+    assert rows[0].split("|")[3].strip() == "on", rows[0]
+    assert rows[0].split("|")[5].strip() == "0", rows[0]  # on time: no violating tick

@@ -176,8 +176,16 @@ def test_driver_zero_twist_when_stale_out_of_range_non_finite_or_stopped():
     assert read_twist(node.on_cmd(K.cmd(1), cmd(1, 1.0, 0.5, 0.2), now=1.0)[0][1])[:2] == (0.5, 0.2)
     assert node.tick(1.1) == [(2, z)]  # robot 1 fresh, robot 2 has no command
     assert (1, z) in node.tick(1.26)  # robot 1: no command for more than 0.25 s
-    # a command computed from a pose further than cmd_max_age (2 periods = 0.04 s) away
+    # a command computed from a pose a period or more older than the robot's newest (0.02 s)
     assert node.on_cmd(K.cmd(1), cmd(1, 0.9, 0.5, 0.0), now=1.27) == [(1, z)]
+    # a newer frame ends a command: its own period is over (docs/distributed.md)
+    node.on_pose(K.pose(2), pose(2, 1.0, 0.0), now=1.27)
+    assert read_twist(node.on_cmd(K.cmd(2), cmd(2, 1.0, 0.3, 0.0), now=1.27)[0][1])[:2] == (
+        0.3,
+        0.0,
+    )
+    node.on_pose(K.pose(2), pose(2, 1.02, 0.0), now=1.28)
+    assert (2, z) in node.tick(1.28)
     # faster than safety.max_speed: refused with a zero, counted
     node.on_pose(K.pose(1), pose(1, 1.3, 0.0), now=1.3)
     assert node.on_cmd(K.cmd(1), cmd(1, 1.3, 1.5, 0.0), now=1.3) == [(1, z)]

@@ -166,13 +166,15 @@ def test_a_reader_that_leaves_early_gets_no_traceback():
 SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
 
 
-def test_late_commands_are_held_until_they_arrive_and_expire_after_two_periods():
-    from cbfmix.sim.main import CMD_MAX_AGE_PERIODS
+def test_a_late_command_applies_from_its_arrival_to_the_end_of_its_own_period():
+    from cbfmix.sim.main import SimNode
 
+    from cbfmix.protocol import CMD_WINDOW_PERIODS
     from cbfmix.simulate import _LateCommands
 
     scn = load_scenario(SCENARIOS / "k5_huil.yaml")
-    assert _LateCommands.MAX_AGE_PERIODS == CMD_MAX_AGE_PERIODS, "as the simulator process"
+    assert _LateCommands.WINDOW_PERIODS == CMD_WINDOW_PERIODS == 1.0
+    assert SimNode(scn).cmd_max_age == pytest.approx(0.02), "the simulator process's window"
     late = _LateCommands(scn, 0.015, seed=3)
     u0, u1 = np.full((scn.n, 2), 0.1), np.full((scn.n, 2), 0.2)
     late.send(0.0, u0)
@@ -181,29 +183,50 @@ def test_late_commands_are_held_until_they_arrive_and_expire_after_two_periods()
     got = late.applied(0.0)
     np.testing.assert_array_equal(got, np.where((arrive <= 1e-9)[:, None], u0, 0.0))
     np.testing.assert_array_equal(late.applied(0.016), u0)  # every one has arrived
+    np.testing.assert_array_equal(late.applied(0.0199), u0)  # still its own period
+    np.testing.assert_array_equal(late.applied(0.02), 0.0)  # the next period: not an old tick's
     late.send(0.02, u1)
     np.testing.assert_array_equal(late.applied(0.036), u1)
-    np.testing.assert_array_equal(late.applied(0.02 + 0.04), u1)  # two periods: still held
-    np.testing.assert_array_equal(late.applied(0.02 + 0.0401), 0.0)  # then zero
+    np.testing.assert_array_equal(late.applied(0.04), 0.0)
     again = _LateCommands(scn, 0.015, seed=3)
     again.send(0.0, u0)
     assert [m[0] for box in again.pending for m in box] == arrive.tolist(), "seeded"
 
 
+def test_an_older_command_arriving_after_a_newer_one_is_ignored():
+    from cbfmix.simulate import _LateCommands
+
+    scn = load_scenario(SCENARIOS / "k5_huil.yaml")
+    late = _LateCommands(scn, 0.0, seed=0)
+    late.pending = [[(0.025, 0.02, np.array([0.2, 0.0]))] for _ in range(scn.n)]
+    late.applied(0.025)
+    late.pending = [[(0.03, 0.0, np.array([0.9, 0.0]))] for _ in range(scn.n)]
+    np.testing.assert_array_equal(late.applied(0.03)[:, 0], 0.2)
+
+
 @pytest.mark.parametrize("name", ["k5_huil", "s6_sml_k5_huil", "s8_sml_k5_extra"])
 def test_commands_applied_within_a_period_of_their_pose_keep_the_team_safe(name):
     """Latency up to 15 ms (of a 20 ms period; the k5 swarm's p99 is about 10 ms): every
-    robot holds its previous command until its new one lands, and no counted row breaks."""
+    robot applies zero until its command lands, and no counted row breaks."""
     scn = load_scenario(SCENARIOS / f"{name}.yaml")
     s = simulate(scn, method="admm", duration=10, cmd_latency=0.015, seed=1, progress=False)
     assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
 
 
+@pytest.mark.parametrize("name", ["s6_sml_k5_huil", "s8_sml_k5_extra", "s13b_k21_tree"])
+def test_commands_up_to_five_periods_late_keep_the_team_safe(name):
+    """Most commands miss their period altogether (zero for it): no counted row breaks, as
+    the swarm must not when it cannot keep up (benchmarks/bench_latency.py up to 100 ms)."""
+    scn = load_scenario(SCENARIOS / f"{name}.yaml")
+    s = simulate(scn, method="admm", duration=10, cmd_latency=0.1, seed=1, progress=False)
+    assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
+
+
 @pytest.mark.xfail(
     strict=True,
-    reason="known limit (docs/distributed.md, 'Command latency'): the distributed certificate"
-    " assumes every robot applies its tick's command within a period of the pose; commands"
-    " landing up to two periods late mix ticks and break rows",
+    reason="known limit (docs/distributed.md, 'Command latency'): K5 HuIL's hub starts on"
+    " cm:2-3's boundary with far neighbours to pull in, no standstill-safe command exists, and"
+    " it counts on robot 3 following, which a command two periods late does not",
 )
 def test_commands_landing_up_to_two_periods_late_keep_the_team_safe():
     scn = load_scenario(SCENARIOS / "k5_huil.yaml")

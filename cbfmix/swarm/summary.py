@@ -220,9 +220,9 @@ def timing_summary(
                 "p99": _pct(lat_all, 99),
                 "max": _pct(lat_all, 100),
                 "samples": len(lat_all),
-                # commands received more than one control period after their pose: outside
-                # what the distributed certificate covers (docs/distributed.md, "Command
-                # latency")
+                # commands received more than one control period after their pose: never
+                # applied (a command applies only within its own period; docs/distributed.md,
+                # "Command latency")
                 "over_one_period": int(sum(1 for x in lat_all if x > period_ms)),
             },
             # at the agent: the pose's publication -> the command's (no observer in the path)
@@ -279,8 +279,8 @@ def format_swarm(s: dict) -> str:
         share = 100.0 * late / max(1, lat.get("samples") or 1)
         lines.append(
             f"  note: {late} commands ({share:.1f} %) arrived more than one control period after"
-            " their pose:\n        the distributed certificate covers commands applied within"
-            " a period of their pose;\n        later ones can break a row (docs/distributed.md,"
+            " their pose:\n        a command applies only within its own period, so those"
+            " robots stood still\n        for it (safe, not responsive; docs/distributed.md,"
             " 'Command latency')"
         )
     st, steps = s.get("statuses") or {}, s.get("steps") or 0

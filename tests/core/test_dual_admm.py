@@ -130,7 +130,11 @@ def test_run_to_a_tight_tolerance_both_methods_match_the_centralized_qp(method):
         if (ref.status != 0).any():  # centralized infeasible: nothing to match
             continue
         sizes.add(scn.n)
-        ctl = DistributedController(scn, method, iterations=400, tol=1e-9, compare_centralized=True)
+        # standstill off: the certified command is the converged optimum (with it on, a robot's
+        # share is cut to what it may use alone, which the optimum often exceeds)
+        ctl = DistributedController(
+            scn, method, iterations=400, tol=1e-9, compare_centralized=True, standstill=False
+        )
         its = []
         for k in range(5):  # repeated ticks on the frozen state: the warm start carries on
             out = ctl.tick(k, 0.0, p, extra, uh, u_ref)
@@ -352,7 +356,10 @@ def test_k5_huil_closed_loop_with_loss_has_no_violation(method, K):
 
 def test_admm_k10_warm_started_stays_within_1e_3_of_centralized_on_k5_huil():
     scn = load_scenario(K5)
-    rec = simulate(scn, method="admm", iterations=10, compare_centralized=True, progress=False)
+    rec = simulate(
+        scn, method="admm", iterations=10, compare_centralized=True, progress=False,
+        standstill=False,  # the solver's tracking (the default's cut: tests/core/test_pipelined)
+    )  # fmt: skip
     gap = np.linalg.norm(rec.u - rec.extra_arrays["u_central"], axis=2)
     assert gap.max() < 1e-3, (
         f"max gap {gap.max():.2e} at t = {rec.t[gap.max(axis=1).argmax()]:.2f} s"
@@ -366,7 +373,10 @@ def test_admm_k10_certified_stays_within_1e_3_of_centralized_on_sml_k5_huil():
     split around the final iterates with the stiffness-weighted repair fixes the ticks where
     certification used to move a pinned robot up to 1.9e-3 off."""
     scn = load_scenario(K5.parent / "s6_sml_k5_huil.yaml")
-    rec = simulate(scn, method="admm", iterations=10, compare_centralized=True, progress=False)
+    rec = simulate(
+        scn, method="admm", iterations=10, compare_centralized=True, progress=False,
+        standstill=False,  # the solver's tracking (the default's cut: tests/core/test_pipelined)
+    )  # fmt: skip
     gap = np.abs(rec.u - rec.extra_arrays["u_central"]).max(axis=(1, 2))
     assert gap.max() < 1e-3, f"max gap {gap.max():.2e} at t = {rec.t[gap.argmax()]:.2f} s"
     s = rec.summary()

@@ -150,10 +150,14 @@ def test_a_delayed_message_is_used_a_tick_later_and_the_split_stays_sound():
     "name", ["k5_huil", "s6_sml_k5_huil", "s7_sml_k5_wedge", "s8_sml_k5_extra", "s9_k3_huil"]
 )
 def test_pipelined_admm_closed_loop_is_safe_and_tracks_the_centralized_qp(name):
+    """With ``standstill`` off (sound here: simulate applies every command at once) the one
+    iteration per tick tracks the centralized QP; the default cut's price on the same runs is
+    in docs/distributed.md, "Command latency" (tests/core/test_standstill.py for its safety)."""
     scn = load_scenario(f"{SCENARIOS}/{name}.yaml")
     rec = simulate(
-        scn, method="admm", schedule="pipelined", compare_centralized=True, progress=False
-    )
+        scn, method="admm", schedule="pipelined", compare_centralized=True, progress=False,
+        standstill=False,
+    )  # fmt: skip
     assert rec.verdict().violations == 0
     gap = np.linalg.norm(rec.u - rec.extra_arrays["u_central"], axis=2).max(axis=1)
     assert np.median(gap) <= 0.01, "the issue's aim: p50 gap <= 0.01 m/s"

@@ -40,7 +40,7 @@ def _scenario(name: str):
 def test_closed_loop_is_safe_and_tracks_the_centralized_filter(name, p50, p90):
     rec = simulate(
         _scenario(name), method="dual", schedule="pipelined", compare_centralized=True,
-        duration=8.0, progress=False,
+        duration=8.0, progress=False, standstill=False,  # the solver's tracking, as for admm
     )  # fmt: skip
     assert rec.verdict().violations == 0
     gap = np.linalg.norm(rec.u - rec.extra_arrays["u_central"], axis=2).max(axis=1)[RATE:]

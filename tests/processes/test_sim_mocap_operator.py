@@ -318,9 +318,9 @@ def _sim_node(tmp_path: Path, **scenario_extra):
     return node
 
 
-def test_sim_node_applies_a_command_only_while_its_stamp_is_within_the_max_age(tmp_path):
-    node = _sim_node(tmp_path)  # control at 50 Hz: default max age 2 periods = 0.04 s
-    assert node.cmd_max_age == pytest.approx(0.04)
+def test_sim_node_applies_a_command_only_within_its_own_control_period(tmp_path):
+    node = _sim_node(tmp_path)  # control at 50 Hz: the window is one period, 0.02 s
+    assert node.cmd_max_age == pytest.approx(0.02)
     assert node.on_cmd(K.cmd(1), _cmd(1, 0, 0.3, 0.1, stamp=0.0), 0.0)
     assert node.on_cmd(K.cmd(2), _cmd(2, 0, 0.2, 0.0, stamp=0.5), 0.0)  # from the future
     applied = []
@@ -328,12 +328,12 @@ def test_sim_node_applies_a_command_only_while_its_stamp_is_within_the_max_age(t
         node.step(0.001 * k)
         applied.append(node.u_applied.copy())
     applied = np.array(applied)
-    # robot 1: applied at sim times 0 .. 0.04 (9 steps), zero after; counted once as expired
-    assert (applied[:9, 0] == [0.3, 0.1]).all() and (applied[9:, 0] == 0.0).all()
+    # robot 1: applied at sim times 0 .. 0.015 (4 steps), zero from 0.02 (the next period)
+    assert (applied[:4, 0] == [0.3, 0.1]).all() and (applied[4:, 0] == 0.0).all()
     # robot 2: its stamp is 0.5 s ahead of sim time: never applied
     assert (applied[:, 1] == 0.0).all()
     assert node.refused["expired"] == 2
-    np.testing.assert_allclose(node.plant.p[0], [0.3 * 0.045, 0.1 * 0.045], atol=1e-12)
+    np.testing.assert_allclose(node.plant.p[0], [0.3 * 0.02, 0.1 * 0.02], atol=1e-12)
     assert node.truth_fields()["refused"] == {"expired": 2, "out of range": 0}
     # a fresh command (stamp = sim time) is applied again, and is not counted
     t = node.plant.t
@@ -341,6 +341,11 @@ def test_sim_node_applies_a_command_only_while_its_stamp_is_within_the_max_age(t
     node.step(1.0)
     assert node.truth_fields()["applied"][:2] == [-0.1, 0.0]
     assert node.refused["expired"] == 2
+    # an older command arriving after it (out of order) is dropped and changes nothing
+    assert not node.on_cmd(K.cmd(1), _cmd(1, 2, 0.9, 0.0, stamp=t - 0.01), 1.0)
+    node.step(1.0)
+    assert node.truth_fields()["applied"][:2] == [-0.1, 0.0]
+    assert node.drops.as_dict() == {"older than the held command": 1}
 
 
 def test_sim_node_refuses_non_finite_and_too_fast_commands_with_a_zero(tmp_path):

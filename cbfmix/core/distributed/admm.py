@@ -96,9 +96,11 @@ class AdmmSolver(EdgeSolver):
     def __init__(
         self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = RELAX,
         lazy: bool = True, settle_rounds: int = SETTLE_ROUNDS, clamp: bool = False,
-        **_: object,
+        standstill: bool = True, **_: object,
     ):  # fmt: skip
-        super().__init__(view, certify=certify, settle_rounds=settle_rounds, clamp=clamp)
+        super().__init__(
+            view, certify=certify, settle_rounds=settle_rounds, clamp=clamp, standstill=standstill
+        )
         self.rho = float(rho)
         self.relax = float(relax)
         self.lazy = bool(lazy)

@@ -60,6 +60,19 @@ def split(
     return c_own, b - c_own
 
 
+def standstill(rows, cs: list[float]) -> list[float]:
+    """Budgets cut to what each robot alone may use of its rows (``EdgeRow.b_alone``).
+
+    With every share at most ``b_alone`` a row holds over the period whether each endpoint
+    applies its certified command or zero for any part of it (a command that arrives late, an
+    agent that stopped): the row is concave in how much of the period each robot moves (CM;
+    OA rows are convex and bounded below by their linearisation), so it is enough that it
+    holds with both moving (the budgets add up to at most ``b``), with one moving (its budget
+    at most ``b_alone``) and with neither (h itself, inside the safe set). Unilateral: a
+    smaller share is always sound."""
+    return [min(c, r.b_alone) for r, c in zip(rows, cs, strict=True)]
+
+
 def missing_budget(b: float, g_owner: np.ndarray, max_speed: float | None) -> float | None:
     """Budget for a robot whose owner's split did not arrive: safe against any owner choice.
 

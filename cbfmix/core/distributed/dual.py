@@ -69,9 +69,11 @@ class DualSolver(EdgeSolver):
     def __init__(
         self, view: RobotView, *, certify: bool = True, nesterov: bool = True, restart: bool = True,
         normalise: bool = True, settle_rounds: int = SETTLE_ROUNDS, clamp: bool = False,
-        **_: object,
+        standstill: bool = True, **_: object,
     ):  # fmt: skip
-        super().__init__(view, certify=certify, settle_rounds=settle_rounds, clamp=clamp)
+        super().__init__(
+            view, certify=certify, settle_rounds=settle_rounds, clamp=clamp, standstill=standstill
+        )
         self.nesterov = bool(nesterov)
         self.restart = bool(restart)
         self.normalise = bool(normalise)

@@ -277,8 +277,11 @@ class EdgeSolver:
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, settle_rounds: int = SETTLE_ROUNDS,
-        clamp: bool = False, **_: object,
+        clamp: bool = False, standstill: bool = True, **_: object,
     ):  # fmt: skip
+        if not isinstance(standstill, bool):
+            raise ValueError(f"standstill must be true or false, got {standstill!r}")
+        self.standstill = standstill
         if not (isinstance(settle_rounds, int) and 1 <= settle_rounds <= len(SETTLE_KINDS)):
             raise ValueError(
                 f"settle_rounds must be an integer from 1 to {len(SETTLE_KINDS)}, "
@@ -703,7 +706,19 @@ class EdgeSolver:
         half as many violated rows as the minimax relaxation (:func:`least_violation`). The
         price is flat here, not :func:`handover_price`: the settle exchange hands the shortfall
         over within the tick, and priced by 1 / |h| it went to rows far outside that the
-        partners could not absorb (rows violated by up to 180 on those teams)."""
+        partners could not absorb (rows violated by up to 180 on those teams).
+
+        First, with ``standstill`` (the default), the same QP with every share cut to what this
+        robot alone may use of its row (:func:`budgets.standstill`): its command is then safe
+        whether or not each partner's command reaches its robot in time. Only if that is
+        infeasible are the shares used as split."""
+        if self.standstill:
+            capped = {j: budgets.standstill(self.edges[j], c) for j, c in cs.items()}
+            if capped != cs:
+                G, b, fam = self._stack(capped)
+                u, st = self._solve(self.u_ref, G, b, fam, self.w)
+                if st == Status.OK:
+                    return np.asarray(u, dtype=float), int(st)
         G, b, fam = self._stack(cs)
         u, st = self._solve(self.u_ref, G, b, fam, self.w)
         if st != Status.OK and np.isfinite(self.u_ref).all():

@@ -149,6 +149,9 @@ class PipelinedEdge:
         self._last_cs: dict[int, list[float]] = {}  # this tick's budgets (tests, telemetry)
         self._last_halves: list[int] = []
         self._short: dict[int, list[float]] = {}  # this tick's shortfall per edge row
+        self._trusting = False  # this tick's command counts on partners being on time
+        self._stopped = False  # this tick's command is the standstill fallback (zero)
+        self._partner_max: dict[int, list[float]] = {}  # the most each partner's share can be
 
     def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
         """Tick ``obs.tick``: the command and the messages for the neighbours' next tick."""
@@ -163,8 +166,13 @@ class PipelinedEdge:
         slack = self.max_slack
         if self.certify:
             cs, halves = self._certified_budgets(k)
+            # the most each partner's share can be (the hedge and every cut only lower it)
+            self._partner_max = {
+                j: [r.b - c for r, c in zip(rows, cs[j], strict=True)]
+                for j, rows in self.edges.items()
+            }
             self._absorb_shortfalls(cs, k)
-            self._hold_robust(cs, k)
+            self._late_robust(cs, k)
             u, status, slack = self._certified_command(cs)
             self._short = (
                 {
@@ -187,6 +195,8 @@ class PipelinedEdge:
             status = int(Status.DEGRADED)
         info = {
             "missing": sorted(set(halves) | set(late)),
+            "trusting": self._trusting,  # certified only if every partner is on time
+            "stopped": self._stopped,  # zero: the standstill-safe fallback
             "half_split": sorted(halves),
             "max_slack": slack,
             "budgets": {j: list(c) for j, c in cs.items()},
@@ -339,33 +349,57 @@ class PipelinedEdge:
                 continue
             cs[j] = [c - max(0.0, x) for c, x in zip(cs[j], d, strict=True)]
 
-    def _hold_robust(self, cs: dict[int, list[float]], k: int) -> None:
-        """Robust to a partner that is late and does not apply its command of this tick.
-
-        The contract behind the split is that both robots apply their certified command of tick
-        k. A robot that is late (an overloaded agent) leaves its robot on its previous command:
-        the simulator (and a robot driver) keeps applying a command for at most two periods
-        after its stamp, then zero. A partner whose message of tick k - 1 has not arrived when
-        this robot starts tick k is taken to be late: this robot then keeps its share within
-        the room the partner's newest known command leaves and within ``b`` (the partner at
-        rest), ``c <= b + min(0, g_other . x_other)`` (``x``: the command the partner reported
-        applying). Both only shrink a share, so the split stays sound. A partner that is on
-        time is trusted to apply its own share (bounding every share by the partner's previous
-        command, always, ratcheted the 21-robot tree's pull-in: 90 violating ticks and a gap of
-        6.7 m/s at p50 instead of 61 and 0.4).
-        """
+    def _late_robust(self, cs: dict[int, list[float]], k: int) -> None:
+        """Robust to a partner that is late: its message of tick k - 1 has not arrived when this
+        robot starts tick k. Its robot then applies zero for all or part of the period (a
+        command applies only within its own period, :func:`cbfmix.protocol.command_applies`),
+        so this robot keeps every share of that edge within ``b_alone``, the room the row
+        leaves it with the partner at rest (:func:`budgets.standstill`). Only shrinks a share,
+        so the split stays sound."""
         if k == 0:
             return
         for j, rows in self.edges.items():
             got = (self._up_in if self.view.owns(j) else self._dn_in).get(j)
-            if got is not None and got[0] == k - 1:
-                continue  # on time
-            x = None if got is None else _pair(got[1], "x")
-            for n, r in enumerate(rows):
-                used = 0.0 if x is None else float(r.g_other[0] * x[0] + r.g_other[1] * x[1])
-                cs[j][n] = min(cs[j][n], r.b + min(0.0, used))
+            if got is None or got[0] != k - 1:
+                cs[j] = budgets.standstill(rows, cs[j])
 
     def _certified_command(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, int, float]:
+        """The certified command, standstill-safe where it can be: first with every share cut
+        to ``b_alone`` (:func:`budgets.standstill`; then the command is safe whether or not
+        each partner's command reaches its robot in time), and only if that is infeasible with
+        the shares as split, which may count on a partner making room (a robot pushed by an
+        extra agent towards a neighbour: S8). Reported in ``info["trusting"]``. The option
+        ``standstill: false`` skips the first step (closer to centralized, but a late partner
+        may then break a row)."""
+        capped = {j: budgets.standstill(self.edges[j], c) for j, c in cs.items()}
+        self._trusting = self._stopped = False
+        if self.standstill and capped != cs:
+            u, st, slack = self._certified_qp(capped, relax=False)
+            if st == Status.OK:
+                return u, st, slack
+            if self._standing_is_safe():
+                self._stopped = True
+                return np.zeros(2), int(Status.DEGRADED), 0.0
+            self._trusting = True
+        return self._certified_qp(cs)
+
+    def _standing_is_safe(self) -> bool:
+        """Whether zero is safe for this robot whatever its partners apply: every share a
+        partner can hold is within ``b_alone`` (the corner "the partner moves, this robot does
+        not" of :func:`budgets.standstill`) and zero meets its individual rows. A hub whose
+        rows start in the CM rows' thin layer (K5 HuIL: cm:2-3 at h = 0), where each robot
+        alone would have to move, stops for a tick or two instead of counting on partners."""
+        if any(b < 0.0 for _, _, b in self._ind):
+            return False
+        return all(
+            o <= r.b_alone
+            for j, rows in self.edges.items()
+            for r, o in zip(rows, self._partner_max.get(j, ()), strict=True)
+        ) and all(j in self._partner_max for j in self.edges)
+
+    def _certified_qp(
+        self, cs: dict[int, list[float]], relax: bool = True
+    ) -> tuple[np.ndarray, int, float]:
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
         the budget rows (as the lockstep closing's certified QP). Budget rows that hold for
         every command in the box are left out (exact). Infeasible: the L1-priced relaxation of
@@ -392,7 +426,7 @@ class PipelinedEdge:
         u, st = self._solve(q, G, b, fam, self.w)
         if st == Status.OK:
             return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
-        if np.isfinite(q).all() and len(b) > n_ind:
+        if relax and np.isfinite(q).all() and len(b) > n_ind:
             gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
             # a shortfall of d on a row lowers its h by about d dt (K5 HuIL starts with cm:2-3
             # exactly at h = 0 and the hub's first certified QP infeasible): priced by 1 / |h|
@@ -461,12 +495,13 @@ class PipelinedAdmm(PipelinedEdge, AdmmSolver):
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, rho: float = 2.0, relax: float = 1.0,
-        lazy: bool = True, settle_rounds: int = 1, clamp: bool = False, **_: object,
+        lazy: bool = True, settle_rounds: int = 1, clamp: bool = False,
+        standstill: bool = True, **_: object,
     ):  # fmt: skip
         # settle_rounds and clamp belong to the lockstep closing: validated, not used here
         AdmmSolver.__init__(
             self, view, certify=certify, rho=rho, relax=relax, lazy=lazy,
-            settle_rounds=settle_rounds, clamp=clamp,
+            settle_rounds=settle_rounds, clamp=clamp, standstill=standstill,
         )  # fmt: skip
         self._pipe_init()
         self._a = self.relax

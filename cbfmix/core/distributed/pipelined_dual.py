@@ -54,7 +54,8 @@ class PipelinedDual(PipelinedEdge, DualSolver):
 
     def __init__(
         self, view: RobotView, *, certify: bool = True, normalise: bool = True,
-        nesterov: bool = True, settle_rounds: int = 1, clamp: bool = False, **_: object,
+        nesterov: bool = True, settle_rounds: int = 1, clamp: bool = False,
+        standstill: bool = True, **_: object,
     ):  # fmt: skip
         certify = _flag("certify", certify)
         normalise = _flag("normalise", normalise)
@@ -62,7 +63,7 @@ class PipelinedDual(PipelinedEdge, DualSolver):
         # settle_rounds and clamp belong to the lockstep closing: validated, not used here
         DualSolver.__init__(
             self, view, certify=certify, nesterov=nesterov, normalise=normalise,
-            settle_rounds=settle_rounds, clamp=clamp,
+            settle_rounds=settle_rounds, clamp=clamp, standstill=standstill,
         )  # fmt: skip
         self._pipe_init()
         self._dn_used: dict[int, int] = {}  # partner: tick of the down message last taken

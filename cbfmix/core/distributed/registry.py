@@ -85,6 +85,10 @@ class EdgeOptions:
     certify: bool = _opt(True, "apply the certified command (false: the raw iterate, for study)")
     settle_rounds: int = _opt(1, "lockstep: settle rounds after the certification", 1, 3)
     clamp: bool = _opt(False, "lockstep: clamp every share to its half-budget band")
+    standstill: bool = _opt(
+        True, "shares within what a robot alone may use of a row, wherever that is feasible:"
+        " safe when a partner's command is late (false: count on partners making room)"
+    )  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ published for this tick, so both endpoints of an edge use the same sample) and e
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -171,6 +172,9 @@ class EdgeRow:
     g_other: np.ndarray
     h: float
     b: float
+    # the most either endpoint alone may use of the row: a larger share is not safe when the
+    # partner stands still (row_constant_alone)
+    b_alone: float = math.inf
 
 
 @dataclass
@@ -202,6 +206,30 @@ def row_constant(view: RobotView, family: int, h):
     return b
 
 
+def row_constant_alone(view: RobotView, family: int, h) -> float:
+    """The largest budget either endpoint of an edge row may take so that the row holds over
+    the period when its partner stands still (applies zero) for any part of it.
+
+    With the partner at rest only this robot's hold term counts: ``|u_i|^2 <= 2 max_speed^2``,
+    a quarter of the pair's bound (:func:`barriers.cm_hold_bound`), so for CM rows it is
+    :func:`barriers.sampled_data_b` with that bound and for OA rows (convex: no hold term) the
+    row constant itself. Outside the safe set (``h - margin < 0``) it is what keeps the row
+    from getting worse with one robot moving (0, less the hold term for CM): bringing the row
+    back in is the two robots' joint obligation, which the split keeps. docs/distributed.md,
+    "Command latency", has the argument (CM rows are concave in how much of the period each
+    robot moves, so the corners "both move, one moves, none moves" cover every arrival time).
+    """
+    x = h - view.margin
+    hold = view.sampled_data == "exact" and family == bar.CM and view.max_speed is not None
+    q1 = 0.25 * bar.cm_hold_bound(view.max_speed) if hold else 0.0
+    if not x >= 0.0:
+        return -q1 / view.rate_hz if hold else 0.0
+    if not hold:
+        return float(row_constant(view, family, h))
+    b = min(view.alpha, view.rate_hz) * x
+    return float(bar.sampled_data_b(b, x, view.rate_hz, q1))
+
+
 def local_rows(view: RobotView, obs: Observation) -> LocalRows:
     """Robot i's rows from its own and its neighbours' positions.
 
@@ -220,9 +248,9 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
             lo, hi = (obs.p, obs.neighbours[j]) if i < j else (obs.neighbours[j], obs.p)
             h, g_lo, g_hi = fn(lo, hi, r)
             g_self, g_other = (g_lo, g_hi) if i < j else (g_hi, g_lo)
-            edge.append(
-                EdgeRow(fam, j, g_self, g_other, float(h), float(row_constant(view, fam, h)))
-            )
+            h = float(h)
+            b = float(row_constant(view, fam, h))
+            edge.append(EdgeRow(fam, j, g_self, g_other, h, b, row_constant_alone(view, fam, h)))
     gs, bs, hs, fs = [], [], [], []
     p = obs.p[None, :]
     if view.arena is not None:
