@@ -222,13 +222,22 @@ def test_commands_up_to_five_periods_late_keep_the_team_safe(name):
     assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known limit (docs/distributed.md, 'Command latency'): K5 HuIL's hub starts on"
-    " cm:2-3's boundary with far neighbours to pull in, no standstill-safe command exists, and"
-    " it counts on robot 3 following, which a command two periods late does not",
-)
 def test_commands_landing_up_to_two_periods_late_keep_the_team_safe():
+    """K5 HuIL at 39 ms (the hosted tree swarm's pose-to-command): its hub starts on cm:2-3's
+    boundary with far neighbours to pull in and has no standstill-safe command; it counts on
+    robot 3 for the least room it must. With the two-period hold and whole-share trust this
+    run had 13 violating ticks, with the cut and whole-share trust 18."""
     scn = load_scenario(SCENARIOS / "k5_huil.yaml")
     s = simulate(scn, method="admm", duration=20, cmd_latency=0.039, seed=1, progress=False)
+    assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="known limit (docs/distributed.md, 'Command latency'): K5 HuIL's hub starts with no"
+    " standstill-safe command and counts on robot 3, whose commands miss most periods at 100 ms",
+)
+def test_commands_landing_up_to_five_periods_late_keep_k5_safe():
+    scn = load_scenario(SCENARIOS / "k5_huil.yaml")
+    s = simulate(scn, method="admm", duration=20, cmd_latency=0.1, seed=1, progress=False)
     assert s.summary()["violations"] == 0

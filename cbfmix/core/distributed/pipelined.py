@@ -92,6 +92,7 @@ import numpy as np
 from cbfmix.core.distributed import budgets
 from cbfmix.core.distributed.admm import AdmmSolver
 from cbfmix.core.distributed.edge import (
+    FEASIBILITY_TOL,
     STIFF_CAP,
     STIFF_TOL,
     _floats,
@@ -106,6 +107,7 @@ KIND = "pl"  # the one message kind of the pipelined schedule
 HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
+LEAST_TRUST_PRICE = 1e2  # per unit of a share used beyond b_alone (per unit |g|): above tracking
 
 
 def _stiff_pair(v: object) -> tuple[list[float], list[float]] | None:
@@ -181,9 +183,9 @@ class PipelinedEdge:
                     ]
                     for j, rows in self.edges.items()
                 }
-                if status != Status.OK
+                if status != Status.OK and not self._stopped
                 else {}
-            )
+            )  # (standing still needs nothing of a partner: each one's share is within b_alone)
         else:
             cs, halves = {}, []
             u, status = np.array(self.u), raw_status
@@ -366,9 +368,10 @@ class PipelinedEdge:
     def _certified_command(self, cs: dict[int, list[float]]) -> tuple[np.ndarray, int, float]:
         """The certified command, standstill-safe where it can be: first with every share cut
         to ``b_alone`` (:func:`budgets.standstill`; then the command is safe whether or not
-        each partner's command reaches its robot in time), and only if that is infeasible with
-        the shares as split, which may count on a partner making room (a robot pushed by an
-        extra agent towards a neighbour: S8). Reported in ``info["trusting"]``. The option
+        each partner's command reaches its robot in time); if that is infeasible, zero where
+        standing still is safe whatever the partners do; else the least trust in partners
+        making room (a robot pushed by an extra agent towards a neighbour: S8), reported in
+        ``info["trusting"]``; else the relaxation. The option
         ``standstill: false`` skips the first step (closer to centralized, but a late partner
         may then break a row)."""
         capped = {j: budgets.standstill(self.edges[j], c) for j, c in cs.items()}
@@ -381,7 +384,44 @@ class PipelinedEdge:
                 self._stopped = True
                 return np.zeros(2), int(Status.DEGRADED), 0.0
             self._trusting = True
+            least = self._least_trust(cs, capped)
+            if least is not None:
+                return least, int(Status.OK), 0.0
         return self._certified_qp(cs)
+
+    def _least_trust(
+        self, cs: dict[int, list[float]], capped: dict[int, list[float]]
+    ) -> np.ndarray | None:
+        """The certified command that uses as little room beyond ``b_alone`` as it can: the
+        shares as split and the individual rows hard, the cut shares soft with an L1 price
+        that dominates tracking. A robot hemmed in (S6's hub between a wall and tight OA rows)
+        then counts on its partners for the least it must, so a partner standing still costs
+        the row at most that excess for a period. None if the hard rows cannot all hold."""
+        hard = list(self._ind)
+        soft: list[tuple[float, float, float]] = []
+        for j, rows in self.edges.items():
+            for r, c, cap in zip(rows, cs[j], capped[j], strict=True):
+                g = (float(r.g_self[0]), float(r.g_self[1]))
+                if c >= budgets.contribution_bound(r.g_self, self.vmax):
+                    continue  # vacuous in the box, cut or not
+                hard.append((*g, float(c)))
+                if cap < c:
+                    soft.append((*g, float(cap)))
+        q = np.array(self.ur)
+        if not soft or not np.isfinite(q).all():
+            return None
+        G = np.array([r[:2] for r in hard + soft], dtype=float).reshape(-1, 2)
+        b = np.array([r[2] for r in hard + soft], dtype=float)
+        gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
+        price = np.full(len(b), 1e8)
+        price[len(hard) :] = LEAST_TRUST_PRICE
+        sol = self.qp.relaxed(q, G, b, price / gn, self.w)
+        if sol.status == Status.STOPPED:
+            return None
+        u = np.asarray(sol.u, dtype=float)
+        if not (G[: len(hard)] @ u + b[: len(hard)] >= -FEASIBILITY_TOL).all():
+            return None
+        return u
 
     def _standing_is_safe(self) -> bool:
         """Whether zero is safe for this robot whatever its partners apply: every share a
