@@ -37,9 +37,13 @@ SCENARIOS = {
     "s13b_k21_tree": "21-robot tree (S13b)",
 }
 # (method, schedule, K): the pipelined schedule (one exchange per tick) next to lockstep K rounds
+# (and "pipelined, standstill off": shares that may count on a partner making room, sound here
+# because simulate applies every command at once; docs/distributed.md, "Command latency")
 RUNS = [("half", "lockstep", None)] + [
     (m, "pipelined", None) for m in ("consensus", "dual", "admm")
-] + [("consensus", "lockstep", None)] + [
+] + [(m, "pipelined off", None) for m in ("dual", "admm")] + [
+    ("consensus", "lockstep", None)
+] + [
     (m, "lockstep", k) for m in ("dual", "admm") for k in (1, 3, 10)
 ]  # fmt: skip
 
@@ -48,7 +52,9 @@ def run_one(
     path: Path, method: str, schedule: str, k: int | None, duration: float, drop: float
 ) -> dict:
     scn = load_scenario(path)
-    opts = {"compare_centralized": True, "drop": drop, "schedule": schedule}
+    opts = {"compare_centralized": True, "drop": drop, "schedule": schedule.split()[0]}
+    if schedule.endswith(" off"):
+        opts["standstill"] = False
     if k is not None:
         opts["iterations"] = k
     t0 = time.perf_counter()

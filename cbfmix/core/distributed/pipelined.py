@@ -107,7 +107,7 @@ KIND = "pl"  # the one message kind of the pipelined schedule
 HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
-LEAST_TRUST_PRICE = 1e2  # per unit of a share used beyond b_alone (per unit |g|): above tracking
+LEAST_TRUST_PRICE = 1e4  # per unit of a share used beyond b_alone (per unit |g|): above tracking
 
 
 def _stiff_pair(v: object) -> tuple[list[float], list[float]] | None:
