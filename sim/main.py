@@ -190,9 +190,12 @@ class SimNode:
 
     def applicable(self, now: float) -> np.ndarray:
         """(N,) whether each robot's held command may be applied now."""
+        return ~self.stale(now) & self._in_window()
+
+    def _in_window(self) -> np.ndarray:
+        """(N,) whether sim time is within each held command's window (source time)."""
         with np.errstate(invalid="ignore"):
-            recent = command_applies(self.plant.t - self.stamp_latest, self.cmd_max_age)
-        return ~self.stale(now) & recent
+            return command_applies(self.plant.t - self.stamp_latest, self.cmd_max_age)
 
     def stale(self, now: float) -> np.ndarray:
         return (now - self.t_latest) > self.cmd_timeout
@@ -202,10 +205,9 @@ class SimNode:
         if not self.started:
             self.u_applied = np.zeros((self.n, 2))
             return
-        ok = self.applicable(now)
-        with np.errstate(invalid="ignore"):
-            old = ~command_applies(self.plant.t - self.stamp_latest, self.cmd_max_age)
-        newly = old & np.isfinite(self.t_latest) & ~self._expired
+        recent = self._in_window()
+        ok = ~self.stale(now) & recent
+        newly = ~recent & np.isfinite(self.t_latest) & ~self._expired
         self.refused["expired"] += int(newly.sum())
         self._expired |= newly
         self.u_applied = np.where(ok[:, None], self.u_latest, 0.0)

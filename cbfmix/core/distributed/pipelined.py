@@ -374,9 +374,13 @@ class PipelinedEdge:
         ``info["trusting"]``; else the relaxation. The option
         ``standstill: false`` skips the first step (closer to centralized, but a late partner
         may then break a row)."""
-        capped = {j: budgets.standstill(self.edges[j], c) for j, c in cs.items()}
         self._trusting = self._stopped = False
-        if self.standstill and capped != cs:
+        capped = (
+            {j: budgets.standstill(self.edges[j], c) for j, c in cs.items()}
+            if self.standstill
+            else cs
+        )
+        if capped != cs:
             u, st, slack = self._certified_qp(capped, relax=False)
             if st == Status.OK:
                 return u, st, slack
@@ -412,16 +416,22 @@ class PipelinedEdge:
             return None
         G = np.array([r[:2] for r in hard + soft], dtype=float).reshape(-1, 2)
         b = np.array([r[2] for r in hard + soft], dtype=float)
-        gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
-        price = np.full(len(b), 1e8)
-        price[len(hard) :] = LEAST_TRUST_PRICE
-        sol = self.qp.relaxed(q, G, b, price / gn, self.w)
-        if sol.status == Status.STOPPED:
-            return None
-        u = np.asarray(sol.u, dtype=float)
-        if not (G[: len(hard)] @ u + b[: len(hard)] >= -FEASIBILITY_TOL).all():
+        u = self._priced(q, G, b, len(hard), LEAST_TRUST_PRICE)
+        if u is None or not (G[: len(hard)] @ u + b[: len(hard)] >= -FEASIBILITY_TOL).all():
             return None
         return u
+
+    def _priced(
+        self, q: np.ndarray, G: np.ndarray, b: np.ndarray, n_hard: int, price
+    ) -> np.ndarray | None:
+        """The relaxation ``min w |u - q|^2 + sum price_r s_r`` over the box, the first
+        ``n_hard`` rows priced 1e8 (kept whenever they can be), the others ``price`` (scalar or
+        per row), both per unit |g|; None if the solver gave nothing."""
+        gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
+        p = np.full(len(b), 1e8)
+        p[n_hard:] = price
+        sol = self.qp.relaxed(q, G, b, p / gn, self.w)
+        return None if sol.status == Status.STOPPED else np.asarray(sol.u, dtype=float)
 
     def _standing_is_safe(self) -> bool:
         """Whether zero is safe for this robot whatever its partners apply: every share a
@@ -434,8 +444,8 @@ class PipelinedEdge:
         return all(
             o <= r.b_alone
             for j, rows in self.edges.items()
-            for r, o in zip(rows, self._partner_max.get(j, ()), strict=True)
-        ) and all(j in self._partner_max for j in self.edges)
+            for r, o in zip(rows, self._partner_max[j], strict=True)
+        )
 
     def _certified_qp(
         self, cs: dict[int, list[float]], relax: bool = True
@@ -467,16 +477,13 @@ class PipelinedEdge:
         if st == Status.OK:
             return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
         if relax and np.isfinite(q).all() and len(b) > n_ind:
-            gn = np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9)
             # a shortfall of d on a row lowers its h by about d dt (K5 HuIL starts with cm:2-3
             # exactly at h = 0 and the hub's first certified QP infeasible): priced by 1 / |h|
             # (edge.handover_price)
-            price = np.full(len(b), 1e8)
-            price[n_ind:] = handover_price(hs)
-            sol = self.qp.relaxed(q, G, b, price / gn, self.w)
-            if sol.status != Status.STOPPED and self._individual_ok(np.asarray(sol.u)):
-                slack = float(np.max(np.maximum(0.0, -(G @ sol.u + b)), initial=0.0))
-                return np.asarray(sol.u, dtype=float), int(Status.UNCERTIFIED), slack
+            x = self._priced(q, G, b, n_ind, handover_price(hs))
+            if x is not None and self._individual_ok(x):
+                slack = float(np.max(np.maximum(0.0, -(G @ x + b)), initial=0.0))
+                return x, int(Status.UNCERTIFIED), slack
         st = int(Status.UNCERTIFIED) if st == Status.RELAXED else int(st)
         return np.asarray(u, dtype=float), st, self.max_slack
 

@@ -189,20 +189,23 @@ class LocalRows:
         return [r for r in self.edge if r.partner == j]
 
 
-def row_constant(view: RobotView, family: int, h):
+def row_constant(view: RobotView, family: int, h, movers: int = 2):
     """The row constant b of a row of ``family`` at barrier value ``h``, robust term excluded.
 
     The same numbers as :class:`cbfmix.core.rows.RowBuilder`: alpha (h - margin) with
     ``sampled_data: off``; with ``exact``, alpha capped at the control rate and the CM rows
     tightened near their boundary (:func:`barriers.sampled_data_b`). Monotone in ``h``, and a
     function of data both endpoints of an edge hold, so both compute the same bits.
+    ``movers=1``: the CM hold term of one robot moving (``2 max_speed²``, a quarter of the
+    pair's), for :func:`row_constant_alone`.
     """
     x = h - view.margin
     if view.sampled_data != "exact":
         return view.alpha * x
     b = min(view.alpha, view.rate_hz) * x
     if family == bar.CM and view.max_speed is not None:
-        b = bar.sampled_data_b(b, x, view.rate_hz, bar.cm_hold_bound(view.max_speed))
+        q = bar.cm_hold_bound(view.max_speed) * (1.0 if movers == 2 else 0.25)
+        b = bar.sampled_data_b(b, x, view.rate_hz, q)
     return b
 
 
@@ -219,15 +222,11 @@ def row_constant_alone(view: RobotView, family: int, h) -> float:
     "Command latency", has the argument (CM rows are concave in how much of the period each
     robot moves, so the corners "both move, one moves, none moves" cover every arrival time).
     """
-    x = h - view.margin
-    hold = view.sampled_data == "exact" and family == bar.CM and view.max_speed is not None
-    q1 = 0.25 * bar.cm_hold_bound(view.max_speed) if hold else 0.0
-    if not x >= 0.0:
-        return -q1 / view.rate_hz if hold else 0.0
-    if not hold:
-        return float(row_constant(view, family, h))
-    b = min(view.alpha, view.rate_hz) * x
-    return float(bar.sampled_data_b(b, x, view.rate_hz, q1))
+    if h - view.margin >= 0.0:
+        return float(row_constant(view, family, h, movers=1))
+    if view.sampled_data == "exact" and family == bar.CM and view.max_speed is not None:
+        return -0.25 * bar.cm_hold_bound(view.max_speed) / view.rate_hz
+    return 0.0
 
 
 def local_rows(view: RobotView, obs: Observation) -> LocalRows:
