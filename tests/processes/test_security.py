@@ -529,7 +529,10 @@ def test_a_sigkilled_launchers_identities_are_removed_by_its_router(tmp_path):
         p.kill()  # the launcher alone; its children watch it
         p.wait()
         assert wait_until(lambda: not secrets.exists(), STARTUP), "the identities outlived the run"
-        assert "removed the run's identities" in (logs / "router.log").read_text()
+        # (the router says so after the removal: read its log until the line is there)
+        assert wait_until(
+            lambda: "removed the run's identities" in (logs / "router.log").read_text(), STARTUP
+        ), (logs / "router.log").read_text()
         children = json.loads(pids.read_text()) if pids.is_file() else {}
         kids = _pids(children)
         assert wait_until(lambda: not any(_ours(pid) for pid in kids), STARTUP), kids
