@@ -98,6 +98,8 @@ class Collected:
     refused: collections.Counter = field(default_factory=collections.Counter)
     # tick -> (N,) largest applied box-norm speed over the tick's sim steps (from the truth)
     speed: dict[int, np.ndarray] = field(default_factory=dict)
+    # tick -> (sim steps seen, (N,) of them integrating a nonzero command) (from the truth)
+    moving: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)
     untrusted: collections.Counter = field(default_factory=collections.Counter)  # by reason
     untrusted_first: list[dict] = field(default_factory=list)  # the first few, with details
 
@@ -358,3 +360,5 @@ class Collector:
             tick = (step - 1) // self.substeps
             old = d.speed.get(tick)
             d.speed[tick] = sp if old is None else np.maximum(old, sp)
+            seen, moved = d.moving.get(tick, (0, np.zeros(self.n, dtype=np.int64)))
+            d.moving[tick] = (seen + 1, moved + (sp > 0))

@@ -54,6 +54,9 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
     truth_gap = np.zeros(L, dtype=bool)
     truth_wall = np.full(L, np.nan)  # the sim's publication time of the tick's truth [s]
     speed = np.zeros((L, N))  # the largest applied box-norm speed over the tick's sim steps
+    # the share of the tick's sim steps that integrated a nonzero command (NaN: none seen);
+    # below 1 where a command arrived after its period began or expired before it ended
+    moving = np.full((L, N), np.nan)
     before = [s for s in data.truth if s < start * sub]
     last = data.truth[max(before)] if before else None
     for j, k in enumerate(ks):
@@ -70,6 +73,9 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
         sp = data.speed.get(k)
         if sp is not None:
             speed[j] = sp
+        mv = data.moving.get(k)
+        if mv is not None:
+            moving[j] = mv[1] / mv[0]
     u = np.zeros((L, N, 2))
     u_ref = np.zeros((L, N, 2))
     status = np.full((L, N), int(Status.STOPPED), dtype=np.int64)
@@ -146,6 +152,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
             "truth_wall": truth_wall,
             "missing_state": missing_state,
             "speed": speed,
+            "moving_fraction": moving,
         },
         geometry=geometry(scn),
         max_speed=scn.safety.max_speed,

@@ -217,8 +217,9 @@ def test_swarm_k5_formation_converges_and_agrees_with_simulate_within_its_timing
     fixes relative positions only, so unequal pauses mostly *translate* the team (measured:
     centroid 1-16 cm off simulate's at 4 s) while the shape relative to the centroid stays
     close (0.2-4 cm typically, 12 cm at worst when the hub lost 78 % of its ticks on a machine
-    at load average 5-8). Hence two checks, with f_i the fraction of robot i's ticks without
-    a moving command and L_i robot i's path length in the simulate run:
+    at load average 5-8). Hence two checks, with f_i the share of robot i's time without a
+    moving command (whole ticks without one, and the sim steps of a tick before its command
+    arrived) and L_i robot i's path length in the simulate run:
 
     - shape (centroid removed): within 3 cm + 20 cm x max f_i; ``max f_i`` near 0 on an idle
       machine gives a few cm, which is the claim "the same result";
@@ -244,8 +245,11 @@ def test_swarm_k5_formation_converges_and_agrees_with_simulate_within_its_timing
     # ... and steadily: the worst edge error at 2 s is below the start's
     assert _edge_error(p[T // 2], scn).max() < e0.max()
     # agreement with simulate, within the timing loss
+    # the share of each tick lost: all of it without a moving command, else the sim steps
+    # that ran before the command arrived (the window rule applies zero until then)
     paused = ~tr["cmd_received"] | (np.linalg.norm(tr["u"], axis=2) < 1e-12)
-    f = paused.mean(axis=0)
+    moved = np.nan_to_num(tr["moving_fraction"], nan=1.0)
+    f = np.where(paused, 1.0, 1.0 - moved).mean(axis=0)
     path = np.linalg.norm(np.diff(ref.p, axis=0), axis=2).sum(axis=0)
     shape_gap = np.linalg.norm(
         (p[-1] - p[-1].mean(0)) - (ref.p[-1] - ref.p[-1].mean(0)), axis=1
