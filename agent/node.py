@@ -394,6 +394,7 @@ class AgentNode:
                 self.pose = {
                     "x": float(x), "y": float(y), "yaw": float(yaw), "stamp": ps,
                     "wall": float(wall) if ok_wall else None,
+                    "lag_us": 1e6 * (time.time() - float(wall)) if ok_wall else None,
                 }  # fmt: skip
                 self.own_poses[ps] = self.pose
                 while len(self.own_poses) > FRAMES_KEPT:
@@ -913,6 +914,8 @@ class AgentNode:
                 extra["missing"] = list(rep.missing)
             if rep.pose_age_us is not None:
                 extra["pose_age_us"] = float(rep.pose_age_us)
+            if rep.pose_lag_us is not None:
+                extra["pose_lag_us"] = float(rep.pose_lag_us)
         return (
             self._k_cmd,
             encode(

@@ -69,6 +69,7 @@ def collected(scn, ticks: int, *, skip=(), no_truth=(), moved=None) -> Collected
                 compute_us=80.0 + rid,
                 missing=[],
                 pose_age_us=400.0,
+                pose_lag_us=250.0,
                 recv=wall + 0.005,
             )
     return d
@@ -164,6 +165,15 @@ def test_the_exit_status_puts_an_interruption_and_a_failure_before_the_verdict(s
     assert exit_status(s, stop_reason="interrupted", failure={"message": "x"}) == 130
 
 
+def test_moving_fraction_is_the_share_of_a_ticks_sim_steps_with_a_nonzero_command(scn):
+    d = collected(scn, 3)
+    d.moving[1] = (4, np.array([4, 3, 0, 4, 1]))  # robot 2's command came one step late, ...
+    rec = build_record(scn, "admm", d, 3)
+    mf = rec.extra_arrays["moving_fraction"]
+    np.testing.assert_allclose(mf[1], [1.0, 0.75, 0.0, 1.0, 0.25])
+    assert np.isnan(mf[0]).all() and np.isnan(mf[2]).all()  # no truth with applied speeds
+
+
 def test_timing_counts_the_commands_received_inside_the_wall_window(scn):
     d = collected(scn, 10)
     wall0, wall1 = 100.0, 100.0 + 4.5 / 50  # ticks 0..4 received inside (at wall + 5 ms)
@@ -172,6 +182,9 @@ def test_timing_counts_the_commands_received_inside_the_wall_window(scn):
     assert t["latency_ms"]["pose_to_cmd"]["samples"] == 10 * scn.n
     assert t["latency_ms"]["pose_to_cmd"]["p50"] == pytest.approx(5.0)
     assert t["latency_ms"]["pose_to_cmd_at_agent"]["p50"] == pytest.approx(0.4)
+    assert t["latency_ms"]["pose_delivery"]["p50"] == pytest.approx(0.25)
+    text = format_swarm({**t, "processes": {"router": 1, "agent": list(range(scn.n))}})
+    assert "of which the pose's delivery (published -> received): p50 0.25 ms" in text
     assert t["tick_time_ms"]["p99"] == pytest.approx(1.5)
     assert [a["id"] for a in t["per_agent"]] == list(range(1, scn.n + 1))
     assert timing_summary(scn, d, 10, None, None)["control_rate_hz"]["min"] is None

@@ -156,6 +156,8 @@ def test_a_truth_speed_above_max_speed_is_a_violation(scn):
     assert s["speed_violations"] == 1 and s["speed_violated_robots"] == [3]
     assert s["violations"] == 1 and s["verdict"] == "VIOLATED" and exit_code(s) == 1
     assert rec.extra_arrays["speed"][3, 2] == pytest.approx(1.5 * ms)
+    mf = rec.extra_arrays["moving_fraction"]  # robot 3 moved in one of tick 3's sim steps
+    assert mf[3, 2] == pytest.approx(1 / sub) and mf[3, [0, 1, 3, 4]].tolist() == [0.0] * 4
     ok = build_record(scn, "admm", _collect_run(scn, 6).data, 6).summary()
     assert ok["verdict"] == "SAFE" and exit_code(ok) == 0
 

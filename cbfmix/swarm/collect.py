@@ -65,6 +65,7 @@ class Telemetry(NamedTuple):
     compute_us: float | None = None  # solver compute time [us]
     missing: list | None = None  # neighbours whose state for the tick was missing
     pose_age_us: float | None = None  # at the agent: pose publication -> command publication
+    pose_lag_us: float | None = None  # at the agent: pose publication -> its receipt there
     recv: float = 0.0  # receipt time at the launcher [s]
 
 
@@ -186,6 +187,7 @@ def report_of(m: dict, recv: float) -> Telemetry:
         compute_us=num(m.get("compute_us")),
         missing=missing if isinstance(missing, list) else [],
         pose_age_us=num(m.get("pose_age_us")),
+        pose_lag_us=num(m.get("pose_lag_us")),
         recv=recv,
     )
 
@@ -312,6 +314,7 @@ class Collector:
                             compute_us=m.get("compute_us"),
                             missing=m.get("missing"),
                             pose_age_us=m.get("pose_age_us"),
+                            pose_lag_us=m.get("pose_lag_us"),
                             recv=recv,
                         )
                     d.dropped[m["id"]] = m["dropped"]

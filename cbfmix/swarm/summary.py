@@ -185,7 +185,7 @@ def timing_summary(
     """Achieved control rate, tick time and pose-to-command latency from the received traffic."""
     N = scn.n
     period_ms = 1e3 / scn.control.rate_hz
-    rates, tick_ms, lat_all, per_agent, at_agent = [], [], [], [], []
+    rates, tick_ms, lat_all, per_agent, at_agent, lag = [], [], [], [], [], []
     span = (wall1 - wall0) if (wall0 is not None and wall1 is not None) else None
     for i in range(1, N + 1):
         recv = [c.recv for (rid, k), c in data.cmd.items() if rid == i and k < ticks]
@@ -199,6 +199,11 @@ def timing_summary(
             v.pose_age_us / 1e3
             for (rid, k), v in data.tel.items()
             if rid == i and k < ticks and isinstance(v.pose_age_us, (int, float))
+        ]
+        lag += [
+            v.pose_lag_us / 1e3
+            for (rid, k), v in data.tel.items()
+            if rid == i and k < ticks and isinstance(v.pose_lag_us, (int, float))
         ]
         if span and span > 0:
             inside = sum(1 for r in recv if wall0 <= r <= wall1)
@@ -238,6 +243,8 @@ def timing_summary(
                 "p99": _pct(at_agent, 99),
                 "samples": len(at_agent),
             },
+            # of which the pose's delivery: its publication -> its receipt at the agent
+            "pose_delivery": {"p50": _pct(lag, 50), "p99": _pct(lag, 99), "samples": len(lag)},
         },
         "per_agent": per_agent,
     }
@@ -280,6 +287,12 @@ def format_swarm(s: dict) -> str:
         lines.append(
             f"    at the agents (pose published -> command published): p50"
             f" {_fmt(ag.get('p50'), 'ms', 2)}, p99 {_fmt(ag.get('p99'), 'ms', 2)}"
+        )
+    dl = s.get("latency_ms", {}).get("pose_delivery", {})
+    if dl.get("samples"):
+        lines.append(
+            f"      of which the pose's delivery (published -> received): p50"
+            f" {_fmt(dl.get('p50'), 'ms', 2)}, p99 {_fmt(dl.get('p99'), 'ms', 2)}"
         )
     late = lat.get("over_one_period") or 0
     if late:
