@@ -90,6 +90,7 @@ class TickReport:
     error: str | None = None
     pose_age_us: float | None = None  # the pose's mocap publication -> this command [us] (wall)
     pose_lag_us: float | None = None  # the pose's mocap publication -> its receipt here [us]
+    trusting: bool = False  # the command counts on every partner being on time (least trust)
 
 
 _PLAIN_SCALARS = frozenset((float, int, str, bool, type(None)))
@@ -863,6 +864,7 @@ class AgentNode:
             error=why,
             pose_age_us=None if wall is None else 1e6 * (time.time() - wall),
             pose_lag_us=self.pose_used.get("lag_us") if self.obs is not None else None,
+            trusting=acting and res is not None and bool(res.info.get("trusting", False)),
         )
         self.late_steps += self.timeouts
         self.reports.append(rep)
@@ -916,6 +918,8 @@ class AgentNode:
                 extra["pose_age_us"] = float(rep.pose_age_us)
             if rep.pose_lag_us is not None:
                 extra["pose_lag_us"] = float(rep.pose_lag_us)
+            if rep.trusting:
+                extra["trusting"] = True
         return (
             self._k_cmd,
             encode(
@@ -947,6 +951,7 @@ class AgentNode:
             step_us=float(rep.step_us),
             **({} if rep.pose_age_us is None else {"pose_age_us": float(rep.pose_age_us)}),
             **({} if rep.pose_lag_us is None else {"pose_lag_us": float(rep.pose_lag_us)}),
+            **({"trusting": True} if rep.trusting else {}),
             u=[float(x) for x in rep.u],
             u_ref=[float(x) for x in rep.u_ref],
             h=h,

@@ -360,6 +360,10 @@ class Record:
             "stall": stall_check(cmd, self.status, self.rate_hz),
             "untrusted_truth": {},
         }
+        trusting = self.extra_arrays.get("trusting")
+        if trusting is not None:
+            out["trusting_robot_ticks"] = int(np.count_nonzero(trusting))
+            out["trusting_fraction"] = float(np.mean(trusting)) if trusting.size else 0.0
         out.update(self.extra_summary)
         out["partial"] = bool(self.partial)
         out["verdict"] = verdict_word(out)
@@ -829,6 +833,12 @@ def format_summary(s: dict) -> str:
             + ", ".join(f"{k} {v}" for k, v in ut.items())
         )
     lines.append(f"  fallbacks: {s['fallbacks']} robot-ticks with a nonzero status")
+    if s.get("trusting_robot_ticks"):
+        n, share = s["trusting_robot_ticks"], 100.0 * s.get("trusting_fraction", 0.0)
+        lines.append(
+            f"  trusting: {n} robot-ticks ({share:.1f} %) OK only if every partner's command"
+            " lands on time (no standstill-safe command existed)"
+        )
     lines.append(f"  filter active: {100 * s['filter_active_fraction']:.1f} % of robot-ticks")
     st = s["solve_time_us"]
     lines.append(f"  filter step time: p50 {st['p50']:.0f} us, p99 {st['p99']:.0f} us")

@@ -182,7 +182,7 @@ def _record(scenario: Scenario, method: str, rec: dict, names: list[str], k: int
     )  # fmt: skip
 
 
-RECORDED_SERIES = ("iterations", "messages", "message_bytes", "u_central")
+RECORDED_SERIES = ("iterations", "messages", "message_bytes", "u_central", "trusting")
 
 
 def _distributed_metrics(series: dict[str, list], u: np.ndarray) -> tuple[dict, dict]:

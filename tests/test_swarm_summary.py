@@ -174,6 +174,23 @@ def test_moving_fraction_is_the_share_of_a_ticks_sim_steps_with_a_nonzero_comman
     assert np.isnan(mf[0]).all() and np.isnan(mf[2]).all()  # no truth with applied speeds
 
 
+def test_commands_that_count_on_partners_are_counted_from_the_reports(scn):
+    d = collected(scn, 4)
+    for key in ((2, 1), (2, 2), (4, 3)):
+        d.tel[key] = d.tel[key]._replace(trusting=True)
+    rec = build_record(scn, "admm", d, 4)
+    assert np.argwhere(rec.extra_arrays["trusting"]).tolist() == [[1, 1], [2, 1], [3, 3]]
+    s = rec.summary()
+    assert s["trusting_robot_ticks"] == 3 and s["trusting_fraction"] == 3 / (4 * scn.n)
+    assert build_record(scn, "admm", collected(scn, 4), 4).summary()["trusting_robot_ticks"] == 0
+    from cbfmix.swarm.collect import report_of
+
+    m = {"status": 0, "iterations": 1, "vx": 0.1, "vy": 0.0, "u_ref": [0.1, 0.0]}
+    assert report_of({**m, "trusting": True, "pose_lag_us": 250.0}, 1.0).trusting
+    assert report_of({**m, "pose_lag_us": 250.0}, 1.0).pose_lag_us == 250.0
+    assert not report_of({**m, "trusting": 1}, 1.0).trusting  # only a msgpack true counts
+
+
 def test_timing_counts_the_commands_received_inside_the_wall_window(scn):
     d = collected(scn, 10)
     wall0, wall1 = 100.0, 100.0 + 4.5 / 50  # ticks 0..4 received inside (at wall + 5 ms)

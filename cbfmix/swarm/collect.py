@@ -66,6 +66,7 @@ class Telemetry(NamedTuple):
     missing: list | None = None  # neighbours whose state for the tick was missing
     pose_age_us: float | None = None  # at the agent: pose publication -> command publication
     pose_lag_us: float | None = None  # at the agent: pose publication -> its receipt there
+    trusting: bool = False  # the command counts on every partner being on time (least trust)
     recv: float = 0.0  # receipt time at the launcher [s]
 
 
@@ -188,6 +189,7 @@ def report_of(m: dict, recv: float) -> Telemetry:
         missing=missing if isinstance(missing, list) else [],
         pose_age_us=num(m.get("pose_age_us")),
         pose_lag_us=num(m.get("pose_lag_us")),
+        trusting=m.get("trusting") is True,
         recv=recv,
     )
 
@@ -315,6 +317,7 @@ class Collector:
                             missing=m.get("missing"),
                             pose_age_us=m.get("pose_age_us"),
                             pose_lag_us=m.get("pose_lag_us"),
+                            trusting=m.get("trusting") is True,
                             recv=recv,
                         )
                     d.dropped[m["id"]] = m["dropped"]

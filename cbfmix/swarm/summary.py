@@ -81,6 +81,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
     status = np.full((L, N), int(Status.STOPPED), dtype=np.int64)
     have_cmd = np.zeros((L, N), dtype=bool)
     iterations = np.zeros((L, N), dtype=np.int64)
+    trusting = np.zeros((L, N), dtype=bool)  # OK only if every partner is on time (least trust)
     step_us = np.full((L, N), np.nan)
     compute_us = np.full((L, N), np.nan)
     latency_ms = np.full((L, N), np.nan)
@@ -105,6 +106,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
                 if tel.compute_us is not None:
                     compute_us[j, i] = tel.compute_us
                 missing_state[j, i] = bool(tel.missing)
+                trusting[j, i] = tel.trusting
     human = np.zeros((L, 2))
     if data.human:
         hs = sorted(data.human)
@@ -153,6 +155,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
             "missing_state": missing_state,
             "speed": speed,
             "moving_fraction": moving,
+            "trusting": trusting,
         },
         geometry=geometry(scn),
         max_speed=scn.safety.max_speed,

@@ -129,3 +129,26 @@ def test_late_commands_break_rows_only_when_robots_count_on_partners():
     off = [simulate(K5, seed=s, standstill=False, **kw).summary()["violations"] for s in (1, 2)]
     assert on == [0, 0]
     assert sum(off) > 0
+
+
+def test_commands_that_count_on_partners_are_counted_and_only_ok_ones():
+    """S8's robot pushed by the extra agent towards a neighbour has no standstill-safe
+    command: its least-trust commands are OK, flagged ``trusting`` per robot and tick, and
+    counted in the summary and its printout. Without the cut no command is flagged (every
+    share is the split's), nor in lockstep (it has no least-trust step)."""
+    from cbfmix.record import format_summary
+
+    s8 = load_scenario(SCENARIOS / "s8_sml_k5_extra.yaml")
+    rec = simulate(s8, method="admm", duration=6, schedule="pipelined", progress=False)
+    tr = rec.extra_arrays["trusting"]
+    assert tr.shape == rec.status.shape and tr.dtype == bool
+    s = rec.summary()
+    assert s["trusting_robot_ticks"] == int(tr.sum()) > 0
+    assert s["trusting_fraction"] == tr.mean()
+    assert (rec.status[tr] == 0).all(), "a relaxed (UNCERTIFIED) command is not 'trusting'"
+    assert f"trusting: {int(tr.sum())} robot-ticks" in format_summary(s)
+    off = simulate(s8, method="admm", duration=2, standstill=False, progress=False)
+    assert not off.extra_arrays["trusting"].any()
+    assert "trusting:" not in format_summary(off.summary())
+    lock = simulate(s8, method="admm", duration=1, schedule="lockstep", progress=False)
+    assert not lock.extra_arrays["trusting"].any()

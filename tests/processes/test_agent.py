@@ -178,6 +178,8 @@ def test_pipelined_nodes_over_a_fake_network_equal_the_in_process_controller(k5,
         u = np.array([[cmds[i]["vx"], cmds[i]["vy"]] for i in range(1, k5.n + 1)])
         np.testing.assert_array_equal(u, ref.u)
         assert [cmds[i]["status"] for i in range(1, k5.n + 1)] == ref.status.tolist()
+        trusting = [cmds[i].get("trusting", False) for i in range(1, k5.n + 1)]
+        assert trusting == ref.extras["trusting"].tolist()
     assert not [key for key, _ in net.seen if key.endswith("/solver")], "one bundle a tick"
     bundles = [(key, m) for key, m in net.seen if key.endswith("/solvers")]
     per_tick = {(m["src"], m["parts"][0]["tick"]) for _, m in bundles}

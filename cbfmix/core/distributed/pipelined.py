@@ -371,7 +371,8 @@ class PipelinedEdge:
         each partner's command reaches its robot in time); if that is infeasible, zero where
         standing still is safe whatever the partners do; else the least trust in partners
         making room (a robot pushed by an extra agent towards a neighbour: S8), reported in
-        ``info["trusting"]``; else the relaxation. The option
+        ``info["trusting"]`` (as is an OK command with the shares as split); else the
+        relaxation. The option
         ``standstill: false`` skips the first step (closer to centralized, but a late partner
         may then break a row)."""
         self._trusting = self._stopped = False
@@ -387,10 +388,15 @@ class PipelinedEdge:
             if self._standing_is_safe():
                 self._stopped = True
                 return np.zeros(2), int(Status.DEGRADED), 0.0
-            self._trusting = True
             least = self._least_trust(cs, capped)
             if least is not None:
+                self._trusting = True
                 return least, int(Status.OK), 0.0
+            u, st, slack = self._certified_qp(cs)
+            # the split's shares: certified only if every partner is on time (a relaxed
+            # command is reported as UNCERTIFIED instead)
+            self._trusting = st == Status.OK
+            return u, st, slack
         return self._certified_qp(cs)
 
     def _least_trust(
