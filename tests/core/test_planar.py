@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import piqp
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cbfmix.core.distributed import planar
@@ -26,7 +26,10 @@ def _piqp(q, G, b, v):
     return s.solve() == piqp.PIQP_SOLVED, s.result.x
 
 
-@settings(max_examples=400, deadline=None)
+# derandomized examples and deterministic code: timing is the one thing that can differ
+# between runs (this test failed once with another job on both cores and passed on rerun;
+# hypothesis's too-slow health check is the only timing-dependent check here)
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(row, min_size=0, max_size=10), st.tuples(finite, finite), st.floats(0.1, 3))
 def test_the_projection_equals_the_candidate_enumeration(rows, q, vmax):
     G = np.array([r[:2] for r in rows], dtype=float).reshape(-1, 2)
@@ -44,7 +47,7 @@ def test_the_projection_equals_the_candidate_enumeration(rows, q, vmax):
     assert (G @ x + b >= -1e-8).all() if len(b) else True
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(row, min_size=1, max_size=8), st.tuples(finite, finite), st.floats(0.1, 3))
 def test_the_projection_equals_piqp_where_the_set_has_an_interior(rows, q, vmax):
     G = np.array([r[:2] for r in rows], dtype=float)
