@@ -203,11 +203,12 @@ def timing_summary(
             for (rid, k), v in data.tel.items()
             if rid == i and k < ticks and isinstance(v.pose_age_us, (int, float))
         ]
-        lag += [
+        lag_i = [
             v.pose_lag_us / 1e3
             for (rid, k), v in data.tel.items()
             if rid == i and k < ticks and isinstance(v.pose_lag_us, (int, float))
         ]
+        lag += lag_i
         if span and span > 0:
             inside = sum(1 for r in recv if wall0 <= r <= wall1)
             rates.append(inside / span)
@@ -219,6 +220,7 @@ def timing_summary(
                 "rate_hz": rates[-1] if rates else None,
                 "tick_ms": {"p50": _pct(st, 50), "p99": _pct(st, 99)},
                 "pose_to_cmd_ms": {"p50": _pct(lat, 50), "p99": _pct(lat, 99)},
+                "pose_delivery_ms": {"p50": _pct(lag_i, 50), "p99": _pct(lag_i, 99)},
             }
         )
     return {
