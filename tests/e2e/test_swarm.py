@@ -623,8 +623,7 @@ TREE21 = ROOT / "config" / "scenarios" / "s13b_k21_tree.yaml"
 
 
 def test_the_21_robot_tree_cannot_keep_up_on_two_cores_and_never_violates(tmp_path, scratch_env):
-    """21 agent processes (``--agents-per-process 1``; the default packs them into four)
-    next to the simulator, mocap bridge, operator, router and launcher
+    """21 agent processes next to the simulator, mocap bridge, operator, router and launcher
     on 2 cores: the agents run at a fraction of 50 Hz, commands
     go missing and partners' messages come late while the tree is pulled in (CM rows from
     h = -193) and the human drags its lower arm (from t = 5 s). It degrades, reported
@@ -633,7 +632,7 @@ def test_the_21_robot_tree_cannot_keep_up_on_two_cores_and_never_violates(tmp_pa
     uncounted ones in (12 to 66 violating ticks per 20 s run, cm:4-5 down to -0.61)."""
     rec = tmp_path / "rec"
     la = Launch(tmp_path, str(TREE21), "--method", "admm", "--duration", "10", "--record", str(rec),
-                "--agents-per-process", "1", env=scratch_env)  # fmt: skip
+                env=scratch_env)  # fmt: skip
     try:
         rc = la.wait(timeout=420.0)  # 10 s of sim time ran at a quarter of real time here
     finally:
@@ -642,26 +641,6 @@ def test_the_21_robot_tree_cannot_keep_up_on_two_cores_and_never_violates(tmp_pa
     assert s["violations"] == 0, violation_report(s)
     assert s["schedule"] == "pipelined" and s["steps"] == 500
     assert rc in (0, 4), la.stderr()[-2000:]  # SAFE, or STALLED if it could not keep up
-    assert survivors(la) == []
-
-
-def test_the_21_robot_tree_packed_by_default_never_violates(tmp_path, scratch_env):
-    """The default (``--agents-per-process auto``): four agent processes of 6, 6, 6 and 3
-    robots on 2 cores. Measured 46.8-47.4 Hz median against 30.8 with one process per robot
-    (10 s runs, README "Swarm scale"); here only what must hold whatever the load: it runs
-    every tick, violates no row, and is SAFE or STALLED."""
-    rec = tmp_path / "rec"
-    la = Launch(tmp_path, str(TREE21), "--method", "admm", "--duration", "6", "--record", str(rec),
-                env=scratch_env)  # fmt: skip
-    try:
-        rc = la.wait(timeout=300.0)
-    finally:
-        la.kill_all()
-    s = json.loads((rec / "summary.json").read_text())
-    assert s["violations"] == 0, violation_report(s)
-    assert s["steps"] == 300 and s["schedule"] == "pipelined"
-    assert len(s["processes"]["agent"]) == 4, s["processes"]
-    assert rc in (0, 4), la.stderr()[-2000:]
     assert survivors(la) == []
 
 
