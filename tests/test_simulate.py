@@ -232,6 +232,17 @@ def test_commands_landing_up_to_two_periods_late_keep_the_team_safe():
     assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
 
 
+def test_the_tree_with_commands_up_to_two_periods_late_breaks_no_row():
+    """The 21-robot tree at 39 ms while the human drags its arm: line robots with no
+    certifiable command fall back to the relaxation. Relaxing the shares as split, they chased
+    partners whose commands did not land (cm:20-21, 22 violating ticks over seeds 1 and 2);
+    relaxing the cut shares, which count on no partner, none (benchmarks/bench_latency.py)."""
+    scn = load_scenario(SCENARIOS / "s13b_k21_tree.yaml")
+    kw = dict(method="admm", duration=20, cmd_latency=0.039, progress=False)
+    got = [simulate(scn, seed=s, **kw).summary() for s in (1, 2)]
+    assert [s["violations"] for s in got] == [0, 0], [s["violated_rows"] for s in got]
+
+
 @pytest.mark.xfail(
     strict=True,
     reason="known limit (docs/distributed.md, 'Command latency'): K5 HuIL's hub starts with no"

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cbfmix.core.distributed import planar
-from cbfmix.core.distributed.edge import exact_2d
+from cbfmix.core.distributed.edge import EXACT_TOL, exact_2d
 from cbfmix.core.distributed.localqp import LocalQP
 
 finite = st.floats(-5, 5, allow_nan=False)
@@ -41,7 +41,15 @@ def test_the_projection_equals_the_candidate_enumeration(rows, q, vmax):
         return
     if got is None:  # only a polygon thinner than round-off may be missed
         return
-    assert math.dist(got, ref) <= 1e-7 * (1 + math.hypot(*q))
+    # both widen every row by EXACT_TOL (+ relative) in h: a row with a small |g| moves by
+    # that over |g| (rows [(-0.0039, 0, 0)], q (1, 0): the two answers 2.6e-7 apart)
+    reach = math.hypot(*q) + vmax * math.sqrt(2)
+    shift = max(
+        ((EXACT_TOL + 1e-12 * (abs(r[2]) + math.hypot(r[0], r[1]) * reach)) / math.hypot(r[0], r[1])
+         for r in rows if math.hypot(r[0], r[1]) > 0),
+        default=0.0,
+    )  # fmt: skip
+    assert math.dist(got, ref) <= 1e-7 * (1 + math.hypot(*q)) + 2 * shift
     x = np.array(got)
     assert (np.abs(x) <= vmax + 1e-12).all()
     assert (G @ x + b >= -1e-8).all() if len(b) else True

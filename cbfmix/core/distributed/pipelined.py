@@ -372,7 +372,7 @@ class PipelinedEdge:
         standing still is safe whatever the partners do; else the least trust in partners
         making room (a robot pushed by an extra agent towards a neighbour: S8), reported in
         ``info["trusting"]`` (as is an OK command with the shares as split); else the
-        relaxation. The option
+        relaxation of the cut shares (UNCERTIFIED). The option
         ``standstill: false`` skips the first step (closer to centralized, but a late partner
         may then break a row)."""
         self._trusting = self._stopped = False
@@ -392,11 +392,14 @@ class PipelinedEdge:
             if least is not None:
                 self._trusting = True
                 return least, int(Status.OK), 0.0
-            u, st, slack = self._certified_qp(cs)
-            # the split's shares: certified only if every partner is on time (a relaxed
-            # command is reported as UNCERTIFIED instead)
-            self._trusting = st == Status.OK
-            return u, st, slack
+            u, st, slack = self._certified_qp(cs, relax=False)
+            if st == Status.OK:  # the split's shares: certified if every partner is on time
+                self._trusting = True
+                return u, st, slack
+            # uncertifiable: the relaxation of the cut shares, which counts on no partner
+            # (relaxing the split's shares chased partners whose commands did not land: the
+            # tree at 39 ms broke cm:20-21 in 22 ticks; 0 since, benchmarks/bench_latency.py)
+            return self._certified_qp(capped)
         return self._certified_qp(cs)
 
     def _least_trust(
