@@ -26,9 +26,7 @@ def _piqp(q, G, b, v):
     return s.solve() == piqp.PIQP_SOLVED, s.result.x
 
 
-# derandomized examples and deterministic code: timing is the one thing that can differ
-# between runs (this test failed once with another job on both cores and passed on rerun;
-# hypothesis's too-slow health check is the only timing-dependent check here)
+# a loaded machine must not fail it: hypothesis's too-slow health check is off
 @settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(row, min_size=0, max_size=10), st.tuples(finite, finite), st.floats(0.1, 3))
 def test_the_projection_equals_the_candidate_enumeration(rows, q, vmax):
