@@ -90,7 +90,7 @@ class TickReport:
     error: str | None = None
     pose_age_us: float | None = None  # the pose's mocap publication -> this command [us] (wall)
     pose_lag_us: float | None = None  # the pose's mocap publication -> its receipt here [us]
-    trusting: bool = False  # the command counts on every partner being on time (least trust)
+    trusting: bool = False  # OK only if every partner is on time (a pipelined fallback)
 
 
 _PLAIN_SCALARS = frozenset((float, int, str, bool, type(None)))

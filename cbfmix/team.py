@@ -148,7 +148,7 @@ class DistributedController:
             "bytes_per_robot": bus.sent_bytes.copy(),
             "compute_s": compute.copy(),
             "local_u_ref": np.array([r.u_ref for r in res]),
-            # the command counts on every partner being on time (pipelined least trust)
+            # the command counts on every partner being on time (pipelined fallbacks)
             "trusting": np.array([bool(r.info.get("trusting", False)) for r in res], dtype=bool),
         }
         if self.central is not None:

@@ -66,7 +66,7 @@ class Telemetry(NamedTuple):
     missing: list | None = None  # neighbours whose state for the tick was missing
     pose_age_us: float | None = None  # at the agent: pose publication -> command publication
     pose_lag_us: float | None = None  # at the agent: pose publication -> its receipt there
-    trusting: bool = False  # the command counts on every partner being on time (least trust)
+    trusting: bool = False  # OK only if every partner is on time (a pipelined fallback)
     recv: float = 0.0  # receipt time at the launcher [s]
 
 
@@ -366,5 +366,6 @@ class Collector:
             tick = (step - 1) // self.substeps
             old = d.speed.get(tick)
             d.speed[tick] = sp if old is None else np.maximum(old, sp)
-            seen, moved = d.moving.get(tick, (0, np.zeros(self.n, dtype=np.int64)))
-            d.moving[tick] = (seen + 1, moved + (sp > 0))
+            moved = (sp > 0).astype(np.int64)
+            mv = d.moving.get(tick)
+            d.moving[tick] = (1, moved) if mv is None else (mv[0] + 1, mv[1] + moved)

@@ -81,7 +81,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
     status = np.full((L, N), int(Status.STOPPED), dtype=np.int64)
     have_cmd = np.zeros((L, N), dtype=bool)
     iterations = np.zeros((L, N), dtype=np.int64)
-    trusting = np.zeros((L, N), dtype=bool)  # OK only if every partner is on time (least trust)
+    trusting = np.zeros((L, N), dtype=bool)  # OK only if every partner is on time
     step_us = np.full((L, N), np.nan)
     compute_us = np.full((L, N), np.nan)
     latency_ms = np.full((L, N), np.nan)
@@ -197,17 +197,10 @@ def timing_summary(
             for (rid, k), c in data.cmd.items()
             if rid == i and k < ticks and c.pose_wall is not None
         ]
-        st = [v.step_us / 1e3 for (rid, k), v in data.tel.items() if rid == i and k < ticks]
-        at_agent += [
-            v.pose_age_us / 1e3
-            for (rid, k), v in data.tel.items()
-            if rid == i and k < ticks and isinstance(v.pose_age_us, (int, float))
-        ]
-        lag_i = [
-            v.pose_lag_us / 1e3
-            for (rid, k), v in data.tel.items()
-            if rid == i and k < ticks and isinstance(v.pose_lag_us, (int, float))
-        ]
+        tel = [v for (rid, k), v in data.tel.items() if rid == i and k < ticks]
+        st = [v.step_us / 1e3 for v in tel]
+        at_agent += [v.pose_age_us / 1e3 for v in tel if isinstance(v.pose_age_us, (int, float))]
+        lag_i = [v.pose_lag_us / 1e3 for v in tel if isinstance(v.pose_lag_us, (int, float))]
         lag += lag_i
         if span and span > 0:
             inside = sum(1 for r in recv if wall0 <= r <= wall1)

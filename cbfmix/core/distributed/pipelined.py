@@ -153,7 +153,7 @@ class PipelinedEdge:
         self._short: dict[int, list[float]] = {}  # this tick's shortfall per edge row
         self._trusting = False  # this tick's command counts on partners being on time
         self._stopped = False  # this tick's command is the standstill fallback (zero)
-        self._partner_max: dict[int, list[float]] = {}  # the most each partner's share can be
+        self._as_split: dict[int, list[float]] = {}  # this tick's shares before any cut
 
     def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
         """Tick ``obs.tick``: the command and the messages for the neighbours' next tick."""
@@ -168,11 +168,7 @@ class PipelinedEdge:
         slack = self.max_slack
         if self.certify:
             cs, halves = self._certified_budgets(k)
-            # the most each partner's share can be (the hedge and every cut only lower it)
-            self._partner_max = {
-                j: [r.b - c for r, c in zip(rows, cs[j], strict=True)]
-                for j, rows in self.edges.items()
-            }
+            self._as_split = dict(cs)  # the lists are replaced below, never changed in place
             self._absorb_shortfalls(cs, k)
             self._late_robust(cs, k)
             u, status, slack = self._certified_command(cs)
@@ -382,9 +378,9 @@ class PipelinedEdge:
             else cs
         )
         if capped != cs:
-            u, st, slack = self._certified_qp(capped, relax=False)
-            if st == Status.OK:
-                return u, st, slack
+            first = self._certified_qp(capped, relax=False)
+            if first[1] == Status.OK:
+                return first
             if self._standing_is_safe():
                 self._stopped = True
                 return np.zeros(2), int(Status.DEGRADED), 0.0
@@ -399,7 +395,7 @@ class PipelinedEdge:
             # uncertifiable: the relaxation of the cut shares, which counts on no partner
             # (relaxing the split's shares chased partners whose commands did not land: the
             # tree at 39 ms broke cm:20-21 in 22 ticks; 0 since, benchmarks/bench_latency.py)
-            return self._certified_qp(capped)
+            return self._certified_qp(capped, failed=first)
         return self._certified_qp(cs)
 
     def _least_trust(
@@ -450,19 +446,26 @@ class PipelinedEdge:
         alone would have to move, stops for a tick or two instead of counting on partners."""
         if any(b < 0.0 for _, _, b in self._ind):
             return False
+        # the most a partner's share can be: b less this robot's share as split (the hedge and
+        # every cut only lower this robot's share, so only raise what is left to the partner)
         return all(
-            o <= r.b_alone
+            r.b - c <= r.b_alone
             for j, rows in self.edges.items()
-            for r, o in zip(rows, self._partner_max[j], strict=True)
+            for r, c in zip(rows, self._as_split[j], strict=True)
         )
 
     def _certified_qp(
-        self, cs: dict[int, list[float]], relax: bool = True
+        self,
+        cs: dict[int, list[float]],
+        relax: bool = True,
+        failed: tuple[np.ndarray, int, float] | None = None,
     ) -> tuple[np.ndarray, int, float]:
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
         the budget rows (as the lockstep closing's certified QP). Budget rows that hold for
         every command in the box are left out (exact). Infeasible: the L1-priced relaxation of
-        the budget rows, individual rows kept where they can be (UNCERTIFIED)."""
+        the budget rows, individual rows kept where they can be (UNCERTIFIED). ``failed``: what
+        an earlier call with ``relax=False`` returned for these shares (not OK), so the QP is
+        not solved again."""
         rows = list(self._ind)
         fams = list(self.f_ind)
         hs: list[float] = []  # the budget rows' barrier values (their relaxation's price)
@@ -475,16 +478,18 @@ class PipelinedEdge:
                 hs.append(float(r.h))
         n_ind = len(self._ind)
         q = np.array(self.ur)
-        if len(rows) <= SMALL:
+        if failed is None and len(rows) <= SMALL:
             x = project_small(q[0], q[1], rows, self.vmax)
             if x is not None:
                 return np.array(x), int(Status.OK), 0.0
         G = np.array([r[:2] for r in rows], dtype=float).reshape(-1, 2)
         b = np.array([r[2] for r in rows], dtype=float)
-        fam = np.array(fams, dtype=int)
-        u, st = self._solve(q, G, b, fam, self.w)
-        if st == Status.OK:
-            return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
+        if failed is None:
+            u, st = self._solve(q, G, b, np.array(fams, dtype=int), self.w)
+            if st == Status.OK:
+                return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
+            st = int(Status.UNCERTIFIED) if st == Status.RELAXED else int(st)
+            failed = (np.asarray(u, dtype=float), st, self.max_slack)
         if relax and np.isfinite(q).all() and len(b) > n_ind:
             # a shortfall of d on a row lowers its h by about d dt (K5 HuIL starts with cm:2-3
             # exactly at h = 0 and the hub's first certified QP infeasible): priced by 1 / |h|
@@ -493,8 +498,7 @@ class PipelinedEdge:
             if x is not None and self._individual_ok(x):
                 slack = float(np.max(np.maximum(0.0, -(G @ x + b)), initial=0.0))
                 return x, int(Status.UNCERTIFIED), slack
-        st = int(Status.UNCERTIFIED) if st == Status.RELAXED else int(st)
-        return np.asarray(u, dtype=float), st, self.max_slack
+        return failed
 
     # ------------------------------------------------------------------ outbox
 
