@@ -219,3 +219,24 @@ def test_drain_returns_while_messages_keep_arriving(scn):
         col.q.append((col.keys.truth(), truth(scn, 0, 0) if k == 0 else b"junk", time.time(), "s"))
     assert col.drain() == 5
     assert len(col.q) == 5  # the ones that came in meanwhile wait for the next call
+
+
+def test_a_reports_garbled_optional_numbers_are_ignored_not_recorded(scn):
+    """A telemetry message valid in its required fields but with absurd optional ones (an
+    infinite delivery time, a string compute time, a non-bool trusting): the record is built,
+    those fields are ignored, nothing else changes."""
+    col = _collect_run(scn, 3)
+    bad = encode(
+        "telemetry", id=2, seq=99, stamp=1 / scn.control.rate_hz, tick=1, status=0,
+        iterations=1, step_us=150.0, u=[0.1, 0.0], u_ref=[0.1, 0.0], h={}, dropped={},
+        pose_lag_us=float("inf"), pose_age_us=True, compute_us="slow", trusting="yes",
+    )  # fmt: skip
+    col.q.append((col.keys.telemetry(2), bad, time.time()))
+    col.drain()
+    tel = col.data.tel[(2, 1)]
+    assert (tel.pose_lag_us, tel.pose_age_us, tel.compute_us, tel.trusting) == (
+        None, None, None, False
+    )  # fmt: skip
+    rec = build_record(scn, "admm", col.data, 3)
+    assert not rec.extra_arrays["trusting"].any() and np.isnan(rec.extra_arrays["compute_us"][1, 1])
+    assert rec.summary()["verdict"] == "SAFE"

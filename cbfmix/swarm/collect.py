@@ -170,12 +170,15 @@ class TruthCheck:
         return None
 
 
+def _num(v) -> float | None:
+    """A report's optional number: a finite int or float (not a bool), else None (ignored)."""
+    ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return float(v) if ok else None
+
+
 def report_of(m: dict, recv: float) -> Telemetry:
     """The per-tick report a command carries (agent ``_cmd_out``), as a telemetry record."""
-
-    def num(v):
-        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
-
+    num = _num
     u_ref = m.get("u_ref")
     ok_ref = isinstance(u_ref, list) and len(u_ref) == 2 and all(num(x) is not None for x in u_ref)
     missing = m.get("missing")
@@ -313,10 +316,10 @@ class Collector:
                             step_us=m["step_us"],
                             u=m["u"],
                             u_ref=m["u_ref"],
-                            compute_us=m.get("compute_us"),
+                            compute_us=_num(m.get("compute_us")),
                             missing=m.get("missing"),
-                            pose_age_us=m.get("pose_age_us"),
-                            pose_lag_us=m.get("pose_lag_us"),
+                            pose_age_us=_num(m.get("pose_age_us")),
+                            pose_lag_us=_num(m.get("pose_lag_us")),
                             trusting=m.get("trusting") is True,
                             recv=recv,
                         )
