@@ -271,6 +271,11 @@ class ZenohAgent:
         self._subs = [(n, [zenoh.KeyExpr(k) for k in n.subscriptions()]) for n in self.nodes]
         self._telemetry_keys = {keys.telemetry(n.rid) for n in self.nodes}
 
+    @property
+    def name(self) -> str:
+        ids = [n.rid for n in self.nodes]
+        return f"cbfmix agent {ids[0]}" if len(ids) == 1 else f"cbfmix agents {ids[0]}-{ids[-1]}"
+
     # ------------------------------------------------------------------ forwarding (tiny)
 
     def _forwarder(self, pub: zenoh.Publisher):
@@ -304,23 +309,8 @@ class ZenohAgent:
             self.session = s
             tokens: list = []
             try:
-                for node in self.nodes:
-                    for key in node.publications():
-                        self._publisher(key)
-                local = zenoh.Locality.SESSION_LOCAL
-                wake = s.declare_publisher(self.wake_key, allowed_destination=local)
-                fwd = s.declare_publisher(self.forward_key, allowed_destination=local)
-                self._local |= {self.wake_key, self.forward_key}
-                inbox = s.declare_subscriber(self.inbox_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
-                covers = zenoh.KeyExpr(self.inbox_key)
-                forward = self._forwarder(fwd)
-                wanted = dict.fromkeys(k for n in self.nodes for k in n.subscriptions())
-                for key in wanted:  # once each: a frame is forwarded once for every node
-                    if not covers.includes(zenoh.KeyExpr(key)):
-                        s.declare_subscriber(key, _inline(forward))
-                self._waker = _Waker(wake, lambda: self._stop)
-                for node in self.nodes:
-                    tokens.append(s.liveliness().declare_token(node.keys.alive("agent", node.rid)))
+                with transport.declaring(self.name):
+                    inbox = self._declare(s, tokens)
                 realtime.freeze_heap()  # no full collection walks the imported modules mid-run
                 self.ready.set()
                 self._loop(inbox)
@@ -335,6 +325,27 @@ class ZenohAgent:
                         pass
                 self.ready.set()
         return 0
+
+    def _declare(self, s: zenoh.Session, tokens: list) -> zenoh.Subscriber:
+        """Every publisher and subscriber, the waker, then one liveliness token per node."""
+        for node in self.nodes:
+            for key in node.publications():
+                self._publisher(key)
+        local = zenoh.Locality.SESSION_LOCAL
+        wake = s.declare_publisher(self.wake_key, allowed_destination=local)
+        fwd = s.declare_publisher(self.forward_key, allowed_destination=local)
+        self._local |= {self.wake_key, self.forward_key}
+        inbox = s.declare_subscriber(self.inbox_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
+        covers = zenoh.KeyExpr(self.inbox_key)
+        forward = self._forwarder(fwd)
+        wanted = dict.fromkeys(k for n in self.nodes for k in n.subscriptions())
+        for key in wanted:  # once each: a frame is forwarded once for every node
+            if not covers.includes(zenoh.KeyExpr(key)):
+                s.declare_subscriber(key, _inline(forward))
+        self._waker = _Waker(wake, lambda: self._stop)
+        for node in self.nodes:
+            tokens.append(s.liveliness().declare_token(node.keys.alive("agent", node.rid)))
+        return inbox
 
     def _publisher(self, key: str) -> zenoh.Publisher:
         pub = self._pubs.get(key)

@@ -20,7 +20,7 @@ Variants, side by side in one run (every session on 127.0.0.1, multicast scoutin
   publication (key ``floor/{i}/to/{d1}/.../{dk}``), (b) one ``FifoChannel`` subscriber
   (``floor/*/to/**/{i}/**``) drained by blocking ``recv()`` on the loop thread, woken at the
   deadline by a timer thread's session-local put on a key the channel matches, (c)
-  ``transport/unicast/lowlatency`` true, QoS off, single-worker ``ZENOH_RUNTIME``; gossip mesh
+  ``transport/unicast/lowlatency`` true, QoS off, the processes' ``ZENOH_RUNTIME``; gossip mesh
   (with the low-latency transport, gossip sometimes leaves a pair of peers badly linked for good:
   their messages are lost, or a BLOCK put hangs; the ``delivered`` column and "stuck" show it;
   ``cbfmix.transport`` therefore never combines the two).
@@ -56,10 +56,6 @@ ROOT = Path(__file__).resolve().parent.parent
 PERIOD = 0.02
 DATA = b"x" * 64  # one neighbour's data per exchange
 HEAD = struct.Struct("<iii")  # tick, exchange, source (new variants' payload header)
-SINGLE_WORKER = (
-    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app),"
-    " rx: (handover: app), net: (handover: app))"
-)
 VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-nbrs-tls", "new-client",
             "new-client-tls")  # fmt: skip
 
@@ -294,7 +290,9 @@ def run_case(name: str, edges, exchanges: int, seconds: float, variant: str = "n
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("ZENOH_RUNTIME", None)
     if variant.startswith("new"):
-        env["ZENOH_RUNTIME"] = SINGLE_WORKER
+        from cbfmix.transport import APP_RUNTIME
+
+        env["ZENOH_RUNTIME"] = APP_RUNTIME  # the processes' runtime (cbfmix.transport)
     base = {"variant": variant, "router": ports[0], "ticks": ticks, "exchanges": exchanges,
             "ports": {str(i): ports[i] for i in range(1, n + 1)}}  # fmt: skip
     # the processes start after the router is up; tick 0 once all had time to link and declare

@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
     from cbfmix import transport
 
     listen = args.listen or [DEFAULT_LISTEN]
-    transport.use_single_worker_runtime()  # before the session: the runtimes read it once
+    transport.use_app_runtime()  # before the session: the runtimes read it once
     try:
         conf = transport.make_config(
             mode="router", listen=listen, connect=args.connect or [], config_file=args.zenoh_config

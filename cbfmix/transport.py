@@ -7,9 +7,10 @@ leaked one, because a process with an open session and a callback subscriber han
 
 Transport defaults (measured, ``benchmarks/bench_transport_floor.py``; docs/protocol.md 3.6):
 ``transport/unicast/lowlatency`` on with QoS off (both ends must agree, else the link falls back
-to the default transport), and every process command runs Zenoh's runtimes on one worker
-thread (:data:`SINGLE_WORKER` in ``ZENOH_RUNTIME``, set by :func:`use_single_worker_runtime`
-before the first session unless the environment already names a runtime).
+to the default transport), and every process command runs Zenoh's runtimes on two worker
+threads of one runtime (:data:`APP_RUNTIME` in ``ZENOH_RUNTIME``, set by
+:func:`use_app_runtime` before the first session unless the environment already names a
+runtime). :func:`declaring` bounds a process's declarations after open (a Zenoh deadlock).
 """
 
 from __future__ import annotations
@@ -18,8 +19,9 @@ import argparse
 import atexit
 import json
 import os
+import sys
 import threading
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -32,23 +34,32 @@ _lock = threading.Lock()
 
 
 RUNTIME_ENV = "ZENOH_RUNTIME"
-# Every Zenoh runtime (rx, tx, acceptor, net) handed over to one single-thread "app" runtime:
-# on 2 cores the default 4-5 runtime threads per process only compete with the Python thread.
-SINGLE_WORKER = (
-    "(app: (worker_threads: 1), acc: (handover: app), tx: (handover: app),"
+# Every Zenoh runtime (rx, tx, acceptor, net) handed over to one "app" runtime of two worker
+# threads: on 2 cores the default 4-5 runtime threads per process only compete with the Python
+# thread. Not one worker: Zenoh 1.10 then deadlocks a declaration now and then (the caller holds
+# the routing lock while the low-latency link's send waits on the runtime, whose only worker is
+# blocked on that lock delivering a peer's declaration; gdb stacks in docs/protocol.md 3.6):
+# 3 hung start-ups in about 150 next to CPU load. Two workers cost no measurable latency
+# (k5, 20 s, 3 runs each: p50 at the agents 1.33-1.87 ms with one, 1.54-1.75 ms with two).
+APP_RUNTIME = (
+    "(app: (worker_threads: 2), acc: (handover: app), tx: (handover: app),"
     " rx: (handover: app), net: (handover: app))"
 )
+# A process whose declarations hung (:func:`declaring`) exits with this code (EX_TEMPFAIL: try
+# again); ``cbfmix swarm`` restarts such a child during start-up.
+EXIT_ZENOH_HUNG = 75
+DECLARE_HANG_S = 20.0  # [s] wall: declarations take milliseconds, a second or two under load
 
 
-def use_single_worker_runtime(env: dict | None = None) -> str:
-    """Set ``ZENOH_RUNTIME`` to :data:`SINGLE_WORKER` unless it is already set; returns it.
+def use_app_runtime(env: dict | None = None) -> str:
+    """Set ``ZENOH_RUNTIME`` to :data:`APP_RUNTIME` unless it is already set; returns it.
 
     With ``env`` (a child's environment) that mapping is changed; without, this process's
     environment, which only takes effect before the process opens its first Zenoh session
     (the runtimes read it once, when they start).
     """
     target = os.environ if env is None else env
-    return target.setdefault(RUNTIME_ENV, SINGLE_WORKER)
+    return target.setdefault(RUNTIME_ENV, APP_RUNTIME)
 
 
 def make_config(
@@ -124,6 +135,45 @@ def close_all() -> int:
 
 
 atexit.register(close_all)
+
+
+@contextmanager
+def declaring(
+    name: str, seconds: float = DECLARE_HANG_S, on_hang: Callable[[], None] | None = None
+) -> Iterator[None]:
+    """Bound the declarations a process makes after opening its session.
+
+    ``with declaring("cbfmix sim"):`` around the publishers, subscribers and liveliness tokens
+    a process declares before its loop: if they have not returned within ``seconds`` (a Zenoh
+    deadlock, see :data:`APP_RUNTIME`), the process prints one line saying so and exits at
+    once with :data:`EXIT_ZENOH_HUNG`, without closing the session (closing would hang on the
+    same lock). Nothing was published yet, so no robot was ever commanded by it; a supervisor
+    (the swarm launcher, systemd's ``Restart=on-failure``) starts it again. ``on_hang`` runs
+    first (best effort: the launcher stops the processes it started).
+    """
+
+    def hung() -> None:
+        if on_hang is not None:
+            try:
+                on_hang()
+            except Exception:  # noqa: BLE001 - the exit must happen
+                pass
+        print(
+            f"{name}: Zenoh's declarations hung for {seconds:g} s (a known Zenoh deadlock at"
+            f" start-up); exiting with code {EXIT_ZENOH_HUNG} so that it can be started again",
+            file=sys.stderr,
+            flush=True,
+        )
+        os._exit(EXIT_ZENOH_HUNG)
+
+    timer = threading.Timer(seconds, hung)
+    timer.daemon = True
+    timer.name = "cbfmix-declare-watchdog"
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
 
 
 @contextmanager
@@ -207,10 +257,10 @@ def session_config(args, *, mode: str = "peer") -> zenoh.Config:
     """The session config for parsed common arguments: loopback defaults, multicast off.
 
     Called by every process command before it opens its session, so it also selects the
-    single-worker Zenoh runtime (:func:`use_single_worker_runtime`; an explicit
+    Zenoh runtime of :data:`APP_RUNTIME` (:func:`use_app_runtime`; an explicit
     ``ZENOH_RUNTIME`` in the environment wins).
     """
-    use_single_worker_runtime()
+    use_app_runtime()
     conf = make_config(
         mode=mode,
         listen=args.listen if args.listen else ["tcp/127.0.0.1:0"],

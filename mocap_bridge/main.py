@@ -77,22 +77,25 @@ def run(args: argparse.Namespace) -> int:
         stop_on_signals(args.parent_pid, name="cbfmix mocap") as stop,
         transport.open_session(transport.session_config(args)) as session,
     ):
-        source = _open_source(source_name, session, keys, scn)
-        # not express: express sends every message as its own batch, and a burst of N poses then
-        # overflows the 2-batch transmit queue (measured: 28 % lost at N = 50 on a loaded
-        # machine, none with batching, and no worse latency)
-        pubs = {("pose", i): session.declare_publisher(keys.pose(i)) for i in range(1, scn.n + 1)}
-        pubs.update(
-            {
-                ("extra", k): session.declare_publisher(keys.extra(k))
-                for k in range(1, len(scn.extras) + 1)
+        with transport.declaring("cbfmix mocap"):
+            source = _open_source(source_name, session, keys, scn)
+            # not express: express sends every message as its own batch, and a burst of N poses
+            # then overflows the 2-batch transmit queue (measured: 28 % lost at N = 50 on a
+            # loaded machine, none with batching, and no worse latency)
+            pubs = {
+                ("pose", i): session.declare_publisher(keys.pose(i)) for i in range(1, scn.n + 1)
             }
-        )
-        pubs[("clock", 0)] = session.declare_publisher(keys.clock())
-        pubs[("frame", 0)] = session.declare_publisher(keys.frame())
+            pubs.update(
+                {
+                    ("extra", k): session.declare_publisher(keys.extra(k))
+                    for k in range(1, len(scn.extras) + 1)
+                }
+            )
+            pubs[("clock", 0)] = session.declare_publisher(keys.clock())
+            pubs[("frame", 0)] = session.declare_publisher(keys.frame())
+            token = session.liveliness().declare_token(keys.alive("mocap", 0))
         newest: dict[tuple[str, int], tuple[float, float, float, float]] = {}
         seqs = dict.fromkeys(pubs, 0)
-        token = session.liveliness().declare_token(keys.alive("mocap", 0))
         try:
             while not stop.is_set():
                 frame = source.next_frame(0.1)

@@ -165,9 +165,10 @@ def run(args: argparse.Namespace) -> int:
         stop_on_signals(args.parent_pid, name="cbfmix operator") as stop,
         transport.open_session(transport.session_config(args)) as session,
     ):
-        pub = session.declare_publisher(keys.human(rid))
-        clock = _Clock(session.declare_subscriber(keys.clock(), zenoh.handlers.RingChannel(8)))
-        token = session.liveliness().declare_token(keys.alive("operator", 0))
+        with transport.declaring("cbfmix operator"):
+            pub = session.declare_publisher(keys.human(rid))
+            clock = _Clock(session.declare_subscriber(keys.clock(), zenoh.handlers.RingChannel(8)))
+            token = session.liveliness().declare_token(keys.alive("operator", 0))
 
         def publish(t: float, vx: float, vy: float) -> None:
             nonlocal seq

@@ -306,10 +306,11 @@ def run(args: argparse.Namespace) -> int:
         transport.open_session(transport.session_config(args)) as session,
     ):
         # channel handlers: no Python callback threads; the paced loop drains them every step
-        cmd_sub = session.declare_subscriber(keys.cmd("*"), zenoh.handlers.RingChannel(4096))
-        ctl_sub = session.declare_subscriber(keys.control(), zenoh.handlers.RingChannel(64))
-        pub = session.declare_publisher(keys.truth())
-        token = session.liveliness().declare_token(keys.alive("sim", 0))
+        with transport.declaring("cbfmix sim"):
+            cmd_sub = session.declare_subscriber(keys.cmd("*"), zenoh.handlers.RingChannel(4096))
+            ctl_sub = session.declare_subscriber(keys.control(), zenoh.handlers.RingChannel(64))
+            pub = session.declare_publisher(keys.truth())
+            token = session.liveliness().declare_token(keys.alive("sim", 0))
         seq = 0
         realtime.freeze_heap()  # no full collection of the imported modules mid-run
         t_next = time.monotonic()

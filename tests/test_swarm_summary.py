@@ -356,6 +356,84 @@ def test_off_a_terminal_or_quiet_the_wait_prints_nothing_new(tmp_path, monkeypat
     assert out.getvalue() == ""
 
 
+_HUNG_ONCE = """
+import os, sys, time
+marker, left = sys.argv[1], int(sys.argv[2])
+n = int(open(marker).read()) if os.path.exists(marker) else 0
+open(marker, "w").write(str(n + 1))
+print(f"attempt {n + 1}", flush=True)
+if n < left:
+    sys.exit(75)  # as cbfmix.transport.declaring exits when the declarations hung
+time.sleep(60)
+"""
+
+
+def _exited(c, timeout: float = 30.0) -> int:
+    import time
+
+    end = time.monotonic() + timeout
+    while c.poll() is None and time.monotonic() < end:
+        time.sleep(0.02)
+    return c.poll()
+
+
+@pytest.mark.parametrize("hangs", [1, 2, 3])
+def test_a_child_whose_declarations_hung_is_started_again_at_most_twice(
+    tmp_path, monkeypatch, hangs
+):
+    """Exit 75 at start-up (cbfmix.transport.declaring) starts the child again, its log kept
+    and appended; a third hang is the run's failure, like any other exit at start-up."""
+    import os
+    import sys
+    import time
+
+    from cbfmix.swarm.config import HUNG_RESTARTS
+
+    la = _launcher(tmp_path, monkeypatch, io.StringIO(), "--quiet")
+    la.env = dict(os.environ)
+    c = la.children[2]
+    c.command = (sys.executable, "-c", _HUNG_ONCE)
+    c.argv = [str(tmp_path / "attempts"), str(hangs)]
+    try:
+        c.start(la.env)
+        for attempt in range(1, hangs + 1):
+            assert _exited(c) == 75
+            la._check_children(startup=True)
+            if attempt <= HUNG_RESTARTS:
+                assert la.failure is None and c.restarts == attempt
+        if hangs <= HUNG_RESTARTS:
+            assert c.poll() is None, "the last start keeps running"
+            la._check_children(startup=True)
+            assert la.failure is None and la.restarted == ["agent-1"] * hangs
+            want = [f"attempt {k}" for k in range(1, hangs + 2)]
+            end = time.monotonic() + 30.0
+            while c.log.read_text().splitlines() != want and time.monotonic() < end:
+                time.sleep(0.02)  # the last start prints its line
+            assert c.log.read_text().splitlines() == want
+        else:
+            assert la.failure is not None and la.failure["returncode"] == 75
+            assert la.failure["name"] == "agent-1" and c.restarts == HUNG_RESTARTS
+    finally:
+        if c.poll() is None:
+            c.proc.kill()
+            c.proc.wait()
+
+
+def test_exit_75_after_start_up_is_a_failure_not_a_restart(tmp_path, monkeypatch):
+    import os
+    import sys
+
+    la = _launcher(tmp_path, monkeypatch, io.StringIO(), "--quiet")
+    la.env = dict(os.environ)
+    c = la.children[2]
+    c.command = (sys.executable, "-c", _HUNG_ONCE)
+    c.argv = [str(tmp_path / "attempts"), "1"]
+    c.start(la.env)
+    assert _exited(c) == 75
+    la._check_children(startup=False)
+    assert la.failure is not None and la.failure["returncode"] == 75 and c.restarts == 0
+
+
 def test_a_stuck_launcher_loop_prints_every_threads_stack():
     """The launcher re-arms faulthandler's watchdog every second of its loop: a loop stuck for
     LOOP_HUNG_S prints where each thread is (one run sat 400 s after "running", unexplained)."""

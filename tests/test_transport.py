@@ -98,10 +98,45 @@ def test_lowlatency_sessions_exchange_through_a_router_and_over_a_direct_link():
     assert sorted(got) == ["cbfmix/test/a", "cbfmix/test/b"]
 
 
-def test_single_worker_runtime_is_set_unless_the_environment_has_one():
-    from cbfmix.transport import RUNTIME_ENV, SINGLE_WORKER, use_single_worker_runtime
+def test_the_app_runtime_is_set_unless_the_environment_has_one():
+    from cbfmix.transport import APP_RUNTIME, RUNTIME_ENV, use_app_runtime
 
     env = {}
-    assert use_single_worker_runtime(env) == SINGLE_WORKER and env[RUNTIME_ENV] == SINGLE_WORKER
-    env = {RUNTIME_ENV: "(app: (worker_threads: 2))"}
-    assert use_single_worker_runtime(env) == "(app: (worker_threads: 2))"
+    assert use_app_runtime(env) == APP_RUNTIME and env[RUNTIME_ENV] == APP_RUNTIME
+    # two workers: with one, a declaration deadlocked now and then (cbfmix.transport)
+    assert "(app: (worker_threads: 2)," in APP_RUNTIME
+    env = {RUNTIME_ENV: "(app: (worker_threads: 3))"}
+    assert use_app_runtime(env) == "(app: (worker_threads: 3))"
+
+
+_HANG = """
+import sys, time
+from cbfmix import transport
+with transport.declaring("cbfmix test", seconds=float(sys.argv[1]),
+                         on_hang=lambda: print("cleaned up", flush=True)):
+    time.sleep(float(sys.argv[2]))
+print("declared", flush=True)
+time.sleep(float(sys.argv[1]) * 2)  # past the bound: the cancelled watchdog stays quiet
+"""
+
+
+@pytest.mark.parametrize("hang", [True, False])
+def test_declarations_that_hang_end_the_process_with_exit_75_and_one_line(hang):
+    """A declaration stuck past its bound (a Zenoh deadlock at start-up) ends the process with
+    EX_TEMPFAIL and says why; declarations in time cancel the watchdog."""
+    import subprocess
+    import sys
+
+    from cbfmix.transport import EXIT_ZENOH_HUNG
+
+    bound, work = ("0.3", "3") if hang else ("0.6", "0.05")
+    p = subprocess.run([sys.executable, "-c", _HANG, bound, work], capture_output=True,
+                       text=True, timeout=60)  # fmt: skip
+    if hang:
+        assert p.returncode == EXIT_ZENOH_HUNG == 75, p.stderr
+        assert p.stdout == "cleaned up\n", "on_hang ran, and nothing after the stuck block"
+        (line,) = p.stderr.splitlines()
+        assert line.startswith("cbfmix test: Zenoh's declarations hung for 0.3 s"), line
+        assert "exiting with code 75" in line
+    else:
+        assert p.returncode == 0 and p.stdout == "declared\n" and p.stderr == "", p

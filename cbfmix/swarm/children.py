@@ -32,6 +32,8 @@ class Child:
     started: float = 0.0
     killed: bool = False  # we sent SIGKILL
     robots: tuple[int, ...] = ()  # an agent process: the robots it hosts (one token each)
+    restarts: int = 0  # started again after its Zenoh declarations hung (launcher._restart)
+    command: tuple[str, ...] = (sys.executable, "-m", "cbfmix")  # argv comes after it
 
     @property
     def pid(self) -> int | None:
@@ -48,10 +50,11 @@ class Child:
             return tuple(f"{self.kind}/{r}" for r in self.robots)
         return (self.token,)
 
-    def start(self, env: dict) -> None:
-        with open(self.log, "wb") as out:
+    def start(self, env: dict, *, append: bool = False) -> None:
+        """Start the process (``append``: a restart, after the first attempt's log)."""
+        with open(self.log, "ab" if append else "wb") as out:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "cbfmix", *self.argv],
+                [*self.command, *self.argv],
                 stdin=subprocess.DEVNULL,
                 stdout=out,
                 stderr=subprocess.STDOUT,

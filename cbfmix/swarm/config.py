@@ -23,6 +23,9 @@ STALL_TIMEOUT = 10.0  # [s] wall without sim time advancing: the run has failed
 LOOP_HUNG_S = 3 * STALL_TIMEOUT
 FINAL_WAIT = 0.5  # [s] wall: after the last tick, wait this long for its commands
 LOG_TAIL = 12
+# a child whose Zenoh declarations hung at start-up (it exits with transport.EXIT_ZENOH_HUNG)
+# is started again up to this many times before the run fails
+HUNG_RESTARTS = 2
 # --agents-per-process auto (opt-in; the default is one process per robot): one process per
 # robot up to AUTO_ONE_PER_ROBOT robots (k5 keeps its latency: co-hosted nodes run one after
 # the other), and for bigger teams AUTO_PROCESSES_PER_CORE agent processes per core, the robots

@@ -38,6 +38,7 @@ from cbfmix.swarm.config import (
     EXIT_PROCESS,
     EXIT_USAGE,
     FINAL_WAIT,
+    HUNG_RESTARTS,
     JOURNAL_LAG_S,
     LOOP_HUNG_S,
     LOOP_SLEEP,
@@ -60,6 +61,7 @@ from cbfmix.swarm.summary import (
     timing_summary,
     trust_summary,
 )
+from cbfmix.transport import EXIT_ZENOH_HUNG
 
 
 class SwarmError(Exception):
@@ -90,6 +92,8 @@ class Launcher(SwarmPlan):
         self.j_chunks: list[dict] = []
         self.human_left: dict | None = None  # the operator exited during the run
         self.alive_at_end: set[str] = set()
+        self.env: dict = {}  # the children's environment (run)
+        self.restarted: list[str] = []  # children started again at start-up (_restart)
         # start-up progress on a terminal (cbfmix.swarm.progress); nothing elsewhere
         self.progress = StatusLine(sys.stderr, progress_enabled(sys.stderr, self.quiet))
 
@@ -126,6 +130,9 @@ class Launcher(SwarmPlan):
             rc = c.poll()
             if rc is None:
                 continue
+            if startup and rc == EXIT_ZENOH_HUNG and c.restarts < HUNG_RESTARTS:
+                self._restart(c)
+                continue
             if c.kind == "operator" and not startup and self.wall0 is not None:
                 # a human leaving is not a failure: the agents decay the human input to zero
                 # and the team holds formation; it is reported in the summary
@@ -150,6 +157,27 @@ class Launcher(SwarmPlan):
                 print(f"    {ln}", file=sys.stderr)
             sys.stderr.flush()
             return
+
+    def _restart(self, c: Child) -> None:
+        """Start again a child whose Zenoh declarations hung at start-up (it said so and exited
+        with EXIT_ZENOH_HUNG before publishing anything; cbfmix.transport.declaring)."""
+        c.restarts += 1
+        self.restarted.append(c.name)
+        self.progress.clear()
+        self.say(
+            f"{c.name} (pid {c.pid}): its Zenoh declarations hung at start-up (a known Zenoh"
+            f" deadlock); starting it again ({c.restarts} of at most {HUNG_RESTARTS})"
+        )
+        c.start(self.env, append=True)
+        self._write_pids()
+
+    def _abandon(self) -> None:
+        """The launcher's own declarations hung: stop what it started and remove the run's
+        secrets before it exits (cbfmix.transport.declaring calls this, then exits)."""
+        for c in self.children:
+            if c.proc is not None and c.poll() is None:
+                c.signal(signal.SIGKILL)
+        self._remove_secrets()
 
     def _start_router(self, env: dict) -> None:
         router = self.children[0]
@@ -228,7 +256,7 @@ class Launcher(SwarmPlan):
         from cbfmix.viz import RerunServer, WorldLogger
 
         t_launch = time.monotonic()
-        env = self._env()
+        env = self.env = self._env()
         builder = RowBuilder(self.scn)
         if self.sink.kind == "serve":
             self.server = RerunServer(log_file=self.log_dir / "rerun-server.log").start()
@@ -268,10 +296,11 @@ class Launcher(SwarmPlan):
                 ident = self.launcher_identity
                 security.apply(conf, ident, acl=security.load_policy(ident))
             with transport.open_session(conf) as session:
-                col.subscribe(session)
-                ctl = session.declare_publisher(
-                    self.keys.control(), congestion_control=zenoh.CongestionControl.BLOCK
-                )
+                with transport.declaring("cbfmix swarm", on_hang=self._abandon):
+                    col.subscribe(session)
+                    ctl = session.declare_publisher(
+                        self.keys.control(), congestion_control=zenoh.CongestionControl.BLOCK
+                    )
                 mocap = self.children[-1]
                 first = [c for c in self.children[1:] if c is not mocap]
                 for c in first:

@@ -298,12 +298,12 @@ class SwarmPlan:
         return kids
 
     def _env(self) -> dict:
-        from cbfmix.transport import use_single_worker_runtime
+        from cbfmix.transport import use_app_runtime
 
         env = dict(os.environ)
         env["PYTHONUNBUFFERED"] = "1"
         # Zenoh's runtimes on one worker thread per process (an explicit ZENOH_RUNTIME wins)
-        use_single_worker_runtime(env)
+        use_app_runtime(env)
         # one BLAS thread per process (unless the caller chose): every process here is
         # single-threaded numerics on tiny matrices, and N processes x cores BLAS threads only
         # compete for the same 2 cores

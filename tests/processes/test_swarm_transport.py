@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("zenoh")
 
 from cbfmix import swarm  # noqa: E402
-from cbfmix.transport import RUNTIME_ENV, SINGLE_WORKER  # noqa: E402
+from cbfmix.transport import APP_RUNTIME, RUNTIME_ENV  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -64,7 +64,7 @@ def test_insecure_default_links_agents_along_the_graph_and_to_sim_mocap_and_laun
     text = Path(conf).read_text()
     assert 'mode: "client"' in text and "lowlatency: true" in text
     env = la._env()
-    assert env[RUNTIME_ENV] == SINGLE_WORKER
+    assert env[RUNTIME_ENV] == APP_RUNTIME
 
 
 def test_peer_mode_keeps_the_gossip_mesh_and_an_explicit_runtime_wins(tmp_path, monkeypatch):
