@@ -11,20 +11,65 @@ the launcher both import it cheaply.
 from __future__ import annotations
 
 import os
+import random
 import signal
 import socket
 import subprocess
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 KILL_WAIT = 2.0  # [s] after SIGKILL, how long to wait for a child to be reaped
 
 
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that is free right now."""
+PORT_FLOOR = 20000  # free ports come from [PORT_FLOOR, the kernel's ephemeral range)
+EPHEMERAL_RANGE = Path("/proc/sys/net/ipv4/ip_local_port_range")
+_handed_out: set[int] = set()  # never the same port twice from one process
+
+
+def _ephemeral_low() -> int:
+    """The first port of the kernel's ephemeral range (Linux), else 0."""
+    try:
+        return int(EPHEMERAL_RANGE.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def _bindable(port: int) -> bool:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that is free right now, and likely to stay free until it is used.
+
+    Below the kernel's ephemeral range where one is known: a port the kernel hands out (bind to
+    port 0) can be taken, before its listener binds it, as the local port of any outgoing
+    connection on the machine, and a swarm's children make dozens of them while they start
+    (measured: an agent's pre-chosen port "already in use" in 1 of about 120 k5 starts next to
+    another swarm). Outgoing connections never take a port below that range; the port is
+    picked at random (two launchers rarely pick the same) and never twice by one process.
+    """
+    low = _ephemeral_low()
+    if low >= PORT_FLOOR + 1000:
+        pick = random.SystemRandom()
+        for _ in range(200):
+            port = pick.randrange(PORT_FLOOR, low)
+            if port not in _handed_out and _bindable(port):
+                _handed_out.add(port)
+                return port
+    for _ in range(200):  # the kernel's choice (no ephemeral range known, or none free below)
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = int(s.getsockname()[1])
+        if port not in _handed_out:
+            _handed_out.add(port)
+            return port
+    raise OSError("no free TCP port on 127.0.0.1")
 
 
 def signal_group(proc: subprocess.Popen | None, sig: int) -> None:

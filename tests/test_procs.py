@@ -11,6 +11,8 @@ import sys
 import threading
 import time
 
+import pytest
+
 from cbfmix.procs import free_port, signal_group, stop_groups
 from cbfmix.signals import on_signals, pid_alive
 
@@ -35,6 +37,56 @@ def test_a_free_port_can_be_bound_on_loopback():
     port = free_port()
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", port))
+
+
+def _ephemeral(tmp_path, text: str | None):
+    f = tmp_path / "ip_local_port_range"
+    if text is not None:
+        f.write_text(text)
+    return f
+
+
+@pytest.mark.parametrize(
+    "ephemeral", ["32768\t60999\n", "1024 65535", None], ids=["linux", "no-room", "unknown"]
+)
+def test_free_ports_are_distinct_and_below_the_ephemeral_range(tmp_path, monkeypatch, ephemeral):
+    """Ports an outgoing connection could take (the kernel's ephemeral range) are avoided where
+    the range leaves room below it; one process never gets the same port twice."""
+    from cbfmix import procs
+
+    monkeypatch.setattr(procs, "EPHEMERAL_RANGE", _ephemeral(tmp_path, ephemeral))
+    ports = [free_port() for _ in range(300)]
+    assert len(set(ports)) == len(ports)
+    if ephemeral == "32768\t60999\n":
+        assert all(procs.PORT_FLOOR <= p < 32768 for p in ports)
+    for port in ports[:20]:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            s.bind(("127.0.0.1", port))
+
+
+def test_a_port_in_use_is_never_handed_out(monkeypatch, tmp_path):
+    """With every port of the range [PORT_FLOOR, PORT_FLOOR + 1001) taken by listeners here,
+    the kernel's choice comes out: never a taken port."""
+    from cbfmix import procs
+
+    monkeypatch.setattr(procs, "PORT_FLOOR", 20000)
+    monkeypatch.setattr(procs, "EPHEMERAL_RANGE", _ephemeral(tmp_path, "21001 60999"))
+    held = []
+    try:
+        for port in range(20000, 21001):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            try:
+                s.bind(("127.0.0.1", port))
+                s.listen()
+                held.append(s)
+            except OSError:
+                s.close()
+        taken = {s.getsockname()[1] for s in held}
+        got = [free_port() for _ in range(5)]
+        assert not taken & set(got)
+    finally:
+        for s in held:
+            s.close()
 
 
 def test_stop_groups_terms_then_kills_the_ones_that_stay_and_reaps_all():
