@@ -39,8 +39,9 @@ RUNTIME_ENV = "ZENOH_RUNTIME"
 # thread. Not one worker: Zenoh 1.10 then deadlocks a declaration now and then (the caller holds
 # the routing lock while the low-latency link's send waits on the runtime, whose only worker is
 # blocked on that lock delivering a peer's declaration; gdb stacks in docs/protocol.md 3.6):
-# 3 hung start-ups in about 150 next to CPU load. Two workers cost no measurable latency
-# (k5, 20 s, 3 runs each: p50 at the agents 1.33-1.87 ms with one, 1.54-1.75 ms with two).
+# 3 hung k5 start-ups in about 140 next to CPU hogs, 0 in 200 with two workers, which cost no
+# measurable latency (k5, 20 s, 3 runs each: p50 at the agents 1.33-1.87 ms with one worker,
+# 1.54-1.75 ms with two).
 APP_RUNTIME = (
     "(app: (worker_threads: 2), acc: (handover: app), tx: (handover: app),"
     " rx: (handover: app), net: (handover: app))"
