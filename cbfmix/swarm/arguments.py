@@ -84,13 +84,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--agents-per-process",
         type=_agents_per_process,
-        default=1,
+        default="auto",
         metavar="M|auto",
         help="robots whose agents share one process (one Zenoh session and loop; each robot"
-        " keeps its own agent node, keys and fail-safe); 1 (the default) is one process per"
-        " robot, as on the robots of a lab; auto: 1 up to 8 robots, else two agent processes"
-        " per core (README, 'Swarm scale': faster on big teams, and the command-latency limit"
-        " it runs into)",
+        " keeps its own agent node, keys and fail-safe); auto (the default): one process per"
+        " robot up to 8 robots, as on the robots of a lab, else two agent processes per core"
+        " (README, 'Swarm scale': the 21-robot tree at 50 Hz instead of 27); 1: one process"
+        " per robot whatever the team",
     )
     p.add_argument(
         "--startup-timeout",

@@ -26,7 +26,7 @@ LOG_TAIL = 12
 # a child whose Zenoh declarations hung at start-up (it exits with transport.EXIT_ZENOH_HUNG)
 # is started again up to this many times before the run fails
 HUNG_RESTARTS = 2
-# --agents-per-process auto (opt-in; the default is one process per robot): one process per
+# --agents-per-process auto (the default): one process per
 # robot up to AUTO_ONE_PER_ROBOT robots (k5 keeps its latency: co-hosted nodes run one after
 # the other), and for bigger teams AUTO_PROCESSES_PER_CORE agent processes per core, the robots
 # in consecutive blocks. Each process costs a Zenoh session, an interpreter and its wake-ups;

@@ -91,7 +91,7 @@ class SwarmPlan:
             self.zenoh_mode = "neighbours"
         self.zenoh_file = self._zenoh_config()
         # the agent processes: blocks (first, last) of robots, one process each
-        self.hosts = agent_blocks(self.scn.n, getattr(args, "agents_per_process", 1))
+        self.hosts = agent_blocks(self.scn.n, getattr(args, "agents_per_process", "auto"))
         self.host_of = {i: h for h, (a, b) in enumerate(self.hosts) for i in range(a, b + 1)}
         self.agent_ports: dict[int, int] = {}  # neighbours mode: agent id -> its process's port
         self.hub_ports: dict[str, int] = {}  # neighbours mode: sim, mocap -> listen port

@@ -622,24 +622,31 @@ def test_a_swarm_that_cannot_keep_up_degrades_but_never_violates(tmp_path, scrat
 TREE21 = ROOT / "config" / "scenarios" / "s13b_k21_tree.yaml"
 
 
-def test_the_21_robot_tree_cannot_keep_up_on_two_cores_and_never_violates(tmp_path, scratch_env):
-    """21 agent processes next to the simulator, mocap bridge, operator, router and launcher
-    on 2 cores: the agents run at a fraction of 50 Hz, commands
-    go missing and partners' messages come late while the tree is pulled in (CM rows from
-    h = -193) and the human drags its lower arm (from t = 5 s). It degrades, reported
-    (STALLED, exit 4), and violates no counted row: before the shortfall price of the
-    pipelined budget rows was 1 / |h|, robots in the line gave up counted rows to pull
-    uncounted ones in (12 to 66 violating ticks per 20 s run, cm:4-5 down to -0.61)."""
+@pytest.mark.parametrize("hosting", [None, "1"])
+def test_the_21_robot_tree_degrades_but_never_violates(tmp_path, scratch_env, hosting):
+    """The default (robots packed into two agent processes per core) and one agent process per
+    robot, next to the simulator, mocap bridge, operator, router and launcher on 2 cores,
+    while the tree is pulled in (CM rows from h = -193) and the human drags its lower arm (from
+    t = 5 s). One process per robot runs at a fraction of 50 Hz; packed, a block's last robot
+    gets its commands late under load. Either may degrade, reported (STALLED, exit 4), and
+    violates no counted row: before the shortfall price of the pipelined budget rows was
+    1 / |h|, robots in the line gave up counted rows to pull uncounted ones in (12 to 66
+    violating ticks per 20 s run, cm:4-5 down to -0.61); before a robot with no certifiable
+    command relaxed its cut shares, the packed tree broke cm rows next to CPU hogs."""
     rec = tmp_path / "rec"
+    extra = () if hosting is None else ("--agents-per-process", hosting)
     la = Launch(tmp_path, str(TREE21), "--method", "admm", "--duration", "10", "--record", str(rec),
-                env=scratch_env)  # fmt: skip
+                *extra, env=scratch_env)  # fmt: skip
     try:
-        rc = la.wait(timeout=420.0)  # 10 s of sim time ran at a quarter of real time here
+        rc = la.wait(timeout=420.0)  # one per robot: 10 s of sim time ran at a quarter speed
     finally:
         la.kill_all()
     s = json.loads((rec / "summary.json").read_text())
     assert s["violations"] == 0, violation_report(s)
     assert s["schedule"] == "pipelined" and s["steps"] == 500
+    assert len(s["processes"]["agent"]) == (21 if hosting == "1" else len(s["agent_processes"]))
+    if hosting is None:
+        assert len(s["agent_processes"]) < 21, "packed by default"
     assert rc in (0, 4), la.stderr()[-2000:]  # SAFE, or STALLED if it could not keep up
     assert survivors(la) == []
 

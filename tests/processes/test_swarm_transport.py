@@ -220,7 +220,8 @@ def test_the_swarm_takes_agents_per_process_as_a_count_or_auto():
     p = argparse.ArgumentParser()
     swarm.add_arguments(p)
     k5 = str(ROOT / "config" / "scenarios" / "k5_huil.yaml")
-    assert p.parse_args([k5]).agents_per_process == 1, "one process per robot by default"
+    assert p.parse_args([k5]).agents_per_process == "auto", "packed big teams by default"
+    assert p.parse_args([k5, "--agents-per-process", "1"]).agents_per_process == 1
     assert p.parse_args([k5, "--agents-per-process", "auto"]).agents_per_process == "auto"
     assert p.parse_args([k5, "--agents-per-process", "3"]).agents_per_process == 3
     for bad in ("0", "-1", "many", "1.5"):
