@@ -273,8 +273,7 @@ class ZenohAgent:
 
     @property
     def name(self) -> str:
-        ids = [n.rid for n in self.nodes]
-        return f"cbfmix agent {ids[0]}" if len(ids) == 1 else f"cbfmix agents {ids[0]}-{ids[-1]}"
+        return f"cbfmix {_who([n.rid for n in self.nodes])}"
 
     # ------------------------------------------------------------------ forwarding (tiny)
 
@@ -457,6 +456,11 @@ class ZenohAgent:
                 traceback.print_exc()
 
 
+def _who(ids: list[int]) -> str:
+    """``agent 3`` or ``agents 1-6``: the process's robots, for its messages."""
+    return f"agent {ids[0]}" if len(ids) == 1 else f"agents {ids[0]}-{ids[-1]}"
+
+
 def _say_what_it_waits_for(agent: ZenohAgent, config) -> None:
     """One line at start-up: where it connects and what it waits for (an agent is silent
     until its first tick, which may be long when the router or the mocap bridge is not up)."""
@@ -472,7 +476,7 @@ def _say_what_it_waits_for(agent: ZenohAgent, config) -> None:
     first = "frames" if node.pipelined else "clock and pose"
     where = ", ".join(map(str, eps)) or "no endpoint (listening only)"
     ids = [n.rid for n in agent.nodes]
-    who = f"agent {ids[0]}" if len(ids) == 1 else f"agents {ids[0]}-{ids[-1]}"
+    who = _who(ids)
     robots = f"robot {ids[0]} stays" if len(ids) == 1 else f"robots {ids[0]}-{ids[-1]} stay"
     print(
         f"cbfmix {who}: connecting to {where}; waiting for the mocap bridge's"
@@ -511,7 +515,7 @@ def _inline(fn):
 def run(args: argparse.Namespace) -> int:
     nodes = build_nodes(args)
     ids = robot_ids(args)
-    name = f"cbfmix agent {ids[0]}" if len(ids) == 1 else f"cbfmix agents {ids[0]}-{ids[-1]}"
+    name = f"cbfmix {_who(ids)}"
     from cbfmix import viz
 
     try:

@@ -10,7 +10,7 @@ off everywhere, and the operator is a client of the router (which routes client 
 not peer to peer);
 ``client`` puts every process behind the router, ``peer`` meshes everything through gossip
 (clients get a generated JSON5 config: the processes have no mode flag). Every child gets
-the single-worker Zenoh runtime (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`).
+the Zenoh runtime of ``transport.APP_RUNTIME`` (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`).
 A run is secured by default (:mod:`cbfmix.security`, docs/security.md): a fresh CA and one
 identity per process in a private temporary directory (outside the logs and the record,
 removed at the end), every link mutual TLS, every process and the router enforcing the run's

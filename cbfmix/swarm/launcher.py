@@ -163,7 +163,6 @@ class Launcher(SwarmPlan):
         with EXIT_ZENOH_HUNG before publishing anything; cbfmix.transport.declaring)."""
         c.restarts += 1
         self.restarted.append(c.name)
-        self.progress.clear()
         self.say(
             f"{c.name} (pid {c.pid}): its Zenoh declarations hung at start-up (a known Zenoh"
             f" deadlock); starting it again ({c.restarts} of at most {HUNG_RESTARTS})"

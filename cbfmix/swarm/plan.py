@@ -10,7 +10,7 @@ every agent, the launcher is a peer they all link to, gossip is off everywhere, 
 operator is a client of the router (which routes client to peer, not peer to peer);
 ``client`` puts every process behind the router, ``peer`` meshes everything through gossip
 (clients get a generated JSON5 config: :func:`cbfmix.swarm.config.write_client_config`).
-Every child gets the single-worker Zenoh runtime (``ZENOH_RUNTIME``, :mod:`cbfmix.transport`),
+Every child gets the Zenoh runtime ``transport.APP_RUNTIME`` (``ZENOH_RUNTIME``),
 ``--parent-pid`` (the launcher's pid) and ``--security DIR`` or ``--insecure``. Nothing here
 starts a process; :class:`cbfmix.swarm.launcher.Launcher` runs the plan.
 """
@@ -302,7 +302,7 @@ class SwarmPlan:
 
         env = dict(os.environ)
         env["PYTHONUNBUFFERED"] = "1"
-        # Zenoh's runtimes on one worker thread per process (an explicit ZENOH_RUNTIME wins)
+        # Zenoh's runtimes: transport.APP_RUNTIME in every process (an explicit one wins)
         use_app_runtime(env)
         # one BLAS thread per process (unless the caller chose): every process here is
         # single-threaded numerics on tiny matrices, and N processes x cores BLAS threads only
