@@ -644,9 +644,13 @@ def test_the_21_robot_tree_degrades_but_never_violates(tmp_path, scratch_env, ho
     s = json.loads((rec / "summary.json").read_text())
     assert s["violations"] == 0, violation_report(s)
     assert s["schedule"] == "pipelined" and s["steps"] == 500
-    assert len(s["processes"]["agent"]) == (21 if hosting == "1" else len(s["agent_processes"]))
-    if hosting is None:
-        assert len(s["agent_processes"]) < 21, "packed by default"
+    from cbfmix.swarm.plan import agent_blocks
+
+    want = agent_blocks(21, 1 if hosting == "1" else "auto")  # auto: 2 processes per core
+    assert [tuple(b) for b in s["agent_processes"]] == want
+    assert len(s["processes"]["agent"]) == len(want)
+    if hosting is None and (os.cpu_count() or 1) <= 4:
+        assert len(want) < 21, "packed by default on a small machine"
     assert rc in (0, 4), la.stderr()[-2000:]  # SAFE, or STALLED if it could not keep up
     assert survivors(la) == []
 
