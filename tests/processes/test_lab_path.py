@@ -194,20 +194,34 @@ def test_fake_qtm_to_agents_to_driver_end_to_end(lab, tmp_path):
             return [b for b in twists.of(f"nexus{i}/cmd_vel") if b != ros2.zero_twist()]
 
         twists.wait(lambda: all(moving(i) for i in (1, 2, 3)), "non-zero twists", 3 * TIMEOUT)
+
         # every non-zero Twist is an agent's world command rotated by -yaw of its QTM body
+        def commanded(i, world):
+            return any(
+                abs(world[0] - m["vx"]) < 1e-6
+                and abs(world[1] - m["vy"]) < 1e-6
+                and world[2] == round(m["wz"], 9)
+                for m in seen.of(K.cmd(i))
+            )
+
         for i, name in enumerate(names, start=1):
-            cmds = {(round(m["vx"], 9), round(m["vy"], 9), round(m["wz"], 9))
-                    for m in seen.of(K.cmd(i))}  # fmt: skip
             yaw = start[name][2]
+            worlds = []
             for b in moving(i)[:20]:
                 lx, ly, lz, ax, ay, az = read_twist(b)
                 assert lz == ax == ay == 0.0
                 c, s = math.cos(yaw), math.sin(yaw)
-                world = (round(c * lx - s * ly, 9), round(s * lx + c * ly, 9), round(az, 9))
-                assert any(
-                    abs(world[0] - v[0]) < 1e-6 and abs(world[1] - v[1]) < 1e-6 and world[2] == v[2]
-                    for v in cmds
-                ), (i, world)
+                worlds.append((c * lx - s * ly, s * lx + c * ly, round(az, 9)))
+            # the test's command recorder runs on its own callback thread: a command may land
+            # there after the Twist made of it (measured once in CI); give it time, then check
+            try:
+                seen.wait(
+                    lambda i=i, ws=worlds: all(commanded(i, w) for w in ws), TIMEOUT, "commands"
+                )
+            except AssertionError:
+                pass
+            for w in worlds:
+                assert commanded(i, w), (i, w)
         # robot 2 (pulled up by the formation) moves along +y in the world: forward in its body
         lx, ly = read_twist(moving(2)[-1])[:2]
         assert lx > 0.05 and abs(ly) < lx
