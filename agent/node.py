@@ -976,10 +976,12 @@ class AgentNode:
         obs = self.obs
         if obs is None:
             return {}
-        try:
-            rows = local_rows(self.view, obs)
-        except Exception:  # noqa: BLE001
-            return {}
+        rows = getattr(self.solver, "rows", None)
+        if getattr(self.solver, "obs", None) is not obs or rows is None:
+            try:  # the solver's rows at this observation, else computed again
+                rows = local_rows(self.view, obs)
+            except Exception:  # noqa: BLE001
+                return {}
         out: dict[str, float] = {}
         r = self.rid
         for e in rows.edge:

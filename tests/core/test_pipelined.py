@@ -254,3 +254,33 @@ def test_the_tree_pulled_in_under_lossy_links_keeps_its_counted_rows(method, dro
     )  # fmt: skip
     assert rec.verdict().violations == 0
     assert (rec.status == Status.UNCERTIFIED).sum() > 0, "the test no longer boxes anyone in"
+
+
+def test_an_empty_certified_polygon_is_empty_for_piqp_and_the_enumeration_too(monkeypatch):
+    """With a speed box the certified QP's feasibility is decided by the exact polygon alone
+    (PipelinedEdge._exact): on the sets it found empty in a seeded run of S8 (a robot pushed
+    by the extra agent: many capped QPs infeasible) PIQP at its tolerance and the 2-D
+    enumeration, which the chain used to ask next, find no point either."""
+    from cbfmix.core.distributed.edge import exact_2d
+    from cbfmix.core.distributed.localqp import LocalQP
+    from cbfmix.core.distributed.pipelined import PipelinedEdge
+
+    empty = []
+    exact = PipelinedEdge._exact
+
+    def spy(self, q, rows, fams):
+        got = exact(self, q, rows, fams)
+        if got[0] is None:
+            empty.append((np.array(q), list(rows), list(fams), self.vmax))
+        return got
+
+    monkeypatch.setattr(PipelinedEdge, "_exact", spy)
+    scn = load_scenario(f"{SCENARIOS}/s8_sml_k5_extra.yaml")
+    simulate(scn, method="admm", duration=3.0, seed=2, progress=False)
+    assert len(empty) > 50  # the run exercises the path
+    for q, rows, fams, vmax in empty:
+        G = np.array([r[:2] for r in rows], dtype=float)
+        b = np.array([r[2] for r in rows], dtype=float)
+        assert exact_2d(q, G, b, vmax) is None
+        sol = LocalQP(vmax).solve(q, G, b, np.array(fams), duals=True)  # PIQP itself
+        assert sol.status != Status.OK

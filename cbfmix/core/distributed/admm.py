@@ -219,10 +219,7 @@ class AdmmSolver(EdgeSolver):
         self._slabs: dict[int, tuple | None] = {}
         self._generic: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for j, rows in self.edges.items():
-            vecs = [
-                (float(r.g_self[0]), float(r.g_self[1]), float(r.g_other[0]), float(r.g_other[1]))
-                for r in rows
-            ]
+            vecs = [(*r.gs, *r.go) for r in rows]
             a0 = vecs[0]
             nrm = math.sqrt(sum(x * x for x in a0))
             slab: tuple | None = None

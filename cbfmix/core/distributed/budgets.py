@@ -26,7 +26,7 @@ INF = float("inf")
 PINNED = 1e9  # a stiffness this large (or inf) means the robot cannot move that way
 
 
-def contribution_bound(g: np.ndarray, max_speed: float | None) -> float:
+def contribution_bound(g, max_speed: float | None) -> float:
     """Largest |g . u| over the speed box (inf without one)."""
     if max_speed is None:
         return float("inf")
@@ -35,19 +35,23 @@ def contribution_bound(g: np.ndarray, max_speed: float | None) -> float:
 
 def split(
     b: float,
-    g_own: np.ndarray,
-    g_other: np.ndarray,
-    w_own: np.ndarray,
-    w_other: np.ndarray,
+    g_own,
+    g_other,
+    w_own,
+    w_other,
     max_speed: float | None,
     clamp: bool = False,
 ) -> tuple[float, float]:
     """(c_own, c_other) with c_own + c_other == b, computed by the edge's owner.
 
+    Gradients and proposals are 2-vectors (float pairs or arrays), in plain-float arithmetic
+    in a fixed order, so both endpoints get the same bits from the same data.
     ``clamp``: with ``b >= 0`` both budgets in [0, b], so standing still meets them (neither
     robot is asked to make room for the other)."""
-    sigma = float(g_own @ w_own + g_other @ w_other + b)
-    c_own = float(-(g_own @ w_own) + 0.5 * sigma)
+    d_own = float(g_own[0]) * float(w_own[0]) + float(g_own[1]) * float(w_own[1])
+    d_other = float(g_other[0]) * float(w_other[0]) + float(g_other[1]) * float(w_other[1])
+    sigma = d_own + d_other + b
+    c_own = -d_own + 0.5 * sigma
     b_own = contribution_bound(g_own, max_speed)
     b_other = contribution_bound(g_other, max_speed)
     lo, hi = b - b_other, b_own
@@ -57,7 +61,7 @@ def split(
     c_own = min(max(c_own, lo), hi) if lo <= hi else hi
     if clamp and b >= 0.0:
         c_own = min(max(c_own, 0.0), b)
-    return c_own, b - c_own
+    return float(c_own), float(b - c_own)
 
 
 def standstill(rows, cs: list[float]) -> list[float]:
@@ -83,15 +87,12 @@ def missing_budget(b: float, g_owner: np.ndarray, max_speed: float | None) -> fl
     return b - contribution_bound(g_owner, max_speed)
 
 
-def repair(
-    rows: list[tuple[float, np.ndarray, np.ndarray]],
-    w_own: np.ndarray,
-    w_other: np.ndarray,
-    stiff: tuple[list[float], list[float]] | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+def repair(rows: list[tuple], w_own, w_other, stiff: tuple[list[float], list[float]] | None = None):
     """Move a proposal that violates a row of its edge onto that row.
 
-    ``rows`` are the edge's rows as ``(b, g_own, g_other)`` (CM and OA: parallel, opposite).
+    ``rows`` are the edge's rows as ``(b, g_own, g_other)`` (CM and OA: parallel, opposite),
+    gradients and proposals 2-vectors; a moved proposal comes back as a float pair, one that
+    needs no repair as it was given.
     The deficit of the most violated row goes to the endpoint(s) whose proposal takes more
     than half of that row's ``b``, in proportion to the excess, by moving along the row's
     gradient: an endpoint within its half keeps its proposal (halving the deficit would ask a
@@ -106,12 +107,18 @@ def repair(
     robot takes most. (A pinned robot is also one hemmed in, so this keeps the reason for the
     rule above.) If both are pinned, the rule above decides.
     """
-    sig = [float(go @ w_own + gt @ w_other + b) for b, go, gt in rows]
-    k = int(np.argmin(sig)) if sig else 0
+    wo0, wo1 = float(w_own[0]), float(w_own[1])
+    wt0, wt1 = float(w_other[0]), float(w_other[1])
+    sig = [
+        float(go[0]) * wo0 + float(go[1]) * wo1 + (float(gt[0]) * wt0 + float(gt[1]) * wt1) + b
+        for b, go, gt in rows
+    ]
+    k = min(range(len(sig)), key=sig.__getitem__) if sig else 0  # the first smallest
     if not sig or sig[k] >= 0.0:
         return w_own, w_other
     b, go, gt = rows[k]
-    d_own, d_other = float(go @ w_own), float(gt @ w_other)
+    go0, go1, gt0, gt1 = float(go[0]), float(go[1]), float(gt[0]), float(gt[1])
+    d_own, d_other = go0 * wo0 + go1 * wo1, gt0 * wt0 + gt1 * wt1
     e_own = max(0.0, -d_own - 0.5 * b)
     e_other = max(0.0, -d_other - 0.5 * b)
     tot = e_own + e_other
@@ -121,12 +128,16 @@ def repair(
         wo, wt = (1.0 / (x * x) if 0.0 < x < PINNED else 0.0 for x in (stiff[0][k], stiff[1][k]))
         if wo + wt > 0.0:
             share_own = deficit * wo / (wo + wt)
-    n_own, n_other = float(go @ go), float(gt @ gt)
+    n_own, n_other = go0 * go0 + go1 * go1, gt0 * gt0 + gt1 * gt1
     if n_own <= 0.0 or n_other <= 0.0:  # a degenerate row: whoever can move takes it all
         share_own = deficit if n_own > 0.0 else 0.0
-    w_own = w_own + (share_own / n_own) * go if n_own > 0.0 else w_own
+    if n_own > 0.0:
+        s = share_own / n_own
+        w_own = (wo0 + s * go0, wo1 + s * go1)
     rest = deficit - share_own
-    w_other = w_other + (rest / n_other) * gt if n_other > 0.0 and rest else w_other
+    if n_other > 0.0 and rest:
+        s = rest / n_other
+        w_other = (wt0 + s * gt0, wt1 + s * gt1)
     return w_own, w_other
 
 

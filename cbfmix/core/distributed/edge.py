@@ -301,6 +301,7 @@ class EdgeSolver:
         self.r = 0
         self.iters = 0
         self.obs: Observation | None = None
+        self.rows: LocalRows | None = None  # the rows at obs (set by _start)
         self.edges: dict[int, list[EdgeRow]] = {}
         self._owned: list[int] = []
         self._others: list[int] = []
@@ -343,6 +344,7 @@ class EdgeSolver:
         self.u_nom, self.u_ref = reference(self.view, obs)
         self.ur = (float(self.u_ref[0]), float(self.u_ref[1]))
         rows = local_rows(self.view, obs)
+        self.rows = rows  # every row at this observation (the agent's telemetry names them)
         self.edges = self._active_edges(rows)
         self._owned = [j for j in self.edges if self.view.owns(j)]
         self._others = [j for j in self.edges if not self.view.owns(j)]
@@ -362,9 +364,9 @@ class EdgeSolver:
         out: dict[int, list[EdgeRow]] = {}
         for r in sorted(rows.edge, key=lambda e: (e.partner, e.family)):
             if self.vmax is not None:
-                bound = budgets.contribution_bound(
-                    r.g_self, self.vmax
-                ) + budgets.contribution_bound(r.g_other, self.vmax)
+                bound = budgets.contribution_bound(r.gs, self.vmax) + budgets.contribution_bound(
+                    r.go, self.vmax
+                )
                 if r.b >= bound:
                     continue
             out.setdefault(r.partner, []).append(r)
@@ -495,11 +497,8 @@ class EdgeSolver:
         (``stiff``: the endpoints' per-row stiffness for the repair, owner's first; ``clamp``:
         budgets in [0, b], see :meth:`_unsettled`)."""
         own = self.view.owns(j)
-        po, pt = np.array(p[:2]), np.array(p[2:])
-        rows = [
-            (r.b, *((r.g_self, r.g_other) if own else (r.g_other, r.g_self))) for r in self.edges[j]
-        ]
-        po, pt = budgets.repair(rows, po, pt, stiff)
+        rows = [(r.b, *((r.gs, r.go) if own else (r.go, r.gs))) for r in self.edges[j]]
+        po, pt = budgets.repair(rows, p[:2], p[2:], stiff)
         return [budgets.split(b, go, gt, po, pt, self.vmax, clamp=clamp) for b, go, gt in rows]
 
     # ------------------------------------------------------------------ stiffness
@@ -544,10 +543,7 @@ class EdgeSolver:
         """Per row of edge j: how far this robot must move per unit of the row, its other
         binding rows held (:func:`budgets.stiffness`; capped at STIFF_CAP to stay finite)."""
         act = [(ax, ay) for e, ax, ay in self._active_normals() if e != j]
-        return [
-            min(budgets.stiffness((float(r.g_self[0]), float(r.g_self[1])), act), STIFF_CAP)
-            for r in self.edges[j]
-        ]
+        return [min(budgets.stiffness(r.gs, act), STIFF_CAP) for r in self.edges[j]]
 
     def _fresh_split(self, j: int) -> list[float] | None:
         """Owner, in closing: the partner's shares around both endpoints' *final* iterates

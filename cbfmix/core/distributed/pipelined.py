@@ -89,7 +89,7 @@ import math
 
 import numpy as np
 
-from cbfmix.core.distributed import budgets
+from cbfmix.core.distributed import budgets, planar
 from cbfmix.core.distributed.admm import AdmmSolver
 from cbfmix.core.distributed.edge import (
     FEASIBILITY_TOL,
@@ -108,6 +108,11 @@ HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
 LEAST_TRUST_PRICE = 1e4  # per unit of a share used beyond b_alone (per unit |g|): above tracking
+
+
+def _uncertified(status: int) -> int:
+    """A local solver's status as the certified command's: RELAXED is UNCERTIFIED."""
+    return int(Status.UNCERTIFIED) if status == Status.RELAXED else int(status)
 
 
 def _stiff_pair(v: object) -> tuple[list[float], list[float]] | None:
@@ -277,13 +282,10 @@ class PipelinedEdge:
             if ue is None:
                 continue
             for r in rows:
-                gs, go = r.g_self, r.g_other
+                gs, go = r.gs, r.go
                 if gs[0] * ux + gs[1] * uy + go[0] * ue[0] + go[1] * ue[1] + r.b <= STIFF_TOL:
-                    act.append((float(gs[0]), float(gs[1])))
-        return [
-            min(budgets.stiffness((float(r.g_self[0]), float(r.g_self[1])), act), STIFF_CAP)
-            for r in self.edges[j]
-        ]
+                    act.append(gs)
+        return [min(budgets.stiffness(r.gs, act), STIFF_CAP) for r in self.edges[j]]
 
     # ------------------------------------------------------------------ certification
 
@@ -323,13 +325,11 @@ class PipelinedEdge:
         (S6: 225 violating ticks, from budgets a robot's edges could not meet together),
         around the owner's edge copies w_e (S13b: 182 violating ticks instead of 23)."""
         own = self.view.owns(j)
-        rows = [
-            (r.b, *((r.g_self, r.g_other) if own else (r.g_other, r.g_self))) for r in self.edges[j]
-        ]
+        rows = [(r.b, *((r.gs, r.go) if own else (r.go, r.gs))) for r in self.edges[j]]
         p, stiff = p
         if stiff is not None and not (len(stiff[0]) == len(stiff[1]) == len(rows)):
             stiff = None  # the edge's rows changed since the proposal (both ends see it alike)
-        po, pt = budgets.repair(rows, np.array(p[:2]), np.array(p[2:]), stiff)
+        po, pt = budgets.repair(rows, p[:2], p[2:], stiff)
         return [budgets.split(b, go, gt, po, pt, self.vmax) for b, go, gt in rows]
 
     def _absorb_shortfalls(self, cs: dict[int, list[float]], k: int) -> None:
@@ -379,7 +379,7 @@ class PipelinedEdge:
         )
         if capped != cs:
             first = self._certified_qp(capped, relax=False)
-            if first[1] == Status.OK:
+            if first is not None:
                 return first
             if self._standing_is_safe():
                 self._stopped = True
@@ -388,14 +388,14 @@ class PipelinedEdge:
             if least is not None:
                 self._trusting = True
                 return least, int(Status.OK), 0.0
-            u, st, slack = self._certified_qp(cs, relax=False)
-            if st == Status.OK:  # the split's shares: certified if every partner is on time
+            split = self._certified_qp(cs, relax=False)
+            if split is not None:  # the split's shares: certified if every partner is on time
                 self._trusting = True
-                return u, st, slack
+                return split
             # uncertifiable: the relaxation of the cut shares, which counts on no partner
             # (relaxing the split's shares chased partners whose commands did not land: the
             # tree at 39 ms broke cm:20-21 in 22 ticks; 0 since, benchmarks/bench_latency.py)
-            return self._certified_qp(capped, failed=first)
+            return self._certified_qp(capped, empty=True)
         return self._certified_qp(cs)
 
     def _least_trust(
@@ -410,8 +410,8 @@ class PipelinedEdge:
         soft: list[tuple[float, float, float]] = []
         for j, rows in self.edges.items():
             for r, c, cap in zip(rows, cs[j], capped[j], strict=True):
-                g = (float(r.g_self[0]), float(r.g_self[1]))
-                if c >= budgets.contribution_bound(r.g_self, self.vmax):
+                g = r.gs
+                if c >= budgets.contribution_bound(r.gs, self.vmax):
                     continue  # vacuous in the box, cut or not
                 hard.append((*g, float(c)))
                 if cap < c:
@@ -454,43 +454,32 @@ class PipelinedEdge:
             for r, c in zip(rows, self._as_split[j], strict=True)
         )
 
-    def _certified_qp(
-        self,
-        cs: dict[int, list[float]],
-        relax: bool = True,
-        failed: tuple[np.ndarray, int, float] | None = None,
-    ) -> tuple[np.ndarray, int, float]:
+    def _certified_qp(self, cs: dict[int, list[float]], relax: bool = True, empty: bool = False):
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
-        the budget rows (as the lockstep closing's certified QP). Budget rows that hold for
-        every command in the box are left out (exact). Infeasible: the L1-priced relaxation of
-        the budget rows, individual rows kept where they can be (UNCERTIFIED). ``failed``: what
-        an earlier call with ``relax=False`` returned for these shares (not OK), so the QP is
-        not solved again."""
-        rows = list(self._ind)
-        fams = list(self.f_ind)
-        hs: list[float] = []  # the budget rows' barrier values (their relaxation's price)
-        for j, edge_rows in self.edges.items():
-            for r, c in zip(edge_rows, cs[j], strict=True):
-                if c >= budgets.contribution_bound(r.g_self, self.vmax):
-                    continue  # vacuous in the box
-                rows.append((float(r.g_self[0]), float(r.g_self[1]), float(c)))
-                fams.append(int(r.family))
-                hs.append(float(r.h))
+        the budget rows (as the lockstep closing's certified QP), as ``(u, status, slack)``.
+        Budget rows that hold for every command in the box are left out (exact).
+
+        With a speed box the set is a polygon and :func:`planar.project` decides, exactly (a
+        polygon thinner than round-off counts as empty). The chain used to ask PIQP and the
+        2-D enumeration next; they never found a point in a polygon it found empty
+        (``tests/core/test_pipelined.py``), and asking them was about a quarter of an agent's
+        time on the 21-robot tree. Empty (or ``empty``, already known): None with
+        ``relax=False``, else the L1-priced relaxation of the budget rows, individual rows kept
+        where they can be (UNCERTIFIED), and only if that fails the family-priced relaxation
+        of every row."""
+        rows, fams, hs = self._budget_rows(cs)
         n_ind = len(self._ind)
         q = np.array(self.ur)
-        if failed is None and len(rows) <= SMALL:
-            x = project_small(q[0], q[1], rows, self.vmax)
+        failed = None
+        if not empty:
+            x, failed = self._exact(q, rows, fams)
             if x is not None:
-                return np.array(x), int(Status.OK), 0.0
+                return x
+            if not relax:
+                return None
         G = np.array([r[:2] for r in rows], dtype=float).reshape(-1, 2)
         b = np.array([r[2] for r in rows], dtype=float)
-        if failed is None:
-            u, st = self._solve(q, G, b, np.array(fams, dtype=int), self.w)
-            if st == Status.OK:
-                return np.asarray(u, dtype=float), int(Status.OK), self.max_slack
-            st = int(Status.UNCERTIFIED) if st == Status.RELAXED else int(st)
-            failed = (np.asarray(u, dtype=float), st, self.max_slack)
-        if relax and np.isfinite(q).all() and len(b) > n_ind:
+        if np.isfinite(q).all() and len(b) > n_ind:
             # a shortfall of d on a row lowers its h by about d dt (K5 HuIL starts with cm:2-3
             # exactly at h = 0 and the hub's first certified QP infeasible): priced by 1 / |h|
             # (edge.handover_price)
@@ -498,7 +487,45 @@ class PipelinedEdge:
             if x is not None and self._individual_ok(x):
                 slack = float(np.max(np.maximum(0.0, -(G @ x + b)), initial=0.0))
                 return x, int(Status.UNCERTIFIED), slack
+        if failed is None:
+            u, st = self._solve(q, G, b, np.array(fams, dtype=int), self.w)
+            failed = (np.asarray(u, dtype=float), _uncertified(st), self.max_slack)
         return failed
+
+    def _budget_rows(self, cs: dict[int, list[float]]):
+        """The certified QP's rows ``(g_x, g_y, c)``: the individual rows, then the budget row of
+        every edge row its share does not make vacuous in the box; their families; the budget
+        rows' barrier values (their relaxation's price)."""
+        rows = list(self._ind)
+        fams = list(self.f_ind)
+        hs: list[float] = []
+        vmax = self.vmax
+        for j, edge_rows in self.edges.items():
+            for r, c in zip(edge_rows, cs[j], strict=True):
+                gx, gy = r.gs
+                if vmax is not None and c >= vmax * (abs(gx) + abs(gy)):
+                    continue  # vacuous in the box (budgets.contribution_bound)
+                rows.append((gx, gy, float(c)))
+                fams.append(int(r.family))
+                hs.append(float(r.h))
+        return rows, fams, hs
+
+    def _exact(self, q: np.ndarray, rows: list, fams: list):
+        """``((u, OK, slack), None)`` when the certified set is not empty, else ``(None,
+        failed)``, where ``failed`` is the relaxed answer when it was computed on the way
+        (without a speed box: PIQP decides), or None."""
+        if self.vmax is not None:
+            x = planar.project(float(q[0]), float(q[1]), rows, float(self.vmax))
+            return ((np.array(x), int(Status.OK), 0.0), None) if x is not None else (None, None)
+        if len(rows) <= SMALL:
+            x = project_small(q[0], q[1], rows, self.vmax)
+            if x is not None:
+                return (np.array(x), int(Status.OK), 0.0), None
+        G = np.array([r[:2] for r in rows], dtype=float).reshape(-1, 2)
+        b = np.array([r[2] for r in rows], dtype=float)
+        u, st = self._solve(q, G, b, np.array(fams, dtype=int), self.w)
+        found = (np.asarray(u, dtype=float), _uncertified(st), self.max_slack)
+        return (found, None) if st == Status.OK else (None, found)
 
     # ------------------------------------------------------------------ outbox
 

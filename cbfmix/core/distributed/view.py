@@ -175,6 +175,13 @@ class EdgeRow:
     # the most either endpoint alone may use of the row: a larger share is not safe when the
     # partner stands still (row_constant_alone)
     b_alone: float = math.inf
+    # g_self and g_other as float pairs (the budget split's plain-float arithmetic)
+    gs: tuple[float, float] = field(init=False, repr=False, compare=False)
+    go: tuple[float, float] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self.gs = (float(self.g_self[0]), float(self.g_self[1]))
+        self.go = (float(self.g_other[0]), float(self.g_other[1]))
 
 
 @dataclass
