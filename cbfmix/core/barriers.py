@@ -80,6 +80,8 @@ def sampled_data_b(b, x, rate_hz: float, q_bound: float):
     floating-point operations in a fixed order: both endpoints of an edge get the same bits
     from the same h.
     """
+    if type(b) is float and type(x) is float:  # one row (an agent's): no numpy scalars
+        return min(b, max(x, 0.0) * rate_hz - q_bound / rate_hz)
     return np.minimum(b, np.maximum(x, 0.0) * rate_hz - q_bound / rate_hz)
 
 

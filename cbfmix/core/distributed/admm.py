@@ -220,16 +220,19 @@ class AdmmSolver(EdgeSolver):
         self._generic: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         for j, rows in self.edges.items():
             vecs = [(*r.gs, *r.go) for r in rows]
-            a0 = vecs[0]
-            nrm = math.sqrt(sum(x * x for x in a0))
+            a0, a1, a2, a3 = vecs[0]
+            nrm = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
             slab: tuple | None = None
             if nrm > 0.0 and math.isfinite(nrm):
-                n = tuple(x / nrm for x in a0)
+                n = n0, n1, n2, n3 = a0 / nrm, a1 / nrm, a2 / nrm, a3 / nrm
                 lo, hi = -INF, INF
-                for a, r in zip(vecs, rows, strict=True):
-                    k = sum(x * y for x, y in zip(a, n, strict=True))
-                    off = sum((x - k * y) ** 2 for x, y in zip(a, n, strict=True))
-                    if k == 0.0 or off > 1e-20 * sum(x * x for x in a):
+                for (x0, x1, x2, x3), r in zip(vecs, rows, strict=True):  # 4-vectors, unrolled
+                    k = x0 * n0 + x1 * n1 + x2 * n2 + x3 * n3
+                    off = (
+                        (x0 - k * n0) ** 2 + (x1 - k * n1) ** 2 + (x2 - k * n2) ** 2
+                        + (x3 - k * n3) ** 2
+                    )  # fmt: skip
+                    if k == 0.0 or off > 1e-20 * (x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3):
                         break  # not parallel: general projection
                     if k > 0:
                         lo = max(lo, -r.b / k)

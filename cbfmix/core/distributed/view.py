@@ -244,17 +244,25 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
     """
     i = view.id
     edge: list[EdgeRow] = []
-    for fam, partners, fn, r in (
-        (bar.CM, view.cm_partners, bar.communication, view.cm_radius),
-        (bar.OA, view.oa_partners, bar.collision, view.oa_radius),
+    px, py = float(obs.p[0]), float(obs.p[1])
+    for fam, partners, r in (
+        (bar.CM, view.cm_partners, view.cm_radius),
+        (bar.OA, view.oa_partners, view.oa_radius),
     ):
         for j in partners:
-            if j not in obs.neighbours:
+            q = obs.neighbours.get(j)
+            if q is None:
                 continue
-            lo, hi = (obs.p, obs.neighbours[j]) if i < j else (obs.neighbours[j], obs.p)
-            h, g_lo, g_hi = fn(lo, hi, r)
+            # barriers.communication / collision in plain floats, lower-numbered robot first
+            qx, qy = float(q[0]), float(q[1])
+            dx, dy = (px - qx, py - qy) if i < j else (qx - px, qy - py)
+            dd = dx * dx + dy * dy
+            if fam == bar.CM:
+                h, gx, gy = r * r - dd, -2.0 * dx, -2.0 * dy
+            else:
+                h, gx, gy = dd - r * r, 2.0 * dx, 2.0 * dy
+            g_lo, g_hi = np.array((gx, gy)), np.array((-gx, -gy))
             g_self, g_other = (g_lo, g_hi) if i < j else (g_hi, g_lo)
-            h = float(h)
             b = float(row_constant(view, fam, h))
             edge.append(EdgeRow(fam, j, g_self, g_other, h, b, row_constant_alone(view, fam, h)))
     gs, bs, hs, fs = [], [], [], []
@@ -296,12 +304,16 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
 
 def reference(view: RobotView, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
     """(u_nom, u_ref) of this robot from local data only."""
-    u = np.zeros(2)
-    si = view.shape[view.id]
+    ux = uy = 0.0  # the same sums as numpy's elementwise ones, in plain floats
+    sx, sy = float(view.shape[view.id][0]), float(view.shape[view.id][1])
+    px, py = float(obs.p[0]), float(obs.p[1])
     for j in view.formation_neighbours:
-        if j in obs.neighbours:
-            u += (obs.neighbours[j] - obs.p) - (view.shape[j] - si)
-    u_nom = view.formation_gain * u
+        q = obs.neighbours.get(j)
+        if q is not None:
+            sj = view.shape[j]
+            ux += (float(q[0]) - px) - (float(sj[0]) - sx)
+            uy += (float(q[1]) - py) - (float(sj[1]) - sy)
+    u_nom = view.formation_gain * np.array((ux, uy))
     if view.is_human:
         uh, _ = sanitize_human(obs.u_human, view.max_speed)  # clipped to the box; bad: none
         uh = np.zeros(2) if uh is None else uh
