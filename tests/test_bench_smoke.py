@@ -82,3 +82,20 @@ def test_the_latency_benchmark_runs_and_its_on_time_baseline_is_safe(capsys):
     assert len(rows) == 2
     assert rows[0].split("|")[3].strip() == "on", rows[0]
     assert rows[0].split("|")[5].strip() == "0", rows[0]  # on time: no violating tick
+
+
+def test_the_node_benchmark_runs_the_real_node(capsys):
+    """bench_node.py: every robot's AgentNode, fed over its in-memory router, commands exactly
+    what the in-process run does (the benchmark times the real thing), and both parts of the
+    time are positive; a directory that is not a checkout is a one-line usage error."""
+    spec = importlib.util.spec_from_file_location(
+        "cbfmix_bench_node", BENCH.parent / "bench_node.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    r = mod.measure(BENCH.parents[1], "k5_huil", 15)
+    assert r["n"] == 5 and r["max_du"] == 0.0
+    assert r["node_ms"] > r["solver_ms"] > 0.0
+    with pytest.raises(SystemExit):
+        mod.main(["--against", str(BENCH.parent)])
+    assert "not a checkout" in capsys.readouterr().err
