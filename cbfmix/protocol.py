@@ -257,15 +257,22 @@ def _check(tag: str, value: Any) -> bool:
     if tag == "F":
         return _numbers(value)
     if tag == "L":
-        return (
-            t is list
-            and 0 < len(value) <= MAX_PARTS
-            and all(
-                type(p) is dict and all(k in p and _check(pt, p[k]) for k, pt in PART.items())
-                for p in value
-            )
-        )
+        return t is list and 0 < len(value) <= MAX_PARTS and all(map(_part, value))
     return False
+
+
+def _part(p: Any) -> bool:
+    """One part of a "solvers" message: :data:`PART`'s fields, as ``_check`` would check them
+    one by one (a missing field is None, which no check accepts)."""
+    return (
+        type(p) is dict
+        and type(p.get("dst")) is int
+        and type(p.get("tick")) is int
+        and type(p.get("round")) is int
+        and type(p.get("kind")) is str
+        and type(data := p.get("data")) is dict
+        and _finite_tree(data)
+    )
 
 
 def _finite_tree(v: Any, depth: int = 0) -> bool:
@@ -283,7 +290,22 @@ def _finite_tree(v: Any, depth: int = 0) -> bool:
             return all(map(_isfinite, v))
         return all(_finite_tree(x, depth + 1) for x in v)
     if t is dict:
-        return all(type(k) is str and _finite_tree(x, depth + 1) for k, x in v.items())
+        d1 = depth + 1
+        if d1 > 4:
+            return not v  # every entry would be too deep
+        for k, x in v.items():  # the common entries inline (a message's fields): same rules
+            if type(k) is not str:
+                return False
+            tx = type(x)
+            if tx is float:
+                if not _isfinite(x):
+                    return False
+            elif tx is list and d1 < 4 and set(map(type, x)) <= _NUMBERS:
+                if not all(map(_isfinite, x)):
+                    return False
+            elif not (tx is int or tx is str or tx is bool or x is None or _finite_tree(x, d1)):
+                return False
+        return True
     return False
 
 

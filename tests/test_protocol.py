@@ -4,7 +4,7 @@ import math
 
 import msgpack
 import pytest
-from hypothesis import given
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode, encode
@@ -200,3 +200,47 @@ def test_the_number_list_check_refuses_bools_and_non_finite(values):
             and math.isfinite(values[0])
         )
     )
+
+
+def _plain(v, depth=0):
+    """Oracle of the rule for a message's free-form maps: numbers finite, strings, bools, None,
+    lists, maps with string keys; nothing deeper than 4 levels below the top."""
+    if depth > 4:
+        return False
+    if isinstance(v, bool) or v is None or isinstance(v, str | int):
+        return not isinstance(v, bytes)
+    if isinstance(v, float):
+        return math.isfinite(v)
+    if isinstance(v, list):
+        return all(_plain(x, depth + 1) for x in v)
+    if isinstance(v, dict):
+        return all(isinstance(k, str) and _plain(x, depth + 1) for k, x in v.items())
+    return False
+
+
+_leaf = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True), st.integers(-5, 5), st.booleans(),
+    st.none(), st.text(max_size=2), st.binary(max_size=2),
+)  # fmt: skip
+_tree = st.recursive(
+    _leaf,
+    lambda kids: st.one_of(
+        st.lists(kids, max_size=3),
+        st.dictionaries(st.one_of(st.text(max_size=2), st.integers(0, 3)), kids, max_size=3),
+    ),
+    max_leaves=12,
+)
+
+
+@settings(max_examples=600)
+@given(_tree, st.integers(0, 5))
+@example({"a": [1.0]}, 3)  # a vector one level too deep
+@example({"a": []}, 3)
+@example({"a": {}}, 4)
+@example({"a": [[1.0, float("nan")]]}, 0)
+def test_the_free_form_check_follows_the_plain_data_rule(value, depth):
+    """protocol._finite_tree (inlined fast paths for a message's common fields) against the
+    rule written plainly, on random nested data and at every starting depth."""
+    from cbfmix.protocol import _finite_tree
+
+    assert _finite_tree(value, depth) == _plain(value, depth)
