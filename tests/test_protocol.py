@@ -202,22 +202,6 @@ def test_the_number_list_check_refuses_bools_and_non_finite(values):
     )
 
 
-def _plain(v, depth=0):
-    """Oracle of the rule for a message's free-form maps: numbers finite, strings, bools, None,
-    lists, maps with string keys; nothing deeper than 4 levels below the top."""
-    if depth > 4:
-        return False
-    if isinstance(v, bool) or v is None or isinstance(v, str | int):
-        return not isinstance(v, bytes)
-    if isinstance(v, float):
-        return math.isfinite(v)
-    if isinstance(v, list):
-        return all(_plain(x, depth + 1) for x in v)
-    if isinstance(v, dict):
-        return all(isinstance(k, str) and _plain(x, depth + 1) for k, x in v.items())
-    return False
-
-
 _leaf = st.one_of(
     st.floats(allow_nan=True, allow_infinity=True), st.integers(-5, 5), st.booleans(),
     st.none(), st.text(max_size=2), st.binary(max_size=2),
@@ -240,7 +224,7 @@ _tree = st.recursive(
 @example({"a": [[1.0, float("nan")]]}, 0)
 def test_the_free_form_check_follows_the_plain_data_rule(value, depth):
     """protocol._finite_tree (inlined fast paths for a message's common fields) against the
-    rule written plainly, on random nested data and at every starting depth."""
+    plain recursive rule at every starting depth, maps with non-string keys included."""
     from cbfmix.protocol import _finite_tree
 
-    assert _finite_tree(value, depth) == _plain(value, depth)
+    assert _finite_tree(value, depth) == _plain_finite_tree(value, depth)
