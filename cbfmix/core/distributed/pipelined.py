@@ -454,7 +454,9 @@ class PipelinedEdge:
             for r, c in zip(rows, self._as_split[j], strict=True)
         )
 
-    def _certified_qp(self, cs: dict[int, list[float]], relax: bool = True, empty: bool = False):
+    def _certified_qp(
+        self, cs: dict[int, list[float]], relax: bool = True, empty: bool = False
+    ) -> tuple[np.ndarray, int, float] | None:
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
         the budget rows (as the lockstep closing's certified QP), as ``(u, status, slack)``.
         Budget rows that hold for every command in the box are left out (exact).
@@ -492,7 +494,9 @@ class PipelinedEdge:
             failed = (np.asarray(u, dtype=float), _uncertified(st), self.max_slack)
         return failed
 
-    def _budget_rows(self, cs: dict[int, list[float]]):
+    def _budget_rows(
+        self, cs: dict[int, list[float]]
+    ) -> tuple[list[tuple[float, float, float]], list[int], list[float]]:
         """The certified QP's rows ``(g_x, g_y, c)``: the individual rows, then the budget row of
         every edge row its share does not make vacuous in the box; their families; the budget
         rows' barrier values (their relaxation's price)."""
@@ -510,7 +514,7 @@ class PipelinedEdge:
                 hs.append(float(r.h))
         return rows, fams, hs
 
-    def _exact(self, q: np.ndarray, rows: list, fams: list):
+    def _exact(self, q: np.ndarray, rows: list, fams: list) -> tuple[tuple | None, tuple | None]:
         """``((u, OK, slack), None)`` when the certified set is not empty, else ``(None,
         failed)``, where ``failed`` is the relaxed answer when it was computed on the way
         (without a speed box: PIQP decides), or None."""
