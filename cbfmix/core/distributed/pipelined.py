@@ -384,14 +384,15 @@ class PipelinedEdge:
             if self._standing_is_safe():
                 self._stopped = True
                 return np.zeros(2), int(Status.DEGRADED), 0.0
-            least = self._least_trust(cs, capped)
-            if least is not None:
-                self._trusting = True
-                return least, int(Status.OK), 0.0
+            # the shares as split are least trust's hard rows: where they cannot all hold
+            # (on the 21-robot tree half the time) its PIQP solve would only say so
             split = self._certified_qp(cs, relax=False)
-            if split is not None:  # the split's shares: certified if every partner is on time
+            if split is not None:
                 self._trusting = True
-                return split
+                least = self._least_trust(cs, capped)
+                if least is not None:
+                    return least, int(Status.OK), 0.0
+                return split  # the split's shares: certified if every partner is on time
             # uncertifiable: the relaxation of the cut shares, which counts on no partner
             # (relaxing the split's shares chased partners whose commands did not land: the
             # tree at 39 ms broke cm:20-21 in 22 ticks; 0 since, benchmarks/bench_latency.py)
