@@ -228,3 +228,29 @@ def test_the_free_form_check_follows_the_plain_data_rule(value, depth):
     from cbfmix.protocol import _finite_tree
 
     assert _finite_tree(value, depth) == _plain_finite_tree(value, depth)
+
+
+_part_field = st.one_of(_leaf, st.dictionaries(st.text(max_size=2), _leaf, max_size=2))
+
+
+@given(
+    st.one_of(
+        st.dictionaries(
+            st.sampled_from(["dst", "tick", "round", "kind", "data", "x"]), _part_field
+        ),
+        _leaf,
+    )
+)
+@example({"dst": 2, "tick": 3, "round": 0, "kind": "pl", "data": {"x": [0.1, 0.2]}})
+@example({"dst": 2, "tick": 3, "round": True, "kind": "pl", "data": {}})
+@example({"dst": 2, "tick": 3, "kind": "pl", "data": {}})
+@example({"dst": 2, "tick": 3, "round": 0, "kind": "pl", "data": {"x": float("inf")}})
+def test_the_part_check_is_the_part_schema(part):
+    """protocol._part (the inlined check of a solvers part) accepts exactly what checking
+    protocol.PART field by field accepts, so the two cannot drift apart."""
+    from cbfmix.protocol import PART, _check, _part
+
+    by_schema = isinstance(part, dict) and all(
+        k in part and _check(t, part[k]) for k, t in PART.items()
+    )
+    assert _part(part) == by_schema

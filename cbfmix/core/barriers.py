@@ -33,6 +33,15 @@ def collision(pi: np.ndarray, pj: np.ndarray, radius: float):
     return h, 2.0 * d, -2.0 * d
 
 
+def pair(family: int, dx: float, dy: float, radius: float) -> tuple[float, float, float]:
+    """One CM or OA row in plain floats: :func:`communication` / :func:`collision` of a single
+    pair with ``d = p_i - p_j = (dx, dy)``; returns (h, dh/dp_i) (dh/dp_j is its negative)."""
+    dd = dx * dx + dy * dy
+    if family == CM:
+        return radius * radius - dd, -2.0 * dx, -2.0 * dy
+    return dd - radius * radius, 2.0 * dx, 2.0 * dy
+
+
 def arena(p: np.ndarray, x_min: float, x_max: float, y_min: float, y_max: float):
     """Walls on the robot centre: h = (x_max - x, x - x_min, y_max - y, y - y_min).
 

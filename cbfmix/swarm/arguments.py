@@ -89,7 +89,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="robots whose agents share one process (one Zenoh session and loop; each robot"
         " keeps its own agent node, keys and fail-safe); auto (the default): one process per"
         " robot up to 8 robots, as on the robots of a lab, else two agent processes per core"
-        " (README, 'Swarm scale': the 21-robot tree at 50 Hz instead of 27); 1: one process"
+        " (README, 'Swarm scale': the 21-robot tree at 32-50 Hz instead of 27); 1: one process"
         " per robot whatever the team",
     )
     p.add_argument(

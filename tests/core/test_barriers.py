@@ -101,3 +101,18 @@ def test_signed_thesis_term_is_weaker_than_robust_when_robot_is_lower_left():
     signed = 2 * (d @ vmax)
     robust = bar.extra_robust_term(p, pe, vmax)[0]
     assert signed < 0 < robust
+
+
+def test_the_one_pair_form_is_the_vectorised_one():
+    """barriers.pair (the agents' rows, in floats) against communication / collision."""
+    rng = np.random.default_rng(7)
+    for _ in range(500):
+        pi, pj = rng.normal(0, 3, size=2), rng.normal(0, 3, size=2)
+        r = float(rng.uniform(0.1, 4))
+        for fam, fn in ((bar.CM, bar.communication), (bar.OA, bar.collision)):
+            h, gi, gj = fn(pi, pj, r)
+            dx, dy = pi - pj
+            ph, gx, gy = bar.pair(fam, float(dx), float(dy), r)
+            assert ph == pytest.approx(float(h), rel=1e-15, abs=1e-15)
+            assert (gx, gy) == (float(gi[0]), float(gi[1]))
+            assert (-gx, -gy) == (float(gj[0]), float(gj[1]))

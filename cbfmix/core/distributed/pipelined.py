@@ -507,10 +507,9 @@ class PipelinedEdge:
         vmax = self.vmax
         for j, edge_rows in self.edges.items():
             for r, c in zip(edge_rows, cs[j], strict=True):
-                gx, gy = r.gs
-                if vmax is not None and c >= vmax * (abs(gx) + abs(gy)):
-                    continue  # vacuous in the box (budgets.contribution_bound)
-                rows.append((gx, gy, float(c)))
+                if c >= budgets.contribution_bound(r.gs, vmax):
+                    continue  # vacuous in the box
+                rows.append((*r.gs, float(c)))
                 fams.append(int(r.family))
                 hs.append(float(r.h))
         return rows, fams, hs

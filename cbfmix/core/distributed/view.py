@@ -253,14 +253,9 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
             q = obs.neighbours.get(j)
             if q is None:
                 continue
-            # barriers.communication / collision in plain floats, lower-numbered robot first
-            qx, qy = float(q[0]), float(q[1])
+            qx, qy = float(q[0]), float(q[1])  # lower-numbered robot first
             dx, dy = (px - qx, py - qy) if i < j else (qx - px, qy - py)
-            dd = dx * dx + dy * dy
-            if fam == bar.CM:
-                h, gx, gy = r * r - dd, -2.0 * dx, -2.0 * dy
-            else:
-                h, gx, gy = dd - r * r, 2.0 * dx, 2.0 * dy
+            h, gx, gy = bar.pair(fam, dx, dy, r)
             g_lo, g_hi = np.array((gx, gy)), np.array((-gx, -gy))
             g_self, g_other = (g_lo, g_hi) if i < j else (g_hi, g_lo)
             b = float(row_constant(view, fam, h))
