@@ -65,7 +65,9 @@ the hedge costs little. At tick 0 there is no proposal: both endpoints take the 
 the first tick is as safe as :class:`~.half.HalfSolver` (rows that start at h = 0 included).
 
 A robot whose certified command is infeasible applies the L1-priced relaxation of its budget
-rows (its individual rows kept whenever they can be) and reports UNCERTIFIED: never silent.
+rows (its individual rows kept whenever they can be, and no row in its safe set given up
+beyond what keeps it at its margin for the next tick, :meth:`PipelinedEdge._room_rows`, wherever
+that can be) and reports UNCERTIFIED: never silent.
 There is no settle step inside the tick (it would be a round trip); instead it reports its
 shortfall per row (``d``) in its message, and its partner takes that much less of the row at
 the next tick (unilateral, so always sound). S11, where a moving extra agent boxes robots in
@@ -100,7 +102,13 @@ from cbfmix.core.distributed.edge import (
     handover_price,
     project_small,
 )
-from cbfmix.core.distributed.view import LocalResult, Message, Observation, RobotView
+from cbfmix.core.distributed.view import (
+    LocalResult,
+    Message,
+    Observation,
+    RobotView,
+    relaxation_bound,
+)
 from cbfmix.core.status import Status
 
 KIND = "pl"  # the one message kind of the pipelined schedule
@@ -108,6 +116,8 @@ HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
 LEAST_TRUST_PRICE = 1e4  # per unit of a share used beyond b_alone (per unit |g|): above tracking
+ROOM_PRICE = 1e3  # a shortfall beyond a row's room costs this many times its handover price
+ROOM_PRICE_CAP = 1e7  # (per unit |g|) below the individual rows' 1e8
 
 
 def _uncertified(status: int) -> int:
@@ -396,7 +406,7 @@ class PipelinedEdge:
             # uncertifiable: the relaxation of the cut shares, which counts on no partner
             # (relaxing the split's shares chased partners whose commands did not land: the
             # tree at 39 ms broke cm:20-21 in 22 ticks; 0 since, benchmarks/bench_latency.py)
-            return self._certified_qp(capped, empty=True)
+            return self._certified_qp(capped, empty=True, split=cs)
         return self._certified_qp(cs)
 
     def _least_trust(
@@ -456,7 +466,11 @@ class PipelinedEdge:
         )
 
     def _certified_qp(
-        self, cs: dict[int, list[float]], relax: bool = True, empty: bool = False
+        self,
+        cs: dict[int, list[float]],
+        relax: bool = True,
+        empty: bool = False,
+        split: dict[int, list[float]] | None = None,
     ) -> tuple[np.ndarray, int, float] | None:
         """The applied command: ``argmin w |u - u_ref|^2`` over the individual rows, the box and
         the budget rows (as the lockstep closing's certified QP), as ``(u, status, slack)``.
@@ -468,8 +482,9 @@ class PipelinedEdge:
         (``tests/core/test_pipelined.py``), and asking them was about a quarter of an agent's
         time on the 21-robot tree. Empty (or ``empty``, already known): None with
         ``relax=False``, else the L1-priced relaxation of the budget rows, individual rows kept
-        where they can be (UNCERTIFIED), and only if that fails the family-priced relaxation
-        of every row."""
+        where they can be and no row given up beyond its room (:meth:`_room_rows`; ``split``:
+        the shares before the cut to ``b_alone``, default ``cs``) where it can be
+        (UNCERTIFIED), and only if that fails the family-priced relaxation of every row."""
         rows, fams, hs = self._budget_rows(cs)
         n_ind = len(self._ind)
         q = np.array(self.ur)
@@ -486,7 +501,12 @@ class PipelinedEdge:
             # a shortfall of d on a row lowers its h by about d dt (K5 HuIL starts with cm:2-3
             # exactly at h = 0 and the hub's first certified QP infeasible): priced by 1 / |h|
             # (edge.handover_price)
-            x = self._priced(q, G, b, n_ind, handover_price(hs))
+            room = self._room_rows(cs, cs if split is None else split)
+            G2 = np.vstack([G, np.array([r[:2] for r in room], dtype=float).reshape(-1, 2)])
+            b2 = np.concatenate([b, [r[2] for r in room]])
+            stiff = np.minimum(ROOM_PRICE * handover_price([r[3] for r in room]), ROOM_PRICE_CAP)
+            price = np.concatenate([handover_price(hs), stiff])
+            x = self._priced(q, G2, b2, n_ind, price)
             if x is not None and self._individual_ok(x):
                 slack = float(np.max(np.maximum(0.0, -(G @ x + b)), initial=0.0))
                 return x, int(Status.UNCERTIFIED), slack
@@ -513,6 +533,30 @@ class PipelinedEdge:
                 fams.append(int(r.family))
                 hs.append(float(r.h))
         return rows, fams, hs
+
+    def _room_rows(
+        self, cs: dict[int, list[float]], split: dict[int, list[float]]
+    ) -> list[tuple[float, float, float, float]]:
+        """The relaxation's caps, one per budget row of :meth:`_budget_rows` in its safe set
+        (h >= 0): ``(g_x, g_y, B, h)``, B the largest constant this robot's row may be relaxed
+        to and the row still be at or above its margin at the next tick (in its safe set, if it
+        is not above its margin now), whatever part of the period each endpoint moves for. A
+        row outside (still being pulled in, not yet counted) has no cap: it stays the cheapest
+        to slow down (:func:`edge.handover_price`).
+
+        An uncapped relaxation acts like an LP (its L1 prices dwarf tracking): it lands on the
+        speed box's corners and gave up rows with room faster than a period absorbs (the
+        21-robot tree at 39 ms: cm:13-14 from h = 0.24 to -0.09 in one tick). The bound per
+        row is :func:`relaxation_bound`."""
+        out = []
+        view, vmax = self.view, self.vmax
+        for j, edge_rows in self.edges.items():
+            for r, c, c2 in zip(edge_rows, cs[j], split[j], strict=True):
+                if r.h < 0.0 or c >= budgets.contribution_bound(r.gs, vmax):
+                    continue  # outside, or vacuous in the box (as in _budget_rows)
+                cap = relaxation_bound(view, r, c2, self.standstill)
+                out.append((*r.gs, max(float(c), cap), float(r.h)))
+        return out
 
     def _exact(self, q: np.ndarray, rows: list, fams: list) -> tuple[tuple | None, tuple | None]:
         """``((u, OK, slack), None)`` when the certified set is not empty, else ``(None,

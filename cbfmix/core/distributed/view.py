@@ -236,6 +236,45 @@ def row_constant_alone(view: RobotView, family: int, h) -> float:
     return 0.0
 
 
+def shortfall_room(view: RobotView, family: int, h: float, b: float, movers: int = 2) -> float:
+    """How far a row at barrier value ``h >= 0`` may fall short of its constant ``b`` (in units
+    of ``grad h . u``) and still be, at the next sample, at or above its margin if it is now,
+    else still in its safe set (h >= 0).
+
+    The zero-order hold's bound ``h(t + dt) >= h + dt grad(h).u - dt^2 q`` (the one behind
+    :func:`barriers.sampled_data_b`) gives ``(h - level) / dt - dt q - b`` with ``level`` the
+    margin or 0, q the CM hold term of ``movers`` moving robots (0 for OA rows, convex in the
+    positions; a CM row without a speed box has no bound and no room). Recomputed from the row
+    at every tick, a shortfall within it keeps the row at or above that level tick after tick:
+    the relaxation's cap (docs/distributed.md, "Certification without closing rounds")."""
+    q = 0.0
+    if family == bar.CM:
+        if view.max_speed is None:
+            return 0.0
+        q = bar.cm_hold_bound(view.max_speed) * (1.0 if movers == 2 else 0.25)
+    x = h - view.margin if h >= view.margin else h
+    return max(0.0, max(x, 0.0) * view.rate_hz - q / view.rate_hz - b)
+
+
+def relaxation_bound(view: RobotView, row: EdgeRow, share: float, standstill: bool) -> float:
+    """The smallest ``g_self . u`` a relaxation may leave on ``row`` (h >= 0) as
+    ``g_self . u >= -bound``, given this robot's share as split (``share``, with the partner's
+    at most ``row.b - share``): the row is then at or above its margin at the next sample (in
+    its safe set if it is below its margin now) whatever part of the period each endpoint
+    moves for, as long as the partner keeps within the same bound of its own share.
+
+    The row is concave in how much of the period each robot moves (CM; OA rows are convex
+    with no hold term), so three corners decide: neither moves (h itself), both move (each may
+    fall short of its share by half the row's room, :func:`shortfall_room`) and, with
+    ``standstill``, one moves alone (short of ``b_alone`` by its own room, with one robot's
+    hold term)."""
+    bound = share + 0.5 * shortfall_room(view, row.family, row.h, row.b)
+    if standstill:
+        alone = shortfall_room(view, row.family, row.h, row.b_alone, movers=1)
+        bound = min(bound, row.b_alone + alone)
+    return bound
+
+
 def local_rows(view: RobotView, obs: Observation) -> LocalRows:
     """Robot i's rows from its own and its neighbours' positions.
 
