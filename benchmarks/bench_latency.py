@@ -28,7 +28,7 @@ from cbfmix.scenario import load_scenario
 from cbfmix.simulate import simulate
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "config" / "scenarios"
-CASES = ("k5_huil", "s6_sml_k5_huil", "s8_sml_k5_extra", "s13b_k21_tree")
+CASES = ("k5_huil", "s6_sml_k5_huil", "s8_sml_k5_extra", "s11_k3_extra", "s13b_k21_tree")
 LATENCIES = (0.0, 0.01, 0.02, 0.03, 0.039, 0.06, 0.1)
 
 
@@ -50,7 +50,8 @@ def run(
         rows |= set(s["violated_rows"])
         fallbacks += s["fallbacks"]
         for fam, v in s["min_h"].items():
-            min_h[fam] = min(v, min_h.get(fam, v))
+            if v is not None:  # (None: no row of the family counted in this run)
+                min_h[fam] = min(v, min_h.get(fam, v))
     return {
         "violations": viol, "rows": sorted(rows), "fallbacks": fallbacks, "min_h": min_h,
         "path": path if scn.human is not None else None,
@@ -62,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="+", choices=CASES, default=list(CASES))
     ap.add_argument("--methods", nargs="+", default=["admm", "dual"])
     ap.add_argument("--latencies", nargs="+", type=float, default=list(LATENCIES), metavar="S")
-    ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2])
+    ap.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
     ap.add_argument("--duration", type=float, default=20.0, help="[s] sim time per run")
     ap.add_argument(
         "--standstill", nargs="+", choices=("on", "off"), default=["on", "off"],
