@@ -257,11 +257,12 @@ def shortfall_room(view: RobotView, family: int, h: float, b: float, movers: int
 
 
 def relaxation_bound(view: RobotView, row: EdgeRow, share: float, standstill: bool) -> float:
-    """The smallest ``g_self . u`` a relaxation may leave on ``row`` (h >= 0) as
-    ``g_self . u >= -bound``, given this robot's share as split (``share``, with the partner's
-    at most ``row.b - share``): the row is then at or above its margin at the next sample (in
-    its safe set if it is below its margin now) whatever part of the period each endpoint
-    moves for, as long as the partner keeps within the same bound of its own share.
+    """The constant a relaxation may loosen this robot's budget row on ``row`` (h >= 0) to,
+    ``g_self . u + bound >= 0``, given its share as split (``share``, the partner's at most
+    ``row.b - share``): the row is then at or above its margin at the next sample (in its safe
+    set if it is below its margin now) whatever part of the period each endpoint moves for, as
+    long as the partner keeps within the same bound of its own share. ``share = inf`` leaves
+    only the corner "one moves alone" (the caps' fallback when they conflict).
 
     The row is concave in how much of the period each robot moves (CM; OA rows are convex
     with no hold term), so three corners decide: neither moves (h itself), both move (each may
