@@ -501,12 +501,13 @@ class PipelinedEdge:
             # a shortfall of d on a row lowers its h by about d dt (K5 HuIL starts with cm:2-3
             # exactly at h = 0 and the hub's first certified QP infeasible): priced by 1 / |h|
             # (edge.handover_price)
-            around = cs if split is None else split
-            x = self._within_room(q, G, b, hs, cs, around, pair=True)
-            if x is None and self.standstill:
-                x = self._within_room(q, G, b, hs, cs, around, pair=False)
+            hp = handover_price(hs)
+            room = self._room_rows(cs, cs if split is None else split)
+            x = self._within_room(q, G, b, hp, room, 2) if room else None
+            if x is None and room and self.standstill:
+                x = self._within_room(q, G, b, hp, room, 3)
             if x is None:
-                x = self._priced(q, G, b, n_ind, handover_price(hs))
+                x = self._priced(q, G, b, n_ind, hp)
             if x is not None and self._individual_ok(x):
                 slack = float(np.max(np.maximum(0.0, -(G @ x + b)), initial=0.0))
                 return x, int(Status.UNCERTIFIED), slack
@@ -539,31 +540,28 @@ class PipelinedEdge:
         q: np.ndarray,
         G: np.ndarray,
         b: np.ndarray,
-        hs: list,
-        cs: dict,
-        split: dict,
-        pair: bool,
+        hp: np.ndarray,
+        room: list[tuple[float, float, float, float, float]],
+        col: int,
     ) -> np.ndarray | None:
-        """The relaxation with every row in its safe set kept within its room (a stiffer copy
-        of each row, :meth:`_room_rows`), or None when the copies cannot all hold together
-        (or the solver gave nothing).
+        """The relaxation (budget rows priced ``hp``) with every row in its safe set kept
+        within its room, a stiffer copy of each row at the cap in column ``col`` of ``room``
+        (:meth:`_room_rows`), or None when the copies cannot all hold together (or the solver
+        gave nothing).
 
-        ``pair``: the caps of both corners (the partner moving within its share, or standing
+        Column 2: the caps of both corners (the partner moving within its share, or standing
         still). Where the split asks more of this robot on one row than the box leaves with
         its other rows, no command keeps every such cap, and keeping the demanding row's cap
         gave up a neighbour row for certain (the tree, dual, ``standstill: false``, lossless:
         cm:1-2 from h = 0.35 to -0.01 in one tick, 26 violating ticks). So the caller tries
-        next, with the standstill cut, the caps of the corner "the partner stands still" alone
-        (free of the split, and met by zero on every row more than one robot's hold term above
-        its level; the corner "both move" is then not covered), and only then the plain
-        relaxation."""
-        room = self._room_rows(cs, split, pair)
-        if not room:
-            return None
-        Gr = np.array([r[:2] for r in room], dtype=float).reshape(-1, 2)
-        br = np.array([r[2] for r in room], dtype=float)
-        stiff = np.minimum(ROOM_PRICE * handover_price([r[3] for r in room]), ROOM_PRICE_CAP)
-        price = np.concatenate([handover_price(hs), stiff])
+        next, with the standstill cut, column 3: the caps of the corner "the partner stands
+        still" alone (free of the split, and met by zero on every row more than one robot's
+        hold term above its level; the corner "both move" is then not covered), and only then
+        the plain relaxation."""
+        Gr = np.array([r[:2] for r in room], dtype=float)
+        br = np.array([r[col] for r in room], dtype=float)
+        stiff = np.minimum(ROOM_PRICE * handover_price([r[4] for r in room]), ROOM_PRICE_CAP)
+        price = np.concatenate([hp, stiff])
         n_ind = len(self._ind)
         x = self._priced(q, np.vstack([G, Gr]), np.concatenate([b, br]), n_ind, price)
         if x is None or (Gr @ x + br < -FEASIBILITY_TOL).any():
@@ -571,15 +569,16 @@ class PipelinedEdge:
         return x
 
     def _room_rows(
-        self, cs: dict[int, list[float]], split: dict[int, list[float]], pair: bool = True
-    ) -> list[tuple[float, float, float, float]]:
+        self, cs: dict[int, list[float]], split: dict[int, list[float]]
+    ) -> list[tuple[float, float, float, float, float]]:
         """The relaxation's caps, one per budget row of :meth:`_budget_rows` in its safe set
-        (h >= 0): ``(g_x, g_y, B, h)``, B the largest constant this robot's row may be relaxed
-        to and the row still be at or above its margin at the next tick (in its safe set, if it
-        is not above its margin now), whatever part of the period each endpoint moves for. A
-        row outside (still being pulled in, not yet counted) has no cap: it stays the cheapest
-        to slow down (:func:`edge.handover_price`). ``pair=False``: the bound of the corner
-        "this robot moves alone" only (:func:`relaxation_bound` with no split share).
+        (h >= 0): ``(g_x, g_y, B, B_alone, h)``, B the largest constant this robot's row may be
+        relaxed to and the row still be at or above its margin at the next tick (in its safe
+        set, if it is not above its margin now), whatever part of the period each endpoint
+        moves for; ``B_alone`` the bound of the corner "this robot moves alone" only
+        (:func:`relaxation_bound` with no split share). A row outside (still being pulled in,
+        not yet counted) has no cap: it stays the cheapest to slow down
+        (:func:`edge.handover_price`).
 
         An uncapped relaxation acts like an LP (its L1 prices dwarf tracking): it lands on the
         speed box's corners and gave up rows with room faster than a period absorbs (the
@@ -591,8 +590,9 @@ class PipelinedEdge:
             for r, c, c2 in zip(edge_rows, cs[j], split[j], strict=True):
                 if r.h < 0.0 or c >= budgets.contribution_bound(r.gs, vmax):
                     continue  # outside, or vacuous in the box (as in _budget_rows)
-                cap = relaxation_bound(view, r, c2 if pair else math.inf, self.standstill)
-                out.append((*r.gs, max(float(c), cap), float(r.h)))
+                cap = relaxation_bound(view, r, c2, self.standstill)
+                alone = relaxation_bound(view, r, math.inf, True)
+                out.append((*r.gs, max(float(c), cap), max(float(c), alone), float(r.h)))
         return out
 
     def _exact(self, q: np.ndarray, rows: list, fams: list) -> tuple[tuple | None, tuple | None]:

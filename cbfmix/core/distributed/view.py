@@ -253,7 +253,7 @@ def shortfall_room(view: RobotView, family: int, h: float, b: float, movers: int
             return 0.0
         q = bar.cm_hold_bound(view.max_speed) * (1.0 if movers == 2 else 0.25)
     x = h - view.margin if h >= view.margin else h
-    return max(0.0, max(x, 0.0) * view.rate_hz - q / view.rate_hz - b)
+    return max(0.0, bar.sampled_data_b(math.inf, x, view.rate_hz, q) - b)
 
 
 def relaxation_bound(view: RobotView, row: EdgeRow, share: float, standstill: bool) -> float:
