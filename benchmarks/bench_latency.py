@@ -4,6 +4,8 @@ side by side with the on-time run (docs/distributed.md, "Command latency").
     python benchmarks/bench_latency.py                     # admm and dual, the default cases
     python benchmarks/bench_latency.py --methods admm --latencies 0 0.015 0.039
     python benchmarks/bench_latency.py --cases k5_huil --seeds 1 2 3 --duration 10
+    python benchmarks/bench_latency.py --cases s11_k3_extra --methods centralized admm \
+        --standstill on --latencies 0 0.005 0.01 0.02 --reaction-time 0 0.01
 
 Each run is ``simulate(scenario, method, cmd_latency=L, seed=s)``: every robot's command of
 tick k reaches its plant a seeded uniform random time in [0, L] after the tick and applies only
@@ -13,12 +15,16 @@ does. L = 0 is the on-time baseline. ``--standstill on off`` runs both share rul
 feasible; off: shares may count on a partner making room). Per row: violating ticks (counted
 rows, summed over seeds), the rows that broke, min h per family (over seeds), the robot-ticks
 with a fallback status, and the human-driven robot's path length (mean over seeds), the price
-of zero while a command is on its way. Deterministic: no timings.
+of zero while a command is on its way. ``--reaction-time S ...`` sets the scenario's
+``safety.reaction_time`` (the extra-agent rows robust to a command starting up to S into its
+period; docs/safety-filter.md, "Late commands and the extra agent") and adds a column.
+Deterministic: no timings.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -33,9 +39,24 @@ LATENCIES = (0.0, 0.01, 0.02, 0.03, 0.039, 0.06, 0.1)
 
 
 def run(
-    case: str, method: str, latency: float, seeds, duration: float | None, standstill: bool
+    case: str,
+    method: str,
+    latency: float,
+    seeds,
+    duration: float | None,
+    standstill: bool,
+    reaction: float | None = None,
 ) -> dict:
     scn = load_scenario(SCENARIOS / f"{case}.yaml")
+    if reaction is not None:
+        period = 1.0 / scn.control.rate_hz
+        if not 0.0 <= reaction < period or (reaction > 0 and scn.safety.max_speed is None):
+            raise SystemExit(
+                f"--reaction-time {reaction:g}: must be in [0, {period:g}) s and needs"
+                f" safety.max_speed ({case})"
+            )
+        safety = dataclasses.replace(scn.safety, reaction_time=float(reaction))
+        scn = dataclasses.replace(scn, safety=safety)
     viol, rows, fallbacks, min_h, path = 0, set(), 0, {}, 0.0
     for seed in seeds:
         rec = simulate(
@@ -69,29 +90,37 @@ def main(argv: list[str] | None = None) -> int:
         "--standstill", nargs="+", choices=("on", "off"), default=["on", "off"],
         help="share rules to compare (default both)",
     )  # fmt: skip
+    ap.add_argument(
+        "--reaction-time", nargs="+", type=float, default=None, metavar="S",
+        help="safety.reaction_time values to compare [s] (default: the scenario's)",
+    )  # fmt: skip
     args = ap.parse_args(argv)
+    reactions = args.reaction_time if args.reaction_time is not None else [None]
     print(
         f"{args.duration:g} s of sim time per run, seeds {args.seeds}, 50 Hz control"
         " (period 20 ms)\n"
     )
     print(
-        "| case | method | standstill | latency up to [ms] | violating ticks | broken rows"
-        " | min h | fallbacks | human robot's path [m] |"
+        "| case | method | standstill | reaction time [ms] | latency up to [ms]"
+        " | violating ticks | broken rows | min h | fallbacks | human robot's path [m] |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for case in args.cases:
         for method in args.methods:
             for rule in args.standstill:
-                for lat in args.latencies:
-                    r = run(case, method, lat, args.seeds, args.duration, rule == "on")
-                    mh = ", ".join(f"{k} {v:+.3f}" for k, v in r["min_h"].items())
-                    rows = ", ".join(r["rows"][:4]) + (" ..." if len(r["rows"]) > 4 else "")
-                    path = "-" if r["path"] is None else f"{r['path']:.2f}"
-                    print(
-                        f"| {case} | {method} | {rule} | {1e3 * lat:g} | {r['violations']} |"
-                        f" {rows or '-'} | {mh} | {r['fallbacks']} | {path} |",
-                        flush=True,
-                    )
+                for rt in reactions:
+                    for lat in args.latencies:
+                        r = run(case, method, lat, args.seeds, args.duration, rule == "on", rt)
+                        mh = ", ".join(f"{k} {v:+.3f}" for k, v in r["min_h"].items())
+                        rows = ", ".join(r["rows"][:4]) + (" ..." if len(r["rows"]) > 4 else "")
+                        path = "-" if r["path"] is None else f"{r['path']:.2f}"
+                        rts = "scenario" if rt is None else f"{1e3 * rt:g}"
+                        print(
+                            f"| {case} | {method} | {rule} | {rts} | {1e3 * lat:g} |"
+                            f" {r['violations']} | {rows or '-'} | {mh} | {r['fallbacks']} |"
+                            f" {path} |",
+                            flush=True,
+                        )
     return 0
 
 

@@ -186,6 +186,8 @@ class Safety:
     tolerance: float = 0.01
     margin: float = 0.0
     sampled_data: str = "exact"  # "exact": rows exact under the hold; "off": continuous
+    # [s] how late in its period a command may start and the extra-agent rows still hold
+    reaction_time: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -734,7 +736,7 @@ def _parse_edges(c: _Checker, v: Any, path: str, n: int | None) -> np.ndarray | 
 
 SAFETY_KEYS = {
     "alpha", "communication", "collision", "arena", "wedge", "obstacles", "max_speed",
-    "tolerance", "margin", "sampled_data",
+    "tolerance", "margin", "sampled_data", "reaction_time",
 }  # fmt: skip
 
 
@@ -768,6 +770,10 @@ def _parse_safety(c: _Checker, v: Any) -> Safety | None:
         m = c.number(d["margin"], "safety.margin", nonneg=True)
         margin = m if m is not None else margin
     sampled = _parse_sampled_data(c, d["sampled_data"]) if "sampled_data" in d else "exact"
+    reaction = 0.0
+    if "reaction_time" in d:
+        r = c.number(d["reaction_time"], "safety.reaction_time", nonneg=True)
+        reaction = r if r is not None else reaction
     tol = _parse_tolerance(c, d, _barrier_scales(oa, cm, obstacles, arena, wedge))
     if alpha is None or len(c.problems) > n_before:
         return None
@@ -783,6 +789,7 @@ def _parse_safety(c: _Checker, v: Any) -> Safety | None:
         tolerance=tol,
         margin=margin,
         sampled_data=sampled,
+        reaction_time=reaction,
     )
 
 
@@ -1284,11 +1291,14 @@ def _check_across_sections(
     sim: _SimSection,
 ) -> None:
     """The checks that need more than one section, on what each section could read: the sim
-    rate and duration against the control rate, the speed box a human needs, and the start
-    positions against the barriers. (Counts against N, ``robots.start``'s length, are made by
-    the section parsers that number robots: formation, human, mocap.)"""
+    rate and duration against the control rate, the speed box a human needs, the reaction time
+    against the control period, and the start positions against the barriers. (Counts against
+    N, ``robots.start``'s length, are made by the section parsers that number robots:
+    formation, human, mocap.)"""
     _check_timing(c, control.rate_hz, sim.rate_hz, sim.duration_s)
     _check_human_speed_box(c, safety, human)
+    if safety is not None and control.rate_hz is not None:
+        _check_reaction_time(c, safety, control.rate_hz)
     if robots.start is not None and safety is not None:
         _check_start(c, robots.start, formation.edges, safety, extras)
 
@@ -1310,6 +1320,35 @@ def _check_human_speed_box(c: _Checker, safety: Safety | None, human: Human | No
             " the hold's second-order term by the speed box, and nothing else bounds the"
             " human's command; set the robots' top speed, or safety.sampled_data: off for"
             " continuous-time rows",
+        )
+
+
+def _check_reaction_time(c: _Checker, safety: Safety, rate_hz: float) -> None:
+    """``safety.reaction_time`` checked against the control period (default 0).
+
+    With a time above zero the extra-agent rows hold when a command starts up to that long
+    into its period (:func:`cbfmix.core.barriers.extra_reaction_b`). A command that lands a
+    whole period late never applies, so no row can hold against a moving agent then: the time
+    must be below one period. The bound uses the speed box (how far the robot moves in a
+    period) and the sampled-data rows, so a time above zero needs both. The default 0 keeps
+    the rows that assume a command applies from its pose's instant: the robust rows ask a
+    cornered team for more than the distributed methods can give (docs/safety-filter.md,
+    "Late commands and the extra agent", has the measurements).
+    """
+    period = 1.0 / rate_hz
+    t = safety.reaction_time
+    if t >= period:
+        c.err(
+            "safety.reaction_time",
+            f"must be below one control period ({period:g} s at control.rate_hz {rate_hz:g}):"
+            f" a command that lands a period late never applies, got {t:g}",
+        )
+    elif t > 0.0 and not (safety.sampled_data == "exact" and safety.max_speed is not None):
+        c.err(
+            "safety.reaction_time",
+            f"needs safety.max_speed and safety.sampled_data: exact (the bound on a late"
+            f" command uses the speed box and the sampled-data rows), got {t:g}; set 0 for"
+            f" rows that assume commands apply at once",
         )
 
 

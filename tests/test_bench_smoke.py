@@ -77,11 +77,15 @@ def test_the_latency_benchmark_runs_and_its_on_time_baseline_is_safe(capsys):
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     argv = ["--cases", "k5_huil", "--methods", "admm", "--latencies", "0", "0.015"]
-    assert mod.main([*argv, "--seeds", "1", "--duration", "3", "--standstill", "on"]) == 0
+    argv += ["--seeds", "1", "--duration", "3", "--standstill", "on"]
+    assert mod.main([*argv, "--reaction-time", "0.01"]) == 0
     rows = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("| k5_huil")]
     assert len(rows) == 2
     assert rows[0].split("|")[3].strip() == "on", rows[0]
-    assert rows[0].split("|")[5].strip() == "0", rows[0]  # on time: no violating tick
+    assert rows[0].split("|")[4].strip() == "10", rows[0]
+    assert rows[0].split("|")[6].strip() == "0", rows[0]  # on time: no violating tick
+    with pytest.raises(SystemExit, match="must be in"):
+        mod.main([*argv, "--reaction-time", "0.02"])  # one period at 50 Hz
 
 
 def test_the_node_benchmark_runs_the_real_node(capsys):

@@ -1,5 +1,6 @@
 """In-process simulation and run records: the trace/summary contract and the verdict rules."""
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -220,6 +221,32 @@ def test_commands_up_to_five_periods_late_keep_the_team_safe(name):
     scn = load_scenario(SCENARIOS / f"{name}.yaml")
     s = simulate(scn, method="admm", duration=10, cmd_latency=0.1, seed=1, progress=False)
     assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_reaction_time_keeps_the_extra_agent_off_robots_whose_commands_are_late(seed):
+    """S11 (centralized): with commands landing up to 20 ms late, the plain extra-agent rows
+    break (the robot stands still while the agent comes on); with safety.reaction_time 10 ms
+    they hold, and at up to 10 ms (the time the rows are built for) the agent keeps well away.
+    The CM rows are not what this covers: the centralized filter has no standstill-safe
+    shares, and at 20 ms cm:2-3 breaks either way (docs/safety-filter.md, "Late commands and
+    the extra agent")."""
+    scn0 = load_scenario(SCENARIOS / "s11_k3_extra.yaml")
+
+    def run(reaction, latency):
+        safety = dataclasses.replace(scn0.safety, reaction_time=reaction)
+        scn = dataclasses.replace(scn0, safety=safety)
+        rec = simulate(scn, method="centralized", duration=20, cmd_latency=latency, seed=seed,
+                       progress=False)  # fmt: skip
+        return rec.summary()
+
+    plain = run(0.0, 0.02)
+    assert "extra:1:2" in plain["violated_rows"] and plain["min_h"]["extra"] < -0.1
+    robust = run(0.01, 0.02)
+    assert not any(r.startswith("extra:") for r in robust["violated_rows"])
+    assert robust["min_h"]["extra"] > 0.0
+    within = run(0.01, 0.01)
+    assert within["violations"] == 0 and within["min_h"]["extra"] > 0.5
 
 
 def test_commands_landing_up_to_two_periods_late_keep_the_team_safe():

@@ -102,3 +102,40 @@ def extra_robust_term(p: np.ndarray, pe: np.ndarray, max_speed: np.ndarray) -> n
     """
     d = np.abs(p - pe)
     return 2.0 * (d @ np.asarray(max_speed, dtype=float))
+
+
+def extra_reaction_term(robot_speed: float, max_speed: np.ndarray, reaction: float) -> float:
+    """The per-period growth bound ``c`` of an extra-agent row's reaction tightening.
+
+    The tightening ``reaction * rho(d)`` (``rho`` the robust term, :func:`extra_robust_term`)
+    changes over one period by at most ``dt * c``, with
+    ``c = 2 reaction ((robot_speed + v_x) v_x + (robot_speed + v_y) v_y)``: each component of
+    ``d = p - p_e`` moves by at most dt (``robot_speed`` + the agent's bound) under the speed
+    box. Zero without a reaction time.
+    """
+    vx, vy = float(max_speed[0]), float(max_speed[1])
+    u = float(robot_speed)
+    return 2.0 * reaction * ((u + vx) * vx + (u + vy) * vy)
+
+
+def extra_reaction_b(x, rob, a: float, rate_hz: float, reaction: float, c: float):
+    """Constant of an extra-agent row that holds when the command starts up to ``reaction``
+    seconds into its period (the robot stands still until then, as a late command makes it).
+
+    ``x = h - margin``, ``rob`` the robust term, ``a`` the row's rate (alpha, capped at the
+    control rate), ``c`` from :func:`extra_reaction_term`. With ``x~ = x - reaction * rob``
+    and ``beta = a x~ - rob - c`` the constant is ``beta`` where ``beta >= 0`` and
+    ``beta / (1 - reaction * rate_hz)`` where the row makes the robot move away (``beta < 0``):
+    moving for only part of the period, it must move faster. Under any command in the box
+    satisfying the row, any start delay in ``[0, reaction]`` and any motion of the agent within
+    its bound, ``x~`` at the next sample is at least ``(1 - a dt) x~``, and while ``x~ >= 0``
+    the row stays at or above its margin at every instant of the period (the derivation is in
+    docs/safety-filter.md, "Late commands and the extra agent"). Needs
+    ``0 <= reaction < 1 / rate_hz``; ``reaction = 0`` gives ``a x - rob``, the plain row.
+    Scalars or arrays.
+    """
+    beta = a * (x - reaction * rob) - rob - c
+    scale = 1.0 / (1.0 - reaction * rate_hz)
+    if type(beta) is float:
+        return beta if beta >= 0.0 else beta * scale
+    return np.where(beta >= 0.0, beta, beta * scale)

@@ -131,6 +131,12 @@ class RowBuilder:
             if self.extras
             else np.zeros((0, 2))
         )
+        # Extra-agent rows robust to a command starting up to reaction_time into its period
+        # (barriers.extra_reaction_b); 0: the plain rows.
+        self.reaction = float(s.reaction_time) if self.extras else 0.0
+        self._extra_c = [
+            bar.extra_reaction_term(s.max_speed or 0.0, v, self.reaction) for v in self.extra_speed
+        ]
         self.n_arena = 4 * n if s.arena is not None else 0
         self.n_wedge = 2 * n if s.wedge is not None else 0
         counts = [
@@ -436,6 +442,13 @@ class RowBuilder:
         if self._nind and self.extras:
             off = npair + e0
             for kx in range(len(self.extras)):
-                b[off : off + n] -= bar.extra_robust_term(p, ep[kx], self.extra_speed[kx])
+                rob = bar.extra_robust_term(p, ep[kx], self.extra_speed[kx])
+                if self.reaction:
+                    b[off : off + n] = bar.extra_reaction_b(
+                        h[off : off + n] - self.margin, rob, self.alpha, self.rate_hz,
+                        self.reaction, self._extra_c[kx],
+                    )  # fmt: skip
+                else:
+                    b[off : off + n] -= rob
                 off += n
         return gi, hb

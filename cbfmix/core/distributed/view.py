@@ -24,6 +24,7 @@ from cbfmix.scenario import Arena, Obstacle, Scenario, Wedge
 class ExtraInfo:
     radius: float
     max_speed: np.ndarray  # (2,)
+    reaction_c: float = 0.0  # barriers.extra_reaction_term of the scenario's reaction time
 
 
 @dataclass(frozen=True)
@@ -56,6 +57,7 @@ class RobotView:
     global_rows: int = 0
     options: dict = field(default_factory=dict)
     sampled_data: str = "exact"  # safety.sampled_data (row constants: see row_constant)
+    reaction_time: float = 0.0  # safety.reaction_time, for the extra-agent rows [s]
 
     @property
     def neighbours(self) -> tuple[int, ...]:
@@ -85,6 +87,7 @@ def robot_view(scenario: Scenario, i: int, **options: object) -> RobotView:
     from cbfmix.core.rows import RowBuilder
 
     h = scenario.human
+    reaction = float(s.reaction_time) if scenario.extras else 0.0
     return RobotView(
         id=i,
         rate_hz=scenario.control.rate_hz,
@@ -102,7 +105,12 @@ def robot_view(scenario: Scenario, i: int, **options: object) -> RobotView:
         wedge=s.wedge,
         obstacles=s.obstacles,
         extras=tuple(
-            ExtraInfo(e.radius, np.array(e.max_speed, dtype=float)) for e in scenario.extras
+            ExtraInfo(
+                e.radius,
+                np.array(e.max_speed, dtype=float),
+                bar.extra_reaction_term(s.max_speed or 0.0, e.max_speed, reaction),
+            )
+            for e in scenario.extras
         ),
         weight=float(scenario.weights()[i]),
         human_gain=None if h is None or h.robot != i else h.gain,
@@ -110,6 +118,7 @@ def robot_view(scenario: Scenario, i: int, **options: object) -> RobotView:
         global_rows=RowBuilder(scenario).m,
         options=dict(options),
         sampled_data=s.sampled_data,
+        reaction_time=reaction,
     )
 
 
@@ -328,7 +337,15 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
         rob = bar.extra_robust_term(p, obs.extra_p[k], ex.max_speed)
         gs.append(g)
         hs.append(h)
-        bs.append(row_constant(view, bar.EXTRA, h) - rob)
+        if view.reaction_time:
+            a = min(view.alpha, view.rate_hz) if view.sampled_data == "exact" else view.alpha
+            bs.append(
+                bar.extra_reaction_b(
+                    h - view.margin, rob, a, view.rate_hz, view.reaction_time, ex.reaction_c
+                )
+            )
+        else:
+            bs.append(row_constant(view, bar.EXTRA, h) - rob)
         fs.append(np.array([bar.EXTRA]))
     if gs:
         return LocalRows(
