@@ -205,6 +205,12 @@ class LocalRows:
         return [r for r in self.edge if r.partner == j]
 
 
+def row_rate(view: RobotView) -> float:
+    """The rows' decay rate a: alpha, capped at the control rate with ``sampled_data: exact``
+    (a faster decay is not reachable in one hold)."""
+    return min(view.alpha, view.rate_hz) if view.sampled_data == "exact" else view.alpha
+
+
 def row_constant(view: RobotView, family: int, h, movers: int = 2):
     """The row constant b of a row of ``family`` at barrier value ``h``, robust term excluded.
 
@@ -218,7 +224,7 @@ def row_constant(view: RobotView, family: int, h, movers: int = 2):
     x = h - view.margin
     if view.sampled_data != "exact":
         return view.alpha * x
-    b = min(view.alpha, view.rate_hz) * x
+    b = row_rate(view) * x
     if family == bar.CM and view.max_speed is not None:
         q = bar.cm_hold_bound(view.max_speed) * (1.0 if movers == 2 else 0.25)
         b = bar.sampled_data_b(b, x, view.rate_hz, q)
@@ -338,11 +344,9 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
         gs.append(g)
         hs.append(h)
         if view.reaction_time:
-            a = min(view.alpha, view.rate_hz) if view.sampled_data == "exact" else view.alpha
+            x, a = h - view.margin, row_rate(view)
             bs.append(
-                bar.extra_reaction_b(
-                    h - view.margin, rob, a, view.rate_hz, view.reaction_time, ex.reaction_c
-                )
+                bar.extra_reaction_b(x, rob, a, view.rate_hz, view.reaction_time, ex.reaction_c)
             )
         else:
             bs.append(row_constant(view, bar.EXTRA, h) - rob)
