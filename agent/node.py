@@ -91,6 +91,7 @@ class TickReport:
     pose_age_us: float | None = None  # the pose's mocap publication -> this command [us] (wall)
     pose_lag_us: float | None = None  # the pose's mocap publication -> its receipt here [us]
     trusting: bool = False  # OK only if every partner is on time (a pipelined fallback)
+    reaction_dropped: bool = False  # plain extra-agent rows: no late-command margin this tick
 
 
 _PLAIN_SCALARS = frozenset((float, int, str, bool, type(None)))
@@ -865,6 +866,9 @@ class AgentNode:
             pose_age_us=None if wall is None else 1e6 * (time.time() - wall),
             pose_lag_us=self.pose_used.get("lag_us") if self.obs is not None else None,
             trusting=acting and res is not None and bool(res.info.get("trusting", False)),
+            reaction_dropped=acting
+            and res is not None
+            and bool(res.info.get("reaction_dropped", False)),
         )
         self.late_steps += self.timeouts
         self.reports.append(rep)
@@ -920,6 +924,8 @@ class AgentNode:
                 extra["pose_lag_us"] = float(rep.pose_lag_us)
             if rep.trusting:
                 extra["trusting"] = True
+            if rep.reaction_dropped:
+                extra["reaction_dropped"] = True
         return (
             self._k_cmd,
             encode(
@@ -952,6 +958,7 @@ class AgentNode:
             **({} if rep.pose_age_us is None else {"pose_age_us": float(rep.pose_age_us)}),
             **({} if rep.pose_lag_us is None else {"pose_lag_us": float(rep.pose_lag_us)}),
             **({"trusting": True} if rep.trusting else {}),
+            **({"reaction_dropped": True} if rep.reaction_dropped else {}),
             u=[float(x) for x in rep.u],
             u_ref=[float(x) for x in rep.u_ref],
             h=h,

@@ -360,10 +360,11 @@ class Record:
             "stall": stall_check(cmd, self.status, self.rate_hz),
             "untrusted_truth": {},
         }
-        trusting = self.extra_arrays.get("trusting")
-        if trusting is not None:
-            out["trusting_robot_ticks"] = int(np.count_nonzero(trusting))
-            out["trusting_fraction"] = float(np.mean(trusting)) if trusting.size else 0.0
+        for key in ("trusting", "reaction_dropped"):  # (T, N) flags of a fallback
+            flags = self.extra_arrays.get(key)
+            if flags is not None:
+                out[f"{key}_robot_ticks"] = int(np.count_nonzero(flags))
+                out[f"{key}_fraction"] = float(np.mean(flags)) if flags.size else 0.0
         out.update(self.extra_summary)
         out["partial"] = bool(self.partial)
         out["verdict"] = verdict_word(out)
@@ -838,6 +839,13 @@ def format_summary(s: dict) -> str:
         lines.append(
             f"  trusting: {n} robot-ticks ({share:.1f} %) OK only if every partner's command"
             " lands on time (no standstill-safe command existed)"
+        )
+    if s.get("reaction_dropped_robot_ticks"):
+        n = s["reaction_dropped_robot_ticks"]
+        share = 100.0 * s.get("reaction_dropped_fraction", 0.0)
+        lines.append(
+            f"  reaction margin dropped: {n} robot-ticks ({share:.1f} %) kept only the plain"
+            " extra-agent rows (safe if the command applies at once)"
         )
     lines.append(f"  filter active: {100 * s['filter_active_fraction']:.1f} % of robot-ticks")
     st = s["solve_time_us"]

@@ -182,7 +182,9 @@ def _record(scenario: Scenario, method: str, rec: dict, names: list[str], k: int
     )  # fmt: skip
 
 
-RECORDED_SERIES = ("iterations", "messages", "message_bytes", "u_central", "trusting")
+RECORDED_SERIES = (
+    "iterations", "messages", "message_bytes", "u_central", "trusting", "reaction_dropped",
+)  # fmt: skip
 
 
 def _distributed_metrics(series: dict[str, list], u: np.ndarray) -> tuple[dict, dict]:

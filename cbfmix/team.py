@@ -151,6 +151,10 @@ class DistributedController:
             # the command counts on every partner being on time (pipelined fallbacks)
             "trusting": np.array([bool(r.info.get("trusting", False)) for r in res], dtype=bool),
         }
+        if self.views and self.views[0].reaction_time:  # who gave up the late-command margin
+            extras["reaction_dropped"] = np.array(
+                [bool(r.info.get("reaction_dropped", False)) for r in res], dtype=bool
+            )
         if self.central is not None:
             extras["u_central"] = self.central.step(p, extra_p, u_ref).u
         return u, status, float(compute.max()) if len(res) else 0.0, extras

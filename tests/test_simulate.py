@@ -10,7 +10,7 @@ from cbfmix.sim.plant import Plant
 
 from cbfmix.cli import main
 from cbfmix.core.mixer import Mixer
-from cbfmix.record import load_trace, verdict
+from cbfmix.record import format_summary, load_trace, verdict
 from cbfmix.scenario import load_scenario, parse_scenario
 from cbfmix.simulate import simulate
 from tests.helpers import base_dict
@@ -247,6 +247,33 @@ def test_the_reaction_time_keeps_the_extra_agent_off_robots_whose_commands_are_l
     assert robust["min_h"]["extra"] > 0.0
     within = run(0.01, 0.01)
     assert within["violations"] == 0 and within["min_h"]["extra"] > 0.5
+
+
+@pytest.mark.parametrize("method", ["admm", "dual"])
+def test_cornered_robots_give_up_the_reaction_margin_before_the_wall(method):
+    """S11, pipelined, reaction time 10 ms, commands up to 10 ms late (seed 1): robots the
+    agent corners at the x_min wall have no command that keeps the margin. They keep the wall
+    and the plain extra-agent row instead (``reaction_dropped``); giving up anything else
+    first drove them through the wall and away from their partners (612 / 628 violating ticks
+    over seeds 0-2, arena:2:x_min and cm:2-3, before the fallback)."""
+    scn0 = load_scenario(SCENARIOS / "s11_k3_extra.yaml")
+    scn = dataclasses.replace(scn0, safety=dataclasses.replace(scn0.safety, reaction_time=0.01))
+    s = simulate(scn, method=method, duration=20, cmd_latency=0.01, seed=1, progress=False)
+    summary = s.summary()
+    assert summary["violations"] == 0, summary["violated_rows"]
+    assert summary["reaction_dropped_robot_ticks"] > 0  # the fallback is what made it safe
+    assert "reaction margin dropped" in format_summary(summary)
+
+
+def test_the_team_filter_gives_up_the_reaction_margin_before_the_wall():
+    """S11, centralized, a reaction time just below one period (19.9 ms: a 200x faster
+    escape): relaxing the rows with the margin kept it by leaving through the x_min wall (185
+    violating ticks); the margin now gives way first, for the robots that need it."""
+    scn0 = load_scenario(SCENARIOS / "s11_k3_extra.yaml")
+    scn = dataclasses.replace(scn0, safety=dataclasses.replace(scn0.safety, reaction_time=0.0199))
+    summary = simulate(scn, method="centralized", duration=20, seed=0, progress=False).summary()
+    assert summary["violations"] == 0, summary["violated_rows"]
+    assert 0 < summary["reaction_dropped_robot_ticks"] < 3 * 1000
 
 
 def test_commands_landing_up_to_two_periods_late_keep_the_team_safe():

@@ -9,6 +9,7 @@ violations, latency, the human operator, the exit code and the text.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 from pathlib import Path
 
@@ -189,6 +190,25 @@ def test_commands_that_count_on_partners_are_counted_from_the_reports(scn):
     assert report_of({**m, "trusting": True, "pose_lag_us": 250.0}, 1.0).trusting
     assert report_of({**m, "pose_lag_us": 250.0}, 1.0).pose_lag_us == 250.0
     assert not report_of({**m, "trusting": 1}, 1.0).trusting  # only a msgpack true counts
+
+
+def test_commands_without_the_reaction_margin_are_counted_from_the_reports(scn):
+    """With safety.reaction_time set, the reports' ``reaction_dropped`` (a robot kept only the
+    plain extra-agent rows) become the record's array and the summary's count; only a msgpack
+    true counts, and without a reaction time there is no such array."""
+    from cbfmix.swarm.collect import report_of
+
+    timed = dataclasses.replace(scn, safety=dataclasses.replace(scn.safety, reaction_time=0.01))
+    d = collected(timed, 4)
+    for key in ((1, 2), (3, 2)):  # (robot, tick): robots 1 and 3 at tick 2
+        d.tel[key] = d.tel[key]._replace(reaction_dropped=True)
+    rec = build_record(timed, "admm", d, 4)
+    assert np.argwhere(rec.extra_arrays["reaction_dropped"]).tolist() == [[2, 0], [2, 2]]
+    assert rec.summary()["reaction_dropped_robot_ticks"] == 2
+    assert "reaction_dropped" not in build_record(scn, "admm", collected(scn, 4), 4).extra_arrays
+    m = {"status": 0, "iterations": 1, "vx": 0.1, "vy": 0.0, "u_ref": [0.1, 0.0]}
+    assert report_of({**m, "reaction_dropped": True}, 1.0).reaction_dropped
+    assert not report_of({**m, "reaction_dropped": "yes"}, 1.0).reaction_dropped
 
 
 def test_timing_counts_the_commands_received_inside_the_wall_window(scn):

@@ -86,6 +86,7 @@ are variables; every other robot gets ``clip(u_ref)``, its exact optimum.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -246,6 +247,9 @@ class CentralizedFilter:
         self.scenario = scenario
         self.n = scenario.n
         self.builder = RowBuilder(scenario)
+        # the plain extra-agent rows, when the scenario's have a late-command margin: the
+        # first fallback when the rows with it have no exact solution (_drop_reaction_margin)
+        self._plain = RowBuilder(scenario, reaction=0.0) if self.builder.reaction else None
         self.weights = scenario.weights()
         self.vmax = scenario.safety.max_speed
         self.sparse = sparse
@@ -301,7 +305,56 @@ class CentralizedFilter:
             rows, kp = self.builder._active(p, extra_p)
         # The builder's rows: two-robot rows first (kp of them), with gj = -gi.
         res = self._solve(rows, kp, True, u_ref, rows, full)
+        if res.relaxed and self._plain is not None and self._margin_costs_more(res):
+            res = self._drop_reaction_margin(p, extra_p, u_ref, rows, kp, full, res)
         res.solve_time_s = time.perf_counter() - t0
+        return res
+
+    def _margin_costs_more(self, res: FilterResult) -> bool:
+        """Whether the relaxed command, which keeps the extra-agent rows' late-command margin
+        where it can, pays for it with more than CM rows: it gave way on an extra-agent row, or
+        on a wall, obstacle or OA row beyond its room for the period (so far that the row's h
+        may be below its margin, or below 0 if it is there now, at the next sample: these rows
+        are linear or convex in the positions, so h + dt grad(h).u bounds that from below), or
+        the relaxation failed."""
+        if res.status.max(initial=0) == Status.STOPPED or "gave_way" not in res.info:
+            return True
+        if bar.EXTRA in res.info["gave_way"]:
+            return True
+        rows = res.rows
+        sel = ((rows.family != bar.CM) & (rows.family != bar.EXTRA)).nonzero()[0]
+        if not len(sel):
+            return False
+        r = rows.take(sel)
+        m = self.builder.margin
+        level = np.where(r.h >= m, m, 0.0)
+        grad_u = r.lhs(res.u) - r.b
+        return bool((grad_u + (r.h - level) * self.builder.rate_hz < -FEASIBILITY_TOL).any())
+
+    def _drop_reaction_margin(
+        self, p, extra_p, u_ref, rows_t: Rows, kp: int, full: bool, relaxed: FilterResult
+    ) -> FilterResult:
+        """The filter again with the plain extra-agent rows for the robots the relaxation
+        gave way for, when the rows with the late-command margin (``safety.reaction_time``)
+        have no exact solution and their relaxation pays for the margin with more than CM
+        rows (:meth:`_margin_costs_more`): the margin gives way after the CM rows, and before
+        a wall, obstacle or OA row is given up beyond its room. Every other robot keeps it.
+        Relaxing the rows with the margin kept it at the price of the arena wall (S11 at a
+        reaction time of 19.9 ms left through x_min). ``info["reaction_dropped"]`` (N,) marks
+        the robots whose command misses a row with the margin: safe only if their command
+        applies at once."""
+        robots = relaxed.status != Status.OK
+        if not robots.any():  # the relaxation failed: every robot
+            robots[:] = True
+        swap = ((rows_t.family == bar.EXTRA) & robots[rows_t.i]).nonzero()[0]
+        b = rows_t.b.copy()
+        b[swap] = self._plain.build(p, extra_p).b[rows_t.index[swap]]
+        rows = dataclasses.replace(rows_t, b=b)
+        res = self._solve(rows, kp, True, u_ref, rows, full)
+        miss = (rows_t.family == bar.EXTRA) & (rows_t.lhs(res.u) < -FEASIBILITY_TOL)
+        dropped = np.zeros(self.n, dtype=bool)
+        dropped[rows_t.i[miss]] = True
+        res.info["reaction_dropped"] = dropped
         return res
 
     def solve_rows(self, rows: Rows, u_ref: np.ndarray) -> FilterResult:
@@ -453,6 +506,7 @@ class CentralizedFilter:
         if ok2:
             u[involved] = x.reshape(-1, 2)
             gave = s > FEASIBILITY_TOL
+            info["gave_way"] = sorted({int(f) for f in rows.family[gave]})  # families
             touched = np.unique(np.concatenate([rows.i[gave], rows.j[gave & (rows.j >= 0)]]))
             status[touched] = int(Status.RELAXED)
             return FilterResult(

@@ -103,7 +103,9 @@ def all_pairs(n: int) -> np.ndarray:
 class RowBuilder:
     """Builds the CBF rows of one scenario from positions; pure and reusable across ticks."""
 
-    def __init__(self, scenario: Scenario, *, margin: float | None = None):
+    def __init__(
+        self, scenario: Scenario, *, margin: float | None = None, reaction: float | None = None
+    ):
         self.n = scenario.n
         self.safety: Safety = scenario.safety
         self.alpha = float(self.safety.alpha)
@@ -132,8 +134,10 @@ class RowBuilder:
             else np.zeros((0, 2))
         )
         # Extra-agent rows robust to a command starting up to reaction_time into its period
-        # (barriers.extra_reaction_b); 0: the plain rows.
-        self.reaction = float(s.reaction_time) if self.extras else 0.0
+        # (barriers.extra_reaction_b); 0: the plain rows. ``reaction``: instead of the
+        # scenario's (the centralized filter's plain rows, its first fallback).
+        t = s.reaction_time if reaction is None else reaction
+        self.reaction = float(t) if self.extras else 0.0
         self._extra_c = [
             bar.extra_reaction_term(s.max_speed or 0.0, v, self.reaction) for v in self.extra_speed
         ]

@@ -67,6 +67,7 @@ class Telemetry(NamedTuple):
     pose_age_us: float | None = None  # at the agent: pose publication -> command publication
     pose_lag_us: float | None = None  # at the agent: pose publication -> its receipt there
     trusting: bool = False  # OK only if every partner is on time (a pipelined fallback)
+    reaction_dropped: bool = False  # plain extra-agent rows: no late-command margin
     recv: float = 0.0  # receipt time at the launcher [s]
 
 
@@ -193,6 +194,7 @@ def report_of(m: dict, recv: float) -> Telemetry:
         pose_age_us=num(m.get("pose_age_us")),
         pose_lag_us=num(m.get("pose_lag_us")),
         trusting=m.get("trusting") is True,
+        reaction_dropped=m.get("reaction_dropped") is True,
         recv=recv,
     )
 
@@ -321,6 +323,7 @@ class Collector:
                             pose_age_us=_num(m.get("pose_age_us")),
                             pose_lag_us=_num(m.get("pose_lag_us")),
                             trusting=m.get("trusting") is True,
+                            reaction_dropped=m.get("reaction_dropped") is True,
                             recv=recv,
                         )
                     d.dropped[m["id"]] = m["dropped"]

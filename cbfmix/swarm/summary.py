@@ -82,6 +82,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
     have_cmd = np.zeros((L, N), dtype=bool)
     iterations = np.zeros((L, N), dtype=np.int64)
     trusting = np.zeros((L, N), dtype=bool)  # OK only if every partner is on time
+    dropped = np.zeros((L, N), dtype=bool)  # plain extra-agent rows (no late-command margin)
     step_us = np.full((L, N), np.nan)
     compute_us = np.full((L, N), np.nan)
     latency_ms = np.full((L, N), np.nan)
@@ -107,6 +108,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
                     compute_us[j, i] = tel.compute_us
                 missing_state[j, i] = bool(tel.missing)
                 trusting[j, i] = tel.trusting
+                dropped[j, i] = tel.reaction_dropped
     human = np.zeros((L, 2))
     if data.human:
         hs = sorted(data.human)
@@ -156,6 +158,7 @@ def build_record(scn, method: str, data: Collected, ticks: int, *, builder=None,
             "speed": speed,
             "moving_fraction": moving,
             "trusting": trusting,
+            **({"reaction_dropped": dropped} if scn.safety.reaction_time else {}),
         },
         geometry=geometry(scn),
         max_speed=scn.safety.max_speed,

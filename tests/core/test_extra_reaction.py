@@ -19,9 +19,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from cbfmix.core import barriers as bar
+from cbfmix.core.centralized import CentralizedFilter
+from cbfmix.core.distributed import planar
 from cbfmix.core.distributed.view import Observation, local_rows, robot_view
 from cbfmix.core.rows import RowBuilder
+from cbfmix.core.status import Status
 from cbfmix.scenario import ScenarioError, parse_scenario
+from cbfmix.team import DistributedController
 
 
 def _min_h_over(d0, pieces, r):
@@ -290,3 +294,102 @@ def test_the_team_filter_and_the_robot_build_the_same_extra_rows():
             k = ex[i]
             got = float(lr.ind_b[lr.ind_family == bar.EXTRA][0])
             assert got == pytest.approx(float(rows.b[k]), rel=1e-12, abs=1e-12)
+
+
+# --- the first fallback: the margin gives way before a wall -------------------------------
+
+CORNER = {
+    **SCN,
+    "robots": {"start": [[-0.998, 0.0], [2.5, 2.5]]},
+    "formation": {"shape": [[0, 0], [0, 1.5]], "edges": [[1, 2]]},
+    "safety": {
+        **SCN["safety"],
+        "reaction_time": 0.015,
+        "arena": {"x": [-1.0, 5.0], "y": [-5.0, 5.0]},
+    },  # fmt: skip
+    "extra_agents": [{"start": [3.0, 3.0], "radius": 0.5, "max_speed": [1.0, 1.0]}],
+}
+P_CORNER = np.array([[-0.998, 0.0], [2.5, 2.5]])
+E_CORNER = np.array([[-0.998 + 2.13, 0.0]])  # the agent 2.13 m in front of robot 1
+
+
+def _corner_rows():
+    """Robot 1, 2 mm from its x_min wall with the agent coming on: the wall keeps u_x >= -0.002
+    (and it has room for u_x >= -0.1 in one period), the plain extra-agent row asks u_x <=
+    +0.006, the row with a 15 ms margin u_x <= -0.147."""
+    scn = parse_scenario(CORNER, "corner.yaml")
+    view = robot_view(scn, 0)
+    obs = Observation(0, 0.0, P_CORNER[0], {1: P_CORNER[1]}, extra_p=E_CORNER)
+    return scn, local_rows(view, obs)
+
+
+def _individual(lr, b):
+    return [(float(g[0]), float(g[1]), float(c)) for g, c in zip(lr.ind_g, b, strict=True)]
+
+
+def test_the_corner_has_a_command_only_without_the_margin():
+    _, lr = _corner_rows()
+    assert lr.ind_b_plain is not None
+    assert planar.project(0.0, 0.0, _individual(lr, lr.ind_b), 1.0) is None
+    assert planar.project(0.0, 0.0, _individual(lr, lr.ind_b_plain), 1.0) is not None
+    ex = lr.ind_family == bar.EXTRA  # the margin only tightens the extra-agent rows
+    assert (lr.ind_b[ex] < lr.ind_b_plain[ex]).all()
+    np.testing.assert_array_equal(lr.ind_b[~ex], lr.ind_b_plain[~ex])
+    assert (
+        local_rows(
+            robot_view(_scn(), 0),
+            Observation(0, 0.0, P_CORNER[0], {1: P_CORNER[1]}, extra_p=E_CORNER),
+        ).ind_b_plain
+        is None
+    )  # no margin, no second set
+
+
+def _check_corner_command(u, lr):
+    """The wall and the plain extra-agent row hold, the row with the margin does not."""
+    x = np.asarray(u, dtype=float)
+    assert (lr.ind_g @ x + lr.ind_b_plain >= -1e-6).all()
+    assert (lr.ind_g @ x + lr.ind_b < -1e-3).any()
+
+
+@pytest.mark.parametrize("method", ["admm", "dual"])
+@pytest.mark.parametrize("schedule", ["pipelined", "lockstep"])
+def test_a_cornered_robot_gives_up_the_margin_not_the_wall(method, schedule):
+    """With the margin its rows leave no command; it keeps the wall and the plain extra-agent
+    row and says so (``reaction_dropped``); its partner, not cornered, keeps the margin. The
+    code before kept the extra-agent row by going through the wall (S11: 612 violating ticks
+    at 10 ms, admm, T = 10 ms)."""
+    scn, lr = _corner_rows()
+    ctl = DistributedController(scn, method, schedule=schedule)
+    out = ctl.tick(0, 0.0, P_CORNER, E_CORNER, None, np.zeros((2, 2)))
+    _check_corner_command(out.u[0], lr)
+    assert out.extras["reaction_dropped"].tolist() == [True, False]
+    assert out.status[0] != Status.UNCERTIFIED
+
+
+def test_the_team_filter_gives_up_the_margin_not_the_wall():
+    scn, lr = _corner_rows()
+    res = CentralizedFilter(scn).step(P_CORNER, E_CORNER, np.zeros((2, 2)))
+    _check_corner_command(res.u[0], lr)
+    assert res.info["reaction_dropped"].tolist() == [True, False]
+    assert not res.relaxed  # the plain rows have an exact solution here
+
+
+def test_a_team_filter_that_can_keep_the_margin_by_giving_way_on_cm_keeps_it():
+    """The margin ranks above the CM rows: a relaxation that only gives way on CM rows (or on a
+    wall within its room for the period) is kept (S11 centralized at 20 ms: 253 CM ticks, no
+    extra-agent tick, where dropping the margin there broke extra:1:2)."""
+    scn, _ = _corner_rows()
+    f = CentralizedFilter(scn)
+    rows = f.builder.build(P_CORNER, E_CORNER)
+    cm_only = type("R", (), {})()
+    cm_only.status, cm_only.rows, cm_only.u = np.zeros(2, int), rows, np.zeros((2, 2))
+    cm_only.info = {"gave_way": [bar.CM]}
+    assert not f._margin_costs_more(cm_only)
+    cm_only.info = {"gave_way": [bar.EXTRA]}
+    assert f._margin_costs_more(cm_only)
+    beyond = type("R", (), {})()
+    beyond.status, beyond.rows, beyond.info = np.zeros(2, int), rows, {"gave_way": [bar.ARENA]}
+    beyond.u = np.array([[-0.15, 0.0], [0.0, 0.0]])  # 2 mm from the wall: through it in a period
+    assert f._margin_costs_more(beyond)
+    beyond.u = np.array([[-0.099, 0.0], [0.0, 0.0]])  # within its room (0.1 m/s)
+    assert not f._margin_costs_more(beyond)

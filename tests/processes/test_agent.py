@@ -191,6 +191,31 @@ def test_pipelined_nodes_over_a_fake_network_equal_the_in_process_controller(k5,
         assert ticks == set(range(12))
 
 
+def test_a_cornered_node_says_it_kept_only_the_plain_extra_agent_row():
+    """A robot the extra agent corners at its wall (tests/core/test_extra_reaction.py) keeps
+    the wall and the plain extra-agent row; its command says so (``reaction_dropped``) and is
+    the in-process team's, bit for bit; its partner's command carries no such field."""
+    from tests.core.test_extra_reaction import CORNER, E_CORNER, P_CORNER
+
+    scn = parse_scenario(CORNER, "corner.yaml")
+    nodes = [AgentNode(scn, i + 1, method="admm", schedule="pipelined") for i in range(scn.n)]
+    net = FakeNet(nodes)
+    ctl = DistributedController(scn, "admm", schedule="pipelined")
+    now = 0.0
+    for k in range(3):
+        _, frame = frame_msg(k, P_CORNER)
+        m = decode("frame", frame)
+        m["extra"] = [1.0, float(E_CORNER[0, 0]), float(E_CORNER[0, 1])]
+        net.send(KEYS.frame(), encode("frame", **m), now)
+        now = net.run(now, lambda k=k: len(net.cmds(k)) == scn.n)
+        cmds = net.cmds(k)
+        ref = ctl.tick(k, k / RATE, P_CORNER, E_CORNER, None, None)
+        u = np.array([[cmds[i]["vx"], cmds[i]["vy"]] for i in (1, 2)])
+        np.testing.assert_array_equal(u, ref.u)
+        assert [cmds[i].get("reaction_dropped", False) for i in (1, 2)] == [True, False]
+        assert ref.extras["reaction_dropped"].tolist() == [True, False]
+
+
 def test_a_pipelined_node_reads_one_frame_and_refuses_a_frame_without_its_own_pose(k5):
     """The frame carries every pose of the tick: no waiting for neighbour poses; a frame
     without the robot's own pose is a stale pose (an older frame would give rows its

@@ -311,6 +311,7 @@ class EdgeSolver:
         self.u_nom = np.zeros(2)
         self.inner_status = int(Status.OK)
         self.max_slack = 0.0
+        self._reaction_dropped = False  # plain extra-agent rows this tick (_drop_reaction_margin)
         self._got: dict[str, dict[int, tuple[int, dict]]] = {}
         self._heard: set[int] = set()  # neighbours heard from this tick
         self._budget: dict[int, list[float]] = {}  # owner: own budgets of this tick (hedged)
@@ -354,10 +355,29 @@ class EdgeSolver:
             (float(g[0]), float(g[1]), float(b))
             for g, b in zip(self.G_ind, self.b_ind, strict=True)
         ]
+        self._reaction_dropped = self._drop_reaction_margin(rows)
         self._box = self._axis_box()
         for d in (self._seq, self._hist, self._acked, self._prop):
             for j in [j for j in d if j not in self.edges]:
                 del d[j]  # the edge is gone (or vacuous): its proposals with it
+
+    def _drop_reaction_margin(self, rows: LocalRows) -> bool:
+        """The late-command margin of the extra-agent rows (``safety.reaction_time``) is the
+        first thing a robot gives up: when its individual rows with the margin leave no command
+        in the speed box, it uses the plain extra-agent rows instead (True; the command is then
+        safe only if it applies at once, reported as ``info["reaction_dropped"]``). Giving up
+        anything else first sent S11's robots, cornered at the x_min wall by the extra agent,
+        through the wall (docs/safety-filter.md, "Late commands and the extra agent")."""
+        if rows.ind_b_plain is None or self.vmax is None:
+            return False
+        if planar.project(0.0, 0.0, self._ind, float(self.vmax)) is not None:
+            return False
+        self.b_ind = rows.ind_b_plain
+        self._ind = [
+            (float(g[0]), float(g[1]), float(b))
+            for g, b in zip(self.G_ind, self.b_ind, strict=True)
+        ]
+        return True
 
     def _active_edges(self, rows: LocalRows) -> dict[int, list[EdgeRow]]:
         """Edge rows per partner, CM before OA, without rows the speed box makes vacuous."""
@@ -910,6 +930,8 @@ class EdgeSolver:
             u, status, info = self._settled()
         else:
             u, status, info = np.array(self.u, dtype=float), self.inner_status, {}
+        if self._reaction_dropped:
+            info = {**info, "reaction_dropped": True}
         return LocalResult(
             u, u_ref=self.u_ref, u_nom=self.u_nom, status=status, iterations=self.iters,
             residual=residual, info=info,

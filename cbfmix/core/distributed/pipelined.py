@@ -214,6 +214,8 @@ class PipelinedEdge:
             "max_slack": slack,
             "budgets": {j: list(c) for j, c in cs.items()},
         }
+        if self._reaction_dropped:
+            info["reaction_dropped"] = True  # the plain extra-agent rows: see _drop_reaction_margin
         res = LocalResult(
             u, u_ref=self.u_ref, u_nom=self.u_nom, status=int(status),
             iterations=1, residual=self.residual(), info=info,

@@ -200,6 +200,10 @@ class LocalRows:
     ind_b: np.ndarray  # (k,)
     ind_h: np.ndarray
     ind_family: np.ndarray
+    # with safety.reaction_time > 0: ind_b with the plain extra-agent rows (no late-command
+    # margin), the robot's first fallback when its own rows leave it no command
+    # (docs/safety-filter.md, "Late commands and the extra agent"); None otherwise
+    ind_b_plain: np.ndarray | None = None
 
     def edges_with(self, j: int) -> list[EdgeRow]:
         return [r for r in self.edge if r.partner == j]
@@ -316,6 +320,8 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
             b = float(row_constant(view, fam, h))
             edge.append(EdgeRow(fam, j, g_self, g_other, h, b, row_constant_alone(view, fam, h)))
     gs, bs, hs, fs = [], [], [], []
+    plain: list[tuple[int, float]] = []  # (index in the individual rows, plain constant)
+    n_ind = 0
     p = obs.p[None, :]
     if view.arena is not None:
         A = view.arena
@@ -324,18 +330,21 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
         hs.append(h[0])
         bs.append(row_constant(view, bar.ARENA, h[0]))
         fs.append(np.full(4, bar.ARENA))
+        n_ind += 4
     if view.wedge is not None:
         h, g = bar.wedge(p, view.wedge.slope, view.wedge.offset)
         gs.append(g)
         hs.append(h[0])
         bs.append(row_constant(view, bar.WEDGE, h[0]))
         fs.append(np.full(2, bar.WEDGE))
+        n_ind += 2
     for ob in view.obstacles:
         h, g = bar.disk(p, ob.center, ob.radius)
         gs.append(g)
         hs.append(h)
         bs.append(row_constant(view, bar.OBSTACLE, h))
         fs.append(np.array([bar.OBSTACLE]))
+        n_ind += 1
     for k, ex in enumerate(view.extras):
         if obs.extra_p is None:
             raise ValueError("extra-agent positions missing from the observation")
@@ -343,17 +352,26 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
         rob = bar.extra_robust_term(p, obs.extra_p[k], ex.max_speed)
         gs.append(g)
         hs.append(h)
+        b_plain = row_constant(view, bar.EXTRA, h) - rob
         if view.reaction_time:
             x, a = h - view.margin, row_rate(view)
             bs.append(
                 bar.extra_reaction_b(x, rob, a, view.rate_hz, view.reaction_time, ex.reaction_c)
             )
+            plain.append((n_ind, float(np.asarray(b_plain).reshape(-1)[0])))
         else:
-            bs.append(row_constant(view, bar.EXTRA, h) - rob)
+            bs.append(b_plain)
         fs.append(np.array([bar.EXTRA]))
+        n_ind += 1
     if gs:
+        b_all = np.concatenate(bs)
+        b_plain_all = None
+        if plain:
+            b_plain_all = b_all.copy()
+            for k, v in plain:
+                b_plain_all[k] = v
         return LocalRows(
-            edge, np.concatenate(gs), np.concatenate(bs), np.concatenate(hs), np.concatenate(fs)
+            edge, np.concatenate(gs), b_all, np.concatenate(hs), np.concatenate(fs), b_plain_all
         )
     return LocalRows(edge, np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0, dtype=int))
 
