@@ -284,3 +284,68 @@ def test_an_empty_certified_polygon_is_empty_for_piqp_and_the_enumeration_too(mo
         assert exact_2d(q, G, b, vmax) is None
         sol = LocalQP(vmax).solve(q, G, b, np.array(fams), duals=True)  # PIQP itself
         assert sol.status != Status.OK
+
+
+# --- shortfalls absorbed while a CM row is pulled in -----------------------------------------
+
+
+class _Row:
+    def __init__(self, family, h):
+        self.family, self.h = family, h
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    cs=st.lists(st.floats(-50, 50), min_size=2, max_size=2),
+    d=st.lists(st.floats(-5, 60), min_size=2, max_size=2),
+    recovering=st.booleans(),
+)
+def test_absorbing_a_shortfall_only_ever_shrinks_a_share_and_keeps_a_recovering_interval(
+    cs, d, recovering
+):
+    from cbfmix.core.distributed.budgets import absorb
+
+    rows = [_Row(bar.CM, -30.0), _Row(bar.OA, 40.0)]
+    out = absorb(rows, cs, d, recovering=recovering)
+    for c, x, o in zip(cs, d, out, strict=True):
+        assert o <= c + 1e-12  # never more than the split gave: the shares still add up
+        assert o >= c - max(0.0, x) - 1e-12  # never more absorbed than reported
+    if not recovering or cs[0] + cs[1] < 0.0:
+        assert out == [c - max(0.0, x) for c, x in zip(cs, d, strict=True)]
+    else:
+        assert out[0] + out[1] >= -1e-9 * (1 + abs(cs[0]) + abs(cs[1]))  # the interval stays
+
+
+def test_a_recovering_cm_row_gives_back_first():
+    from cbfmix.core.distributed.budgets import absorb
+
+    rows = [_Row(bar.CM, -30.0), _Row(bar.OA, 40.0)]
+    # interval -c_cm <= g.u <= c_oa: [4, 6] before; the partner fell short by 5 on OA, 1 on CM
+    assert absorb(rows, [-4.0, 6.0], [1.0, 5.0]) == [-5.0, 1.0]  # not recovering: all of it
+    got = absorb(rows, [-4.0, 6.0], [1.0, 5.0], recovering=True)
+    assert got == pytest.approx([-4.0, 4.0])  # CM gives its 1 back, OA keeps 2 of its 5
+    assert absorb(rows, [-4.0, 6.0], [0.0, 1.0], recovering=True) == [-4.0, 5.0]  # fits
+
+
+@pytest.mark.parametrize("method", ["admm", "dual"])
+def test_the_tree_pull_in_is_certified_on_most_robot_ticks(method, monkeypatch):
+    """S13b's first 7 s, lossless: every CM row starts far outside its safe set (h down to
+    -193) and its OA row on the same edge caps how fast the pair may close, so each robot's
+    share of the two leaves it a narrow interval. Absorbing a partner's shortfall in full
+    emptied it, the robot fell short in turn, and the shortfall went back and forth: 66 % /
+    59 % OK robot-ticks (admm / dual), 2160 / 2752 uncertified. Stopping where the interval
+    closes while the CM row is still being pulled in (budgets.absorb): 91 % OK."""
+    from cbfmix.core.distributed import budgets
+
+    scn = load_scenario(f"{SCENARIOS}/s13b_k21_tree.yaml")
+    rec = simulate(scn, method=method, duration=7, progress=False)
+    assert rec.summary()["violations"] == 0
+    assert (rec.status == Status.OK).mean() >= 0.85
+    assert (rec.status == Status.UNCERTIFIED).sum() <= 800
+    monkeypatch.setattr(
+        budgets, "absorb", lambda rows, cs, d, recovering=False: [
+            c - max(0.0, x) for c, x in zip(cs, d, strict=True)
+        ],
+    )  # fmt: skip
+    before = simulate(scn, method=method, duration=7, progress=False)
+    assert (before.status == Status.UNCERTIFIED).sum() >= 1500

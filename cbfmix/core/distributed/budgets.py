@@ -22,6 +22,8 @@ import math
 
 import numpy as np
 
+from cbfmix.core.barriers import CM, OA
+
 INF = float("inf")
 PINNED = 1e9  # a stiffness this large (or inf) means the robot cannot move that way
 
@@ -75,6 +77,39 @@ def standstill(rows, cs: list[float]) -> list[float]:
     at most ``b_alone``) and with neither (h itself, inside the safe set). Unilateral: a
     smaller share is always sound."""
     return [min(c, r.b_alone) for r, c in zip(rows, cs, strict=True)]
+
+
+def absorb(rows, cs: list[float], d: list[float], recovering: bool = False) -> list[float]:
+    """Budgets ``cs`` less a partner's reported shortfalls ``d`` (one per row): this robot takes
+    that much less of each row (always sound: a share only shrinks), except where that would
+    take away the room the edge leaves it while its CM row is ``recovering`` (still being
+    pulled in from outside its safe set, never yet in it: not a row the verdict counts).
+
+    An edge's CM and OA rows are parallel and opposite (grad h_cm = -grad h_oa), so they leave
+    this robot the interval ``-c_cm <= g_cm . u <= c_oa``, empty once c_cm + c_oa < 0. Emptied
+    by the absorption, the robot is uncertified and falls short in turn: on the 21-robot
+    tree's pull-in a partner that approached too fast (short on OA) emptied the interval of
+    the robot pulling it in, whose relaxation then fell short too, and the shortfall went back
+    and forth (2110 of the 2135 uncertified robot-ticks of the first 6 s, admm, lossless). So
+    there the absorption stops where the interval closes: the recovering CM row absorbs last,
+    then both rows in proportion to what they absorbed. Absorbing less never breaks the split
+    (the shares still add up to at most each row's b) nor the certificate of a partner whose
+    command was certified: a shortfall is what a robot that was not certified reports."""
+    out = [c - max(0.0, x) for c, x in zip(cs, d, strict=True)]
+    if not (recovering and len(rows) == 2 and rows[0].family == CM and rows[1].family == OA):
+        return out
+    need = -(out[0] + out[1])  # how far the absorption empties the interval
+    if need <= 0.0 or cs[0] + cs[1] < 0.0:  # not emptied by it (or empty before)
+        return out
+    took = [cs[0] - out[0], cs[1] - out[1]]  # what each row absorbed (>= 0)
+    back0 = min(took[0], need)  # the recovering CM row gives back first
+    need -= back0
+    back1 = 0.0
+    rest = (took[0] - back0) + took[1]
+    if need > 0.0 and rest > 0.0:
+        back0 += need * (took[0] - back0) / rest
+        back1 = need * took[1] / rest
+    return [out[0] + back0, out[1] + back1]
 
 
 def missing_budget(b: float, g_owner: np.ndarray, max_speed: float | None) -> float | None:

@@ -91,6 +91,7 @@ import math
 
 import numpy as np
 
+from cbfmix.core import barriers as bar
 from cbfmix.core.distributed import budgets, planar
 from cbfmix.core.distributed.admm import AdmmSolver
 from cbfmix.core.distributed.edge import (
@@ -103,6 +104,7 @@ from cbfmix.core.distributed.edge import (
     project_small,
 )
 from cbfmix.core.distributed.view import (
+    EdgeRow,
     LocalResult,
     Message,
     Observation,
@@ -169,11 +171,15 @@ class PipelinedEdge:
         self._trusting = False  # this tick's command counts on partners being on time
         self._stopped = False  # this tick's command is the standstill fallback (zero)
         self._as_split: dict[int, list[float]] = {}  # this tick's shares before any cut
+        self._counted: set[int] = set()  # partners whose CM row has been in its safe set
 
     def step(self, obs: Observation, inbox: list[Message]) -> tuple[LocalResult, list[Message]]:
         """Tick ``obs.tick``: the command and the messages for the neighbours' next tick."""
         self._start(obs)
         k = self.tick
+        self._counted.update(
+            r.partner for r in self.rows.edge if r.family == bar.CM and r.h >= 0.0
+        )  # a CM row is counted from the frame it first reaches h >= 0 (as the verdict counts)
         self._forget_gone_edges()
         self._take(inbox, k)
         self._started_prev = self._started
@@ -357,7 +363,19 @@ class PipelinedEdge:
             d = _floats(got[1], "d", len(rows))
             if d is None:
                 continue
-            cs[j] = [c - max(0.0, x) for c, x in zip(cs[j], d, strict=True)]
+            cs[j] = budgets.absorb(rows, cs[j], d, recovering=self._recovering(j, rows))
+
+    def _recovering(self, j: int, rows: list[EdgeRow]) -> bool:
+        """Whether the CM row of edge j is still being pulled in (:func:`budgets.absorb`): never
+        in its safe set yet, so not a row the verdict counts, and unable to reach it at the next
+        sample whatever both robots do. h = R^2 - |d|^2 is concave in the positions, so over a
+        period it grows by at most dt |dh/dt| <= dt |g| 2 sqrt(2) max_speed (g = -2d; each
+        robot moves at most sqrt(2) max_speed in its box)."""
+        r = rows[0]
+        if j in self._counted or r.family != bar.CM or self.vmax is None or r.h >= 0.0:
+            return False
+        reach = math.hypot(*r.gs) * 2.0 * math.sqrt(2.0) * float(self.vmax) / self.view.rate_hz
+        return r.h + reach < 0.0
 
     def _late_robust(self, cs: dict[int, list[float]], k: int) -> None:
         """Robust to a partner that is late: its message of tick k - 1 has not arrived when this
