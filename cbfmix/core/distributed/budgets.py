@@ -91,7 +91,7 @@ def absorb(rows, cs: list[float], d: list[float], recovering: bool = False) -> l
     tree's pull-in a partner that approached too fast (short on OA) emptied the interval of
     the robot pulling it in, whose relaxation then fell short too, and the shortfall went back
     and forth (admm, lossless: 2110 of the 2135 uncertified robot-ticks of the first 6 s had an
-    empty interval, about 94 % of them emptied by the absorption). So
+    empty interval; the absorption had emptied 94 % of the empty intervals). So
     there the absorption stops where the interval closes: the recovering CM row absorbs last,
     then both rows in proportion to what they absorbed. Absorbing less never breaks the split
     (the shares still add up to at most each row's b) nor the certificate of a partner whose
