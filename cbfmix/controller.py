@@ -43,7 +43,7 @@ class CentralizedController:
     def tick(self, k: int, t: float, p, extra_p, u_human, u_ref) -> TickOutput:
         res = self.filter.step(p, extra_p, u_ref)
         extras: dict = {"qp_iterations": res.iterations}
-        if self.filter._plain is not None:  # rows with a late-command margin: who gave it up
+        if self.filter.builder.reaction:  # rows with a late-command margin: who gave it up
             none = np.zeros(len(res.u), dtype=bool)
             extras["reaction_dropped"] = res.info.get("reaction_dropped", none)
         return TickOutput(res.u, res.status, res.solve_time_s, extras)

@@ -349,12 +349,8 @@ class EdgeSolver:
         self.edges = self._active_edges(rows)
         self._owned = [j for j in self.edges if self.view.owns(j)]
         self._others = [j for j in self.edges if not self.view.owns(j)]
-        self.G_ind, self.b_ind = rows.ind_g, rows.ind_b
         self.f_ind = rows.ind_family.astype(int)
-        self._ind = [
-            (float(g[0]), float(g[1]), float(b))
-            for g, b in zip(self.G_ind, self.b_ind, strict=True)
-        ]
+        self._set_individual(rows.ind_g, rows.ind_b)
         self._reaction_dropped = self._drop_reaction_margin(rows)
         self._box = self._axis_box()
         for d in (self._seq, self._hist, self._acked, self._prop):
@@ -372,12 +368,13 @@ class EdgeSolver:
             return False
         if planar.project(0.0, 0.0, self._ind, float(self.vmax)) is not None:
             return False
-        self.b_ind = rows.ind_b_plain
-        self._ind = [
-            (float(g[0]), float(g[1]), float(b))
-            for g, b in zip(self.G_ind, self.b_ind, strict=True)
-        ]
+        self._set_individual(rows.ind_g, rows.ind_b_plain)
         return True
+
+    def _set_individual(self, G: np.ndarray, b: np.ndarray) -> None:
+        """This tick's individual rows ``G u + b >= 0``, as arrays and as float triples."""
+        self.G_ind, self.b_ind = G, b
+        self._ind = [(float(g[0]), float(g[1]), float(c)) for g, c in zip(G, b, strict=True)]
 
     def _active_edges(self, rows: LocalRows) -> dict[int, list[EdgeRow]]:
         """Edge rows per partner, CM before OA, without rows the speed box makes vacuous."""

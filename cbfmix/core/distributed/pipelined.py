@@ -372,8 +372,8 @@ class PipelinedEdge:
         period it grows by at most dt |dh/dt| <= dt |g| 2 sqrt(2) max_speed (g = -2d; each
         robot moves at most sqrt(2) max_speed in its box)."""
         r = rows[0]
-        if j in self._counted or r.family != bar.CM or self.vmax is None or r.h >= 0.0:
-            return False
+        if j in self._counted or r.family != bar.CM or self.vmax is None:
+            return False  # (a row at h >= 0 now is counted: step adds it first)
         reach = math.hypot(*r.gs) * 2.0 * math.sqrt(2.0) * float(self.vmax) / self.view.rate_hz
         return r.h + reach < 0.0
 

@@ -320,8 +320,7 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
             b = float(row_constant(view, fam, h))
             edge.append(EdgeRow(fam, j, g_self, g_other, h, b, row_constant_alone(view, fam, h)))
     gs, bs, hs, fs = [], [], [], []
-    plain: list[tuple[int, float]] = []  # (index in the individual rows, plain constant)
-    n_ind = 0
+    plain = []  # with a reaction time: the extra-agent rows' plain constants (the last rows)
     p = obs.p[None, :]
     if view.arena is not None:
         A = view.arena
@@ -330,21 +329,18 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
         hs.append(h[0])
         bs.append(row_constant(view, bar.ARENA, h[0]))
         fs.append(np.full(4, bar.ARENA))
-        n_ind += 4
     if view.wedge is not None:
         h, g = bar.wedge(p, view.wedge.slope, view.wedge.offset)
         gs.append(g)
         hs.append(h[0])
         bs.append(row_constant(view, bar.WEDGE, h[0]))
         fs.append(np.full(2, bar.WEDGE))
-        n_ind += 2
     for ob in view.obstacles:
         h, g = bar.disk(p, ob.center, ob.radius)
         gs.append(g)
         hs.append(h)
         bs.append(row_constant(view, bar.OBSTACLE, h))
         fs.append(np.array([bar.OBSTACLE]))
-        n_ind += 1
     for k, ex in enumerate(view.extras):
         if obs.extra_p is None:
             raise ValueError("extra-agent positions missing from the observation")
@@ -358,18 +354,16 @@ def local_rows(view: RobotView, obs: Observation) -> LocalRows:
             bs.append(
                 bar.extra_reaction_b(x, rob, a, view.rate_hz, view.reaction_time, ex.reaction_c)
             )
-            plain.append((n_ind, float(np.asarray(b_plain).reshape(-1)[0])))
+            plain.append(b_plain)
         else:
             bs.append(b_plain)
         fs.append(np.array([bar.EXTRA]))
-        n_ind += 1
     if gs:
         b_all = np.concatenate(bs)
         b_plain_all = None
         if plain:
             b_plain_all = b_all.copy()
-            for k, v in plain:
-                b_plain_all[k] = v
+            b_plain_all[len(b_all) - len(plain) :] = np.concatenate(plain)
         return LocalRows(
             edge, np.concatenate(gs), b_all, np.concatenate(hs), np.concatenate(fs), b_plain_all
         )
