@@ -14,6 +14,11 @@ wakes the loop at the node's next deadline (and on stop) with a session-local pu
 ``Keys.wake(I)``, which the inbox matches. The loop drains the inbox into the node, publishes
 what ``poll`` returns (one publisher per key, declared once at start) and blocks again.
 
+On the pipelined schedule the inbox is *quiet*: a tick uses only the solver messages of earlier
+ticks, so the loop blocks on a second channel (``Keys.wakeup(I)``: the forwarded frames and
+human commands, the timer) and reads the inbox with ``try_recv()`` when it wakes, and at least
+every ``QUIET_DRAIN``. A neighbour's message never wakes it (docs/protocol.md 3.6).
+
 Start-up: publishers, then subscribers, then the liveliness token ``{ns}/alive/agent/{id}``,
 so a process that sees the token knows the agent is subscribed. Shutdown (SIGINT, SIGTERM,
 the ``--parent-pid`` process gone, an exception, or :meth:`ZenohAgent.stop` from a test): the
@@ -56,6 +61,9 @@ QUEUE_MAX = 100_000  # inbox capacity; when full, Zenoh's receive thread waits (
 # this VM a timed wait wakes 60-120 us late (timer slack 50 us) and the wake put -> recv() hop
 # costs about 80 us more (measured: the loop woke 210 us p50 after its deadline without this)
 WAKE_EARLY = 0.00015  # [s]
+# Pipelined: the solver inbox is drained when the loop wakes for a frame, a human command or a
+# deadline, and at least this often, so that it never fills while the robot stands idle
+QUIET_DRAIN = 0.1  # [s]
 PR_SET_TIMERSLACK = 29
 
 
@@ -247,7 +255,13 @@ class ZenohAgent:
     liveliness token and fail-safe zero command.
     """
 
-    def __init__(self, node: AgentNode | list[AgentNode], config: zenoh.Config):
+    def __init__(
+        self,
+        node: AgentNode | list[AgentNode],
+        config: zenoh.Config,
+        *,
+        quiet_drain: float = QUIET_DRAIN,
+    ):
         self.nodes = list(node) if isinstance(node, (list, tuple)) else [node]
         if not self.nodes or len({n.rid for n in self.nodes}) != len(self.nodes):
             raise ValueError("a host needs at least one node and distinct robot ids")
@@ -263,8 +277,19 @@ class ZenohAgent:
         keys = self.node.keys
         self.hosted = len(self.nodes) > 1
         self.inbox_key = keys.host_inbox() if self.hosted else keys.inbox(self.node.rid)
-        self.wake_key = keys.wake(self.node.rid)
-        self.forward_key = keys.forward(self.node.rid)
+        # pipelined: solver messages are only read at the next tick, so they wait in a channel
+        # of their own that never wakes the loop; frames, human commands and the timer do
+        self.quiet_inbox = all(n.pipelined for n in self.nodes)
+        self.quiet_drain = quiet_drain
+        self.wakeups = 0  # the loop's returns from its blocking recv()
+        if self.quiet_inbox:
+            self.wakeup_key = keys.wakeup(self.node.rid)
+            self.wake_key = keys.wakeup_wake(self.node.rid)
+            self.forward_key = keys.wakeup_forward(self.node.rid)
+        else:
+            self.wakeup_key = self.inbox_key
+            self.wake_key = keys.wake(self.node.rid)
+            self.forward_key = keys.forward(self.node.rid)
         self.forwarded = 0  # samples that came through the inline forwarding callback
         self.unrouted = 0  # hosted: samples for no hosted node (not malformed: not ours)
         self._routes: dict[str, tuple[AgentNode, ...]] = {}
@@ -309,10 +334,10 @@ class ZenohAgent:
             tokens: list = []
             try:
                 with transport.declaring(self.name):
-                    inbox = self._declare(s, tokens)
+                    wakeups, quiet = self._declare(s, tokens)
                 realtime.freeze_heap()  # no full collection walks the imported modules mid-run
                 self.ready.set()
-                self._loop(inbox)
+                self._loop(wakeups, quiet)
             finally:
                 if self._waker is not None:
                     self._waker.close()
@@ -325,8 +350,10 @@ class ZenohAgent:
                 self.ready.set()
         return 0
 
-    def _declare(self, s: zenoh.Session, tokens: list) -> zenoh.Subscriber:
-        """Every publisher and subscriber, the waker, then one liveliness token per node."""
+    def _declare(self, s: zenoh.Session, tokens: list) -> tuple:
+        """Every publisher and subscriber, the waker, then one liveliness token per node.
+
+        Returns the channel the loop blocks on and, pipelined, the quiet solver inbox."""
         for node in self.nodes:
             for key in node.publications():
                 self._publisher(key)
@@ -335,6 +362,10 @@ class ZenohAgent:
         fwd = s.declare_publisher(self.forward_key, allowed_destination=local)
         self._local |= {self.wake_key, self.forward_key}
         inbox = s.declare_subscriber(self.inbox_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
+        wakeups, quiet = inbox, None
+        if self.quiet_inbox:
+            wakeups = s.declare_subscriber(self.wakeup_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
+            quiet = inbox
         covers = zenoh.KeyExpr(self.inbox_key)
         forward = self._forwarder(fwd)
         wanted = dict.fromkeys(k for n in self.nodes for k in n.subscriptions())
@@ -344,7 +375,7 @@ class ZenohAgent:
         self._waker = _Waker(wake, lambda: self._stop)
         for node in self.nodes:
             tokens.append(s.liveliness().declare_token(node.keys.alive("agent", node.rid)))
-        return inbox
+        return wakeups, quiet
 
     def _publisher(self, key: str) -> zenoh.Publisher:
         pub = self._pubs.get(key)
@@ -417,22 +448,38 @@ class ZenohAgent:
         dls = [d for n in self.nodes if (d := n.deadline()) is not None]
         return min(dls) if dls else None
 
-    def _loop(self, inbox) -> None:
+    def _loop(self, wakeups, quiet=None) -> None:
+        """Block on ``wakeups`` (everything, or pipelined: all but the solver messages, which
+        ``quiet`` holds until the loop wakes), deliver what came, publish what the nodes say.
+        Within a batch the quiet inbox goes first: the messages a tick consumes were sent at
+        earlier ticks, before the frame that starts it."""
         waker, nodes = self._waker, self.nodes
         while not self._stop:
             batch: list[tuple[str, bytes]] = []
             dl = self._deadline()
-            if dl is None or dl > time.monotonic():
-                waker.due(dl)
+            wake_at = dl
+            if quiet is not None:
+                drain = time.monotonic() + self.quiet_drain
+                wake_at = drain if dl is None else min(dl, drain)
+            first = None
+            if wake_at is None or wake_at > time.monotonic():
+                waker.due(wake_at)
                 try:
-                    self._take(inbox.recv(), batch)  # blocks: a sample, a wake or the stop
+                    first = wakeups.recv()  # blocks: a sample, a wake or the stop
+                    self.wakeups += 1
                 except zenoh.ZError:  # the session was closed under us
                     break
-            while (smp := inbox.try_recv()) is not None:
+            if quiet is not None:
+                while (smp := quiet.try_recv()) is not None:
+                    self._take(smp, batch)
+            woke = len(batch)
+            if first is not None:
+                self._take(first, batch)
+            while (smp := wakeups.try_recv()) is not None:
                 self._take(smp, batch)
             if self._stop:
                 break
-            if not batch and dl is not None:  # the timer's wake, a little early: spin it out
+            if len(batch) == woke and dl is not None:  # the timer's wake, early: spin it out
                 while 0.0 < dl - time.monotonic() <= 2 * WAKE_EARLY:
                     pass
             now = time.monotonic()

@@ -31,6 +31,16 @@ Variants, side by side in one run (every session on 127.0.0.1, multicast scoutin
   CA, one certificate per process) and, in every process and the router, Zenoh's access
   control, default deny, each process granted its own publication and its inbox.
 
+``--pipelined`` adds the pattern of the pipelined schedule (``cbfmix swarm``'s default), on
+``new-nbrs``'s transport: the router also plays the mocap bridge and publishes one frame per
+tick; each process waits for the frame, publishes one message to its graph neighbours at once
+and waits for nothing else (a tick uses the messages of earlier ticks). Its ``tick`` is the
+frame's publication to the process's own publication, the floor of the agents'
+pose-to-command latency. ``pipe-wake`` forwards the frame into the one inbox channel, so the
+neighbours' messages wake the loop as they come (``agent/main.py`` before the quiet inbox);
+``pipe-quiet`` blocks on a channel of the frames only and reads the messages from a second one
+when the frame comes, as the pipelined agents do (``ZenohAgent.quiet_inbox``).
+
 Per row: ``tick`` (first publication to the last message of the last exchange, p50 / p99 over all
 processes' ticks), ``exchange`` p50, the share of ticks that missed their 20 ms, CPU per process
 (CPU time / wall time, mean and max) and CPU per delivered message (all processes' and the
@@ -58,6 +68,8 @@ DATA = b"x" * 64  # one neighbour's data per exchange
 HEAD = struct.Struct("<iii")  # tick, exchange, source (new variants' payload header)
 VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-nbrs-tls", "new-client",
             "new-client-tls")  # fmt: skip
+PIPE_VARIANTS = ("pipe-wake", "pipe-quiet", "pipe-inline")  # the pipelined pattern (--pipelined)
+FRAME = struct.Struct("<id")  # tick, the frame's publication time (CLOCK_MONOTONIC)
 
 
 def graphs() -> dict[str, list[tuple[int, int]]]:
@@ -73,6 +85,9 @@ def graphs() -> dict[str, list[tuple[int, int]]]:
 
 def config(variant: str, *, mode: str, listen: list[str], connect: list[str], a=None, role=""):
     import zenoh
+
+    if variant.startswith("pipe"):
+        variant = "new-nbrs"  # the pipelined pattern runs on new-nbrs's transport
 
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
@@ -128,6 +143,8 @@ def child(a: dict) -> None:
     sys.setswitchinterval(0.0005)
     i, nbrs, variant = a["i"], a["nbrs"], a["variant"]
     router = f"{_scheme(variant)}/127.0.0.1:{a['router']}"
+    if variant.startswith("pipe"):
+        return pipe_child(a)
     if variant.startswith("new-client"):
         cfg = config(variant, mode="client", listen=[], connect=[router], a=a, role=f"agent-{i}")
     elif variant.startswith("new-nbrs"):  # one link per edge: the larger id connects to the smaller
@@ -249,18 +266,122 @@ def child(a: dict) -> None:
                       "wall_s": wall_s, "delivered": delivered, "dup": dup}))  # fmt: skip
 
 
+def _links(a: dict):
+    """new-nbrs's links: the router, and one link per edge (the larger id connects)."""
+    i, nbrs = a["i"], a["nbrs"]
+    conn = [f"tcp/127.0.0.1:{a['router']}"] + [
+        f"tcp/127.0.0.1:{a['ports'][str(j)]}" for j in nbrs if j < i
+    ]
+    listen = [f"tcp/127.0.0.1:{a['ports'][str(i)]}"]
+    return config(a["variant"], mode="peer", listen=listen, connect=conn)
+
+
+def pipe_child(a: dict) -> None:
+    """The pipelined pattern: on each frame, publish once to the neighbours; wait for nothing."""
+    import zenoh
+
+    i, nbrs, variant, ticks = a["i"], a["nbrs"], a["variant"], a["ticks"]
+    quiet = variant in ("pipe-quiet", "pipe-inline")
+    lat_ms, missed, wakes = [], 0, 0
+    got: dict[int, int] = {}
+    fifo = zenoh.handlers.FifoChannel
+    with zenoh.open(_links(a)) as s:
+        inbox = s.declare_subscriber(f"floor/*/to/**/{i}/**", fifo(4096))
+        loop_key = f"floor/{i}/loop/*" if quiet else None
+        wakeups = s.declare_subscriber(loop_key, fifo(4096)) if quiet else inbox
+        fwd_key = f"floor/{i}/loop/frame" if quiet else f"floor/{i}/to/{i}/frame"
+        fwd = s.declare_publisher(fwd_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+        def forward(sample) -> None:  # as agent/main.py: inline, a session-local put
+            fwd.put(sample.payload, attachment=str(sample.key_expr))
+
+        def on_frame(sample) -> None:  # pipe-inline: the tick on Zenoh's receive thread
+            nonlocal missed
+            k, t_pub = FRAME.unpack_from(sample.payload.to_bytes())
+            if k >= 0:
+                while (smp := inbox.try_recv()) is not None:
+                    take(smp)
+                pub.put(HEAD.pack(k, 0, i) + DATA * len(nbrs))
+                lat = time.monotonic() - t_pub
+                lat_ms.append(1e3 * lat)
+                missed += int(lat > PERIOD)
+            else:
+                fwd.put(sample.payload, attachment=str(sample.key_expr))  # the end: wake the loop
+
+        pub = s.declare_publisher(
+            f"floor/{i}/to/" + "/".join(map(str, sorted(nbrs))), express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.INTERACTIVE_HIGH,
+        )  # fmt: skip
+        cb = on_frame if variant == "pipe-inline" else forward
+        s.declare_subscriber("floor/frame", zenoh.handlers.Callback(cb, indirect=False))
+
+        def take(smp):
+            """Count a neighbour's message (None); a frame's (tick, publication time), or -1."""
+            b = smp.payload.to_bytes()
+            if str(smp.key_expr) == fwd_key:
+                k, t_pub = FRAME.unpack_from(b)
+                return k if k < 0 else (k, t_pub)
+            k, _, _ = HEAD.unpack_from(b)
+            got[k] = got.get(k, 0) + 1
+            return None
+
+        cpu0, w0 = time.process_time(), time.monotonic()
+        done = False
+        while not done:
+            first = wakeups.recv()
+            wakes += 1
+            frames = []
+            if quiet:
+                while (smp := inbox.try_recv()) is not None:
+                    take(smp)
+            for smp in [first] + list(iter(wakeups.try_recv, None)):
+                f = take(smp)
+                if f is not None:
+                    frames.append(f)
+            for f in frames:
+                if f == -1:  # the router's end of run
+                    done = True
+                    continue
+                k, t_pub = f
+                pub.put(HEAD.pack(k, 0, i) + DATA * len(nbrs))
+                lat = time.monotonic() - t_pub
+                lat_ms.append(1e3 * lat)
+                missed += int(lat > PERIOD)
+        cpu_s, wall_s = time.process_time() - cpu0, time.monotonic() - w0
+    delivered = sum(min(c, len(nbrs)) for c in got.values())
+    dup = sum(max(0, c - len(nbrs)) for c in got.values())
+    print(json.dumps({"ticks_ms": lat_ms, "ex_ms": lat_ms, "missed": missed, "cpu_s": cpu_s,
+                      "wall_s": wall_s, "delivered": delivered, "dup": dup,
+                      "wakes": wakes, "frames": len(lat_ms), "ticks": ticks}))  # fmt: skip
+
+
 def router(a: dict) -> None:
-    """The hub: a router-mode session; CPU time measured over the run's ticks."""
+    """The hub: a router-mode session; CPU time measured over the run's ticks. In the pipelined
+    pattern it also publishes the frames (tick, publication time), then a last frame -1."""
     import zenoh
 
     listen = [f"{_scheme(a['variant'])}/127.0.0.1:{a['router']}"]
     cfg = config(a["variant"], mode="router", listen=listen, connect=[], a=a, role="router")
-    with zenoh.open(cfg):
+    with zenoh.open(cfg) as s:
+        frames = None
+        if a["variant"].startswith("pipe"):
+            frames = s.declare_publisher(
+                "floor/frame", express=True, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+        pad = b"p" * (24 * len(a["ports"]))  # one pose per robot, as a mocap frame
         print("ready", flush=True)
         _wait_tick(a["t_start"])
         c0 = time.process_time()
+        if frames is not None:
+            for k in range(a["ticks"]):
+                _wait_tick(a["t_start"] + k * PERIOD)
+                frames.put(FRAME.pack(k, time.monotonic()) + pad)
         _wait_tick(a["t_start"] + a["ticks"] * PERIOD)
         c1 = time.process_time()
+        if frames is not None:
+            time.sleep(0.1)
+            frames.put(FRAME.pack(-1, 0.0))
         sys.stdin.read()  # until the parent closes it
     print(json.dumps({"cpu_s": c1 - c0}), flush=True)
 
@@ -289,7 +410,7 @@ def run_case(name: str, edges, exchanges: int, seconds: float, variant: str = "n
     ticks = int(seconds / PERIOD)
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     env.pop("ZENOH_RUNTIME", None)
-    if variant.startswith("new"):
+    if variant.startswith(("new", "pipe")):
         from cbfmix.transport import APP_RUNTIME
 
         env["ZENOH_RUNTIME"] = APP_RUNTIME  # the processes' runtime (cbfmix.transport)
@@ -363,7 +484,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true", help="k5 only, 3 s per run")
     p.add_argument("--seconds", type=float, default=None, help="wall seconds per run (default 5)")
-    p.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated subset")
+    p.add_argument(
+        "--variants", default=",".join(VARIANTS + PIPE_VARIANTS), help="comma-separated subset"
+    )
     p.add_argument("--graphs", default=None, help="comma-separated subset of k5,tree21")
     p.add_argument("--exchanges", default="1,14", help="comma-separated exchanges per tick")
     p.add_argument("--json", type=Path, default=None, help="also write the rows here")
@@ -372,7 +495,8 @@ def main(argv=None) -> int:
     g = graphs()
     cases = (args.graphs or ("k5" if args.quick else "k5,tree21")).split(",")
     variants = args.variants.split(",")
-    bad = [v for v in variants if v not in VARIANTS] + [c for c in cases if c not in g]
+    bad = [v for v in variants if v not in VARIANTS + PIPE_VARIANTS]
+    bad += [c for c in cases if c not in g]
     if bad:
         p.error(f"unknown variant or graph: {', '.join(bad)}")
     load = os.getloadavg()
@@ -387,8 +511,10 @@ def main(argv=None) -> int:
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     rows = []
     for name in cases:
-        for e in (int(x) for x in args.exchanges.split(",")):
-            for v in variants:
+        runs = [(int(x), v) for x in args.exchanges.split(",") for v in variants if v in VARIANTS]
+        runs += [(1, v) for v in variants if v in PIPE_VARIANTS]  # one frame a tick
+        for e, v in runs:
+            if True:
                 r = run_case(name, g[name], e, seconds, variant=v)
                 rows.append(r)
                 print(

@@ -110,6 +110,18 @@ class Keys:
         original key in the attachment)."""
         return f"{self.ns}/agent/{rid}/to/{rid}/forward"
 
+    def wakeup(self, rid: int | str) -> str:
+        """Session-local only, the pipelined loop: what wakes agent ``rid``'s loop (its frames,
+        human commands and timer, forwarded; :meth:`wakeup_wake`, :meth:`wakeup_forward`).
+        Outside :meth:`inbox`, so a solver message never wakes a pipelined loop."""
+        return f"{self.ns}/agent/{rid}/wakeup/*"
+
+    def wakeup_wake(self, rid: int | str) -> str:
+        return f"{self.ns}/agent/{rid}/wakeup/timer"
+
+    def wakeup_forward(self, rid: int | str) -> str:
+        return f"{self.ns}/agent/{rid}/wakeup/forward"
+
     def truth(self) -> str:
         """Simulator ground truth (all robots and extra agents in one message)."""
         return f"{self.ns}/sim/truth"

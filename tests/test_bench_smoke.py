@@ -52,12 +52,12 @@ def test_benchmark_scenarios_are_valid_and_sized_as_documented():
     assert allp.safety.oa_pairs == "all" and allp.safety.max_speed is not None
 
 
-@pytest.mark.parametrize("variant", ["new-nbrs", "new-nbrs-tls"])
+@pytest.mark.parametrize("variant", ["new-nbrs", "new-nbrs-tls", "pipe-quiet"])
 def test_transport_floor_benchmark_runs_its_smallest_case(variant):
     """bench_transport_floor.py: five processes really exchange their messages, also over
-    mutual TLS with the access policy (no timings asserted: the machine is shared; under load
-    the processes can start after the first deadlines and deliver nothing, so neither is the
-    delivered count)."""
+    mutual TLS with the access policy, and in the pipelined pattern, where the router publishes
+    the frames (no timings asserted: the machine is shared; under load the processes can start
+    after the first deadlines and deliver nothing, so neither is the delivered count)."""
     spec = importlib.util.spec_from_file_location(
         "cbfmix_bench_floor", BENCH.with_name("bench_transport_floor.py")
     )
@@ -65,8 +65,9 @@ def test_transport_floor_benchmark_runs_its_smallest_case(variant):
     spec.loader.exec_module(mod)
     edges = mod.graphs()["k5"]
     assert sorted(edges) == [(1, 2), (2, 3), (2, 4), (2, 5)]
-    r = mod.run_case("k5", edges, exchanges=2, seconds=1.0, variant=variant)
-    assert r["n"] == 5 and r["exchanges"] == 2 and r["variant"] == variant
+    e = 1 if variant.startswith("pipe") else 2
+    r = mod.run_case("k5", edges, exchanges=e, seconds=1.0, variant=variant)
+    assert r["n"] == 5 and r["exchanges"] == e and r["variant"] == variant and r["stuck"] == 0
     assert np.isfinite([r["tick_p50"], r["tick_p99"], r["ex_p50"], r["cpu"]]).all()
     assert 0.0 <= r["missed"] <= 1.0 and r["tick_p50"] > 0.0
 

@@ -945,6 +945,61 @@ def test_two_processes_hosting_the_team_command_what_the_in_process_controller_c
         assert (last["vx"], last["vy"]) == (0.0, 0.0)
 
 
+def _pipelined_agent(k5, hub, **kw):
+    agent = ZenohAgent(
+        AgentNode(k5, 2, method="admm", schedule="pipelined", pose_timeout=30.0),
+        connect_cfg(hub.endpoint),
+        **kw,
+    )
+    thread = threading.Thread(target=agent.serve, name="agent-2", daemon=True)
+    thread.start()
+    assert agent.ready.wait(WAIT), "agent did not start"
+    return agent, thread
+
+
+def test_a_pipelined_agent_is_not_woken_by_solver_messages_and_reads_them_at_its_next_frame(
+    k5, zenoh_hub
+):
+    """Solver messages wait in a quiet inbox until the loop wakes for a frame: a tick only
+    uses the messages of earlier ticks, and every wake-up costs a 2-core machine CPU that
+    the other agents of the tick are waiting for (bench_transport_floor.py, the quiet-inbox
+    rows). Junk is used as the messages because the node counts what it refuses."""
+    tap = Tap(zenoh_hub.session)
+    agent, thread = _pipelined_agent(k5, zenoh_hub, quiet_drain=30.0)
+    try:
+        assert agent.quiet_inbox and agent.wakeup_key != agent.inbox_key
+        k0 = first_tick(tap, 2, lambda k: tap.put(*frame_msg(k, team_positions(k5, k))))
+        woken = agent.wakeups
+        for _ in range(20):
+            tap.put(KEYS.solvers(3, [2]), b"\x00")
+        time.sleep(0.3)  # ample time for 20 samples to cross the hub
+        assert agent.wakeups == woken and agent.node.drops.total == 0, "a solver message woke it"
+        tap.put(*frame_msg(k0 + 1, team_positions(k5, k0 + 1)))
+        assert tap.at(KEYS.cmd(2), k0 + 1) is not None
+        assert wait_until(lambda: agent.node.drops.total == 20, WAIT)
+        assert agent.wakeups == woken + 1, "one wake-up for the frame, none for the messages"
+    finally:
+        agent.stop()
+        thread.join(WAIT)
+    assert not thread.is_alive()
+
+
+def test_a_pipelined_agent_standing_idle_still_drains_its_quiet_inbox(k5, zenoh_hub):
+    """No frame comes (the robot is idle): the quiet inbox is still read every
+    ``quiet_drain`` seconds, so a flood cannot fill it and stall Zenoh's receive thread."""
+    tap = Tap(zenoh_hub.session)
+    agent, thread = _pipelined_agent(k5, zenoh_hub, quiet_drain=0.05)
+    try:
+        for _ in range(20):
+            tap.put(KEYS.solvers(3, [2]), b"\x00")
+        assert wait_until(lambda: agent.node.drops.total == 20, WAIT)
+        assert tap.of(KEYS.cmd(2)) == [], "no frame, no tick: nothing was commanded"
+    finally:
+        agent.stop()
+        thread.join(WAIT)
+    assert not thread.is_alive()
+
+
 def test_zenoh_agent_drops_malformed_payloads_counts_them_and_keeps_its_command(
     k5, zenoh_hub, agents
 ):
