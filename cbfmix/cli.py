@@ -77,6 +77,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_USAGE
+    allowance = scn.safety.reaction_time if scn.safety is not None else 0.0
+    if scn.extras and args.cmd_latency > allowance:
+        print(
+            f"cbfmix: note: --cmd-latency {args.cmd_latency:g} s is beyond"
+            f" safety.reaction_time {allowance:g} s: the extra-agent rows assume a command"
+            f" starts within that time of its tick, so later ones may break them"
+            f" (docs/safety-filter.md, 'Late commands and the extra agent')",
+            file=sys.stderr,
+        )
     rec = simulate(
         scn,
         method=method,

@@ -1298,7 +1298,7 @@ def _check_across_sections(
     _check_timing(c, control.rate_hz, sim.rate_hz, sim.duration_s)
     _check_human_speed_box(c, safety, human)
     if safety is not None and control.rate_hz is not None:
-        _check_reaction_time(c, safety, control.rate_hz)
+        _check_reaction_time(c, safety, control.rate_hz, extras)
     if robots.start is not None and safety is not None:
         _check_start(c, robots.start, formation.edges, safety, extras)
 
@@ -1323,7 +1323,9 @@ def _check_human_speed_box(c: _Checker, safety: Safety | None, human: Human | No
         )
 
 
-def _check_reaction_time(c: _Checker, safety: Safety, rate_hz: float) -> None:
+def _check_reaction_time(
+    c: _Checker, safety: Safety, rate_hz: float, extras: tuple[ExtraAgent, ...]
+) -> None:
     """``safety.reaction_time`` checked against the control period (default 0).
 
     With a time above zero the extra-agent rows hold when a command starts up to that long
@@ -1333,7 +1335,10 @@ def _check_reaction_time(c: _Checker, safety: Safety, rate_hz: float) -> None:
     period) and the sampled-data rows, so a time above zero needs both. The default 0 keeps
     the rows that assume a command applies from its pose's instant: the robust rows ask a
     cornered team for more than the distributed methods can give (docs/safety-filter.md,
-    "Late commands and the extra agent", has the measurements).
+    "Late commands and the extra agent", has the measurements). The time bounds the
+    extra-agent rows only: without extra agents it would change nothing, and a reader would
+    take it for a margin on every row, so it is refused (unless the extra agents themselves
+    failed to parse, which has its own message).
     """
     period = 1.0 / rate_hz
     t = safety.reaction_time
@@ -1343,6 +1348,14 @@ def _check_reaction_time(c: _Checker, safety: Safety, rate_hz: float) -> None:
             f"must be below one control period ({period:g} s at control.rate_hz {rate_hz:g}):"
             f" a command that lands a period late never applies, got {t:g}",
         )
+    elif t > 0.0 and not extras:
+        if not any(p == "extra_agents" or p.startswith("extra_agents[") for p, _ in c.problems):
+            c.err(
+                "safety.reaction_time",
+                f"has no effect without extra_agents (it is the extra-agent rows' allowance"
+                f" for late commands; every other row assumes commands apply at once), got"
+                f" {t:g}; remove it or set 0",
+            )
     elif t > 0.0 and not (safety.sampled_data == "exact" and safety.max_speed is not None):
         c.err(
             "safety.reaction_time",

@@ -323,3 +323,28 @@ def test_commands_landing_up_to_five_periods_late_keep_k5_safe():
     scn = load_scenario(SCENARIOS / "k5_huil.yaml")
     s = simulate(scn, method="admm", duration=20, cmd_latency=0.1, seed=1, progress=False)
     assert s.summary()["violations"] == 0
+
+
+def test_simulate_says_when_its_command_latency_is_beyond_the_reaction_time(tmp_path, capsys):
+    """A careless --cmd-latency beyond safety.reaction_time runs (the latency benchmark does it
+    on purpose) but says, in one line, that the extra-agent rows no longer cover it; within the
+    time, or with no extra agent, nothing is said."""
+    import yaml
+
+    s11 = ROOT / "config" / "scenarios" / "s11_k3_extra.yaml"
+    timed = yaml.safe_load(s11.read_text())
+    timed["safety"]["reaction_time"] = 0.01
+    (tmp_path / "timed.yaml").write_text(yaml.safe_dump(timed))
+    run = ["simulate", "--duration", "0.1", "--quiet"]
+    for path, latency, noted in [
+        (s11, "0.005", True),
+        (tmp_path / "timed.yaml", "0.01", False),
+        (tmp_path / "timed.yaml", "0.015", True),
+        (K5, "0.015", False),
+    ]:
+        assert main([*run, str(path), "--cmd-latency", latency]) == 0
+        err = capsys.readouterr().err
+        notes = [ln for ln in err.splitlines() if "note: --cmd-latency" in ln]
+        assert len(notes) == int(noted), (path.name, latency, err)
+        if noted:
+            assert "beyond safety.reaction_time" in notes[0]

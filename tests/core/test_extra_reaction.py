@@ -277,6 +277,23 @@ def test_a_bad_reaction_time_is_one_clear_error(safety, says):
     assert "t.yaml" in text and "safety.reaction_time" in text and says in text
 
 
+def test_a_reaction_time_without_extra_agents_is_refused_as_having_no_effect():
+    """It bounds the extra-agent rows only: a reader could take it for a margin on every row."""
+    d = {**SCN, "safety": {**SCN["safety"], "reaction_time": 0.01}}
+    del d["extra_agents"]
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(d, "t.yaml")
+    text = str(e.value)
+    assert "t.yaml: safety.reaction_time: has no effect without extra_agents" in text
+    assert len(text.strip().splitlines()) == 1, text
+    assert parse_scenario({**d, "safety": SCN["safety"]}, "t.yaml").safety.reaction_time == 0.0
+    # broken extra agents say so themselves; the reaction time adds no second message
+    bad = {**d, "extra_agents": [{"start": "here"}]}
+    with pytest.raises(ScenarioError) as e:
+        parse_scenario(bad, "t.yaml")
+    assert "extra_agents[0]" in str(e.value) and "no effect" not in str(e.value)
+
+
 def test_the_team_filter_and_the_robot_build_the_same_extra_rows():
     """RowBuilder (centralized) and local_rows (one robot's) give the same robust constant."""
     scn = _scn(reaction_time=0.012)
