@@ -8,6 +8,7 @@
     python benchmarks/bench_swarm.py --zenoh-mode peer # the processes' Zenoh topology
     python benchmarks/bench_swarm.py --security both   # secured and --insecure side by side
     python benchmarks/bench_swarm.py --cases tree21 --hosting 1 auto  # agents per process
+    python benchmarks/bench_swarm.py --cases k5 --methods admm --against ../old --rounds 3
 
 Each row is one ``cbfmix swarm SCENARIO --method M [--iterations 5] --duration D --record
 TMP`` run as a subprocess (router, simulator, mocap bridge, operator, N agents, all separate
@@ -34,6 +35,14 @@ side (one process per robot, ``1``, against the default packing, ``auto``):
 - ``DEGRADED``, ``missing``: fraction of robot-ticks whose command was DEGRADED (a
   neighbour's state or solver message came too late) or never arrived (the agent skipped the
   tick); ``viol``: ticks with a violated barrier row (summary ``violations``).
+
+``--against DIR`` runs every configuration with another checkout of this repository too,
+alternating with this one (``--rounds R`` pairs: this, DIR, this, DIR, ...), each with its
+own scenario files, and ends with a table of the medians over the rounds and their ratios.
+This machine's speed drifts by up to 2x within minutes, so only alternated runs compare. The
+other checkout runs through a directory of links that lays it out as the installed package
+(``cbfmix/`` with ``agent/``, ``sim/``, ``mocap_bridge/``, ``operator/`` inside it) on
+``PYTHONPATH``, so it needs no install of its own, only the same dependencies.
 
 Cases: ``k5`` = config/scenarios/k5_huil.yaml (star graph, 4 edges), ``tree21`` =
 config/scenarios/s13b_k21_tree.yaml (20-edge tree), ``comb50`` = a generated 50-robot comb
@@ -143,6 +152,57 @@ def machine() -> str:
         f"machine: {cpu}, {os.cpu_count()} cores, load average {la}; Python "
         f"{platform.python_version()}; {', '.join(vers)}"
     )
+
+
+PROCESS_PACKAGES = ("agent", "sim", "mocap_bridge", "operator")  # cbfmix.<name> = <name>/
+
+
+def checkout_env(checkout: Path, farm: Path, env: dict) -> dict:
+    """The environment that runs ``python -m cbfmix`` from ``checkout``: ``farm/cbfmix`` holds a
+    link to each entry of ``checkout/cbfmix`` and to each process folder, the layout the
+    installed package has (pyproject.toml's package-dir), and ``farm`` goes first on
+    ``PYTHONPATH``."""
+    checkout = checkout.resolve()
+    if not (checkout / "cbfmix" / "__init__.py").is_file() or not all(
+        (checkout / name / "main.py").is_file() for name in PROCESS_PACKAGES
+    ):
+        raise SystemExit(f"bench_swarm.py: --against {checkout}: not a checkout of cbfmix")
+    pkg = farm / "cbfmix"
+    pkg.mkdir(parents=True, exist_ok=True)
+    for entry in (checkout / "cbfmix").iterdir():
+        if entry.name != "__pycache__":
+            (pkg / entry.name).symlink_to(entry)
+    for name in PROCESS_PACKAGES:
+        (pkg / name).symlink_to(checkout / name)
+    old = env.get("PYTHONPATH")
+    return {**env, "PYTHONPATH": str(farm) + (os.pathsep + old if old else "")}
+
+
+def medians(rows: list[dict]) -> dict:
+    """Medians over rounds of the figures the comparison table shows (None where missing)."""
+
+    def med(vals):
+        vals = [v for v in vals if v is not None]
+        return float(np.median(vals)) if vals else None
+
+    def figs(s):
+        pa = s.get("per_agent", [])
+        st, n = s.get("statuses", {}), max(1, len(pa))
+        cpu = [a["cpu_percent"] for a in pa if a.get("cpu_percent") is not None]
+        rate = (s.get("control_rate_hz") or {}).get("median")
+        lat = ((s.get("latency_ms") or {}).get("pose_to_cmd_at_agent") or {}).get("p50")
+        return {
+            "ok": 100.0 * st.get("OK", 0) / max(1, s.get("steps", 0) * n)
+            if s.get("steps")
+            else None,
+            "rate": rate,
+            "lat": lat,
+            "cpu": np.mean(cpu) / 100.0 / rate * 1e3 if cpu and rate else None,
+            "viol": s.get("violations"),
+        }
+
+    got = [figs(s) for s in rows]
+    return {k: med([g[k] for g in got]) for k in ("ok", "rate", "lat", "cpu", "viol")}
 
 
 def run_case(
@@ -258,6 +318,30 @@ def hosting_label(m: str, s: dict) -> str:
     return f", {len(blocks)} agent processes ({m})"
 
 
+def config_label(method: str, secured: bool) -> str:
+    return f"{LABELS.get(method, method)}, {'secured' if secured else 'insecure'}"
+
+
+def print_comparison(compared: list, rounds: int, against: Path) -> None:
+    """The medians over the alternated rounds, this checkout / the other, and their ratio."""
+    print(f"\nmedians over {rounds} alternated round(s), this checkout / {against}:\n")
+    print("| N agents | run | OK [%] | rate median [Hz] | pose->cmd at agents p50 [ms] |"
+          " CPU/agent/tick [ms] | viol |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    for case, method, secured, m, runs in compared:
+        a, b = medians(runs["this"]), medians(runs["against"])
+
+        def cell(k, d=1, a=a, b=b):
+            x, y = a[k], b[k]
+            if x is None or y is None:
+                return f"{_f(x, d)} / {_f(y, d)}"
+            return f"{x:.{d}f} / {y:.{d}f}" + (f" ({x / y:.2f}x)" if y else "")
+
+        label = f"{config_label(method, secured)}, --agents-per-process {m}"
+        print(f"| {case} | {label} | {cell('ok')} | {cell('rate')} | {cell('lat', 2)}"
+              f" | {cell('cpu', 2)} | {_f(a['viol'], 0)} / {_f(b['viol'], 0)} |")  # fmt: skip
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="N = 5 only, 5 s runs")
@@ -289,7 +373,16 @@ def main(argv: list[str] | None = None) -> int:
         help="cbfmix swarm --agents-per-process values to run side by side (default: auto;"
         " e.g. --hosting 1 auto: one process per robot next to the default packing)",
     )
+    ap.add_argument(
+        "--against", type=Path, default=None, metavar="DIR",
+        help="another checkout of this repository, run alternately with this one",
+    )  # fmt: skip
+    ap.add_argument(
+        "--rounds", type=int, default=1, metavar="R", help="runs of each configuration (default 1)"
+    )
     args = ap.parse_args(argv)
+    if args.rounds < 1:
+        ap.error("--rounds must be at least 1")
     modes = {"both": (True, False), "secured": (True,), "insecure": (False,)}[args.security]
     cases = args.cases or (["k5"] if args.quick else list(CASES))
     duration = args.duration or (5.0 if args.quick else 10.0)
@@ -300,9 +393,19 @@ def main(argv: list[str] | None = None) -> int:
         env.setdefault("XDG_CONFIG_HOME", str(tmp / "xdg-config"))
         env.setdefault("XDG_DATA_HOME", str(tmp / "xdg-data"))
         paths = dict(CASES)
+        sides = [("this", env, paths)]
+        if args.against is not None:
+            other = checkout_env(args.against, tmp / "against", env)
+            theirs = {
+                k: None if v is None else args.against / v.relative_to(ROOT)
+                for k, v in paths.items()
+            }
+            sides.append(("against", other, theirs))
         if "comb50" in cases:
             paths["comb50"] = tmp / "comb50.yaml"
             paths["comb50"].write_text(comb50_yaml())
+            for _, _, ps in sides[1:]:
+                ps["comb50"] = paths["comb50"]
             subprocess.run(
                 [sys.executable, "-m", "cbfmix", "check", "-q", str(paths["comb50"])], check=True
             )
@@ -318,21 +421,28 @@ def main(argv: list[str] | None = None) -> int:
             " RSS / PSS per agent [MB] | viol | load |"
         )
         print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-        for case in cases:
-            for method in args.methods:
-                for secured in modes:
-                    for m in args.hosting:
-                        s = run_case(paths[case], method, duration, tmp, env,
-                                     args.startup_timeout, args.zenoh_mode, secured, m)  # fmt: skip
-                        label = (
-                            f"{LABELS.get(method, method)}, {'secured' if secured else 'insecure'}"
-                        )
-                        label += hosting_label(m, s)
-                        print(row(case, label, s), flush=True)
-                        if s.get("_error"):
-                            print(f"<!-- {case} {method} failed: {s['_error'][-400:]!r} -->")
-                        results.append({"case": case, "method": method, "secured": secured,
-                                        "agents_per_process": m, "summary": s})  # fmt: skip
+        configs = [(c, me, se, m) for c in cases for me in args.methods for se in modes
+                   for m in args.hosting]  # fmt: skip
+        compared = []
+        for case, method, secured, m in configs:
+            runs: dict[str, list[dict]] = {side: [] for side, _, _ in sides}
+            for rnd in range(args.rounds):
+                for side, side_env, side_paths in sides:
+                    s = run_case(side_paths[case], method, duration, tmp, side_env,
+                                 args.startup_timeout, args.zenoh_mode, secured, m)  # fmt: skip
+                    runs[side].append(s)
+                    label = config_label(method, secured) + hosting_label(m, s)
+                    if len(sides) > 1 or args.rounds > 1:
+                        label += f" [{side}, round {rnd + 1}]"
+                    print(row(case, label, s), flush=True)
+                    if s.get("_error"):
+                        print(f"<!-- {case} {method} failed: {s['_error'][-400:]!r} -->")
+                    results.append({"case": case, "method": method, "secured": secured,
+                                    "agents_per_process": m, "side": side, "round": rnd + 1,
+                                    "summary": s})  # fmt: skip
+            compared.append((case, method, secured, m, runs))
+        if len(sides) > 1:
+            print_comparison(compared, args.rounds, args.against)
     if args.json:
         args.json.write_text(json.dumps(results, indent=1) + "\n")
     return 0

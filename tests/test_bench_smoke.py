@@ -104,3 +104,35 @@ def test_the_node_benchmark_runs_the_real_node(capsys):
     with pytest.raises(SystemExit):
         mod.main(["--against", str(BENCH.parent)])
     assert "not a checkout" in capsys.readouterr().err
+
+
+def test_the_swarm_benchmark_runs_another_checkout_from_its_own_files(tmp_path):
+    """bench_swarm.py --against DIR: the processes it starts import cbfmix and its process
+    packages (cbfmix.agent, ...) from DIR, not from the installed checkout; a directory that
+    is not a checkout is a one-line usage error."""
+    import os
+    import subprocess
+    import sys
+
+    spec = importlib.util.spec_from_file_location(
+        "cbfmix_bench_swarm", BENCH.parent / "bench_swarm.py"
+    )
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    other = tmp_path / "other"
+    (other / "cbfmix").mkdir(parents=True)
+    (other / "cbfmix" / "__init__.py").write_text("MARK = 'other cbfmix'\n")
+    for name in mod.PROCESS_PACKAGES:
+        (other / name).mkdir()
+        (other / name / "__init__.py").write_text("")
+        (other / name / "main.py").write_text(f"MARK = 'other {name}'\n")
+    env = mod.checkout_env(other, tmp_path / "farm", dict(os.environ))
+    code = (
+        "import cbfmix, cbfmix.agent.main as a, cbfmix.sim.main as s;"
+        " print(cbfmix.MARK, a.MARK, s.MARK)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         cwd=tmp_path, check=True)  # fmt: skip
+    assert out.stdout.split() == ["other", "cbfmix", "other", "agent", "other", "sim"]
+    with pytest.raises(SystemExit, match="not a checkout"):
+        mod.checkout_env(tmp_path, tmp_path / "farm2", {})
