@@ -202,9 +202,6 @@ def test_certified_commands_satisfy_every_row_at_any_k_and_under_loss(method, cl
 # one unconverged step per tick leaves a hub's certified QP infeasible on the second tick
 # (surveyed on seeds 0..39; ADMM's first tick starts from the half split)
 HANDOVER_SEEDS = {"admm": (16, 37), "dual": (16, 18, 22)}
-# the states that violate without the settle step (dual seed 16 stopped needing it once a robot
-# with no standstill-safe command took the least trust in its partners, _least_trust)
-NEEDS_SETTLE = {"admm": (16, 37), "dual": (18, 22)}
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -229,7 +226,7 @@ def test_the_settle_step_hands_a_budget_deficit_to_the_partner(method, monkeypat
         assert all(int(status[i]) == Status.UNCERTIFIED for i in handed)
     monkeypatch.setattr(EdgeSolver, "closings", property(lambda self: 1))
     worse = [seed for seed in HANDOVER_SEEDS[method] if (run(seed)[0] < -1e-6).any()]
-    assert set(worse) >= set(NEEDS_SETTLE[method]), "without the settle step these states violate"
+    assert worse == list(HANDOVER_SEEDS[method]), "without the settle step these states violate"
 
 
 @pytest.mark.parametrize("method", METHODS)

@@ -206,41 +206,12 @@ def test_late_commands_break_rows_only_when_robots_count_on_partners():
     assert sum(off) > 0
 
 
-LOCKSTEP = dict(method="admm", schedule="lockstep", iterations=5, progress=False)
-
-
-def test_lockstep_takes_the_least_trust_in_partners_when_no_command_is_standstill_safe():
-    """K5 HuIL's cm:2-3 starts at h = 0 and the hub has no standstill-safe command. Lockstep
-    used to take its whole split share then, status OK and not flagged, and commands up to
-    19 ms late broke the row from tick 1 (5 and 1 violating ticks on seeds 0 and 2, all
-    within 0.12 s; the swarm's lockstep runs broke it at t = 0.02 s). It now uses as little
-    beyond its alone-room as the split allows, flagged ``trusting``: nothing breaks."""
-    for seed in (0, 2):
-        rec = simulate(K5, duration=1.0, cmd_latency=0.019, seed=seed, **LOCKSTEP)
-        assert rec.summary()["violations"] == 0, f"seed {seed}"
-        tr = rec.extra_arrays["trusting"]
-        assert tr[:5].any() and (rec.status[tr] == 0).all()
-
-
-def test_lockstep_stands_still_where_that_is_safe_whatever_the_partners_do():
-    """On the 21-robot tree's pull-in, a robot with no standstill-safe command whose partners'
-    shares all fit the room its row leaves them alone stops for the tick (DEGRADED, zero)
-    instead of counting on them: without that step commands 15 ms late broke cm:20-21 from
-    t = 5.6 s (seeds 0 and 2: 5 and 2 ticks in 7 s), with it none did (as the pipelined
-    schedule's ``_standing_is_safe``)."""
-    tree = load_scenario(SCENARIOS / "s13b_k21_tree.yaml")
-    for seed in (0, 2):
-        rec = simulate(tree, duration=7.0, cmd_latency=0.015, seed=seed, **LOCKSTEP)
-        assert rec.summary()["violations"] == 0, f"seed {seed}"
-        stood = rec.status == 4  # DEGRADED: lossless, so only the standstill stop
-        assert stood.any() and not rec.u[stood].any()
-
-
 def test_commands_that_count_on_partners_are_counted_and_only_ok_ones():
     """S8's robot pushed by the extra agent towards a neighbour has no standstill-safe
     command: its least-trust commands are OK, flagged ``trusting`` per robot and tick, and
-    counted in the summary and its printout, on both schedules. Without the cut no command
-    is flagged (every share is the split's)."""
+    counted in the summary and its printout. Without the cut no command is flagged (every
+    share is the split's). Lockstep has no least-trust step, but a command that takes more
+    than its alone-room is flagged there too (it used to count as plain OK)."""
     from cbfmix.record import format_summary
 
     s8 = load_scenario(SCENARIOS / "s8_sml_k5_extra.yaml")
@@ -259,3 +230,6 @@ def test_commands_that_count_on_partners_are_counted_and_only_ok_ones():
     lt = lock.extra_arrays["trusting"]
     assert lt.any() and (lock.status[lt] == 0).all()
     assert lock.summary()["trusting_robot_ticks"] == int(lt.sum())
+    off = simulate(s8, method="admm", duration=1, schedule="lockstep", standstill=False,
+                   progress=False)  # fmt: skip
+    assert not off.extra_arrays["trusting"].any()

@@ -36,7 +36,6 @@ from cbfmix.core.status import Status
 # settle step: price per unit of budget shortfall per |g| (individual rows: 1e8)
 HANDOVER_PRICE = 1e3
 H_PRICE_FLOOR = 1e-2  # a budget row's relaxation costs HANDOVER_PRICE / max(|h|, this) per |g|
-LEAST_TRUST_PRICE = 1e4  # per unit of a share used beyond b_alone (per unit |g|): above tracking
 
 
 def handover_price(h) -> np.ndarray:
@@ -724,16 +723,8 @@ class EdgeSolver:
 
         First, with ``standstill`` (the default), the same QP with every share cut to what this
         robot alone may use of its row (:func:`budgets.standstill`): its command is then safe
-        whether or not each partner's command reaches its robot in time. If that is infeasible
-        and standing still is safe whatever the partners apply (:meth:`_standing_is_safe`), the
-        robot stands still for the tick (DEGRADED). Only then are the shares used as split, as
-        little beyond ``b_alone`` as the split allows (:meth:`_least_trust`): certified if every
-        partner is on time, which ``info["trusting"]`` reports (:meth:`_trusts`). Before these
-        two steps (the pipelined schedule's), K5 HuIL's hub (cm:2-3 starts at h = 0) took its
-        whole split share from tick 1 on with status OK, and a command 19 ms late broke the row
-        (``cbfmix simulate ... --schedule lockstep --iterations 5 --cmd-latency 0.019``: 5 and 1
-        violating ticks on seeds 0 and 2, 0 since; the swarm's lockstep runs broke it at
-        t = 0.02 s)."""
+        whether or not each partner's command reaches its robot in time. Only if that is
+        infeasible are the shares used as split."""
         if self.standstill:
             capped = {j: budgets.standstill(self.edges[j], c) for j, c in cs.items()}
             if capped != cs:
@@ -741,11 +732,6 @@ class EdgeSolver:
                 u, st = self._solve(self.u_ref, G, b, fam, self.w)
                 if st == Status.OK:
                     return np.asarray(u, dtype=float), int(st)
-                if self._standing_is_safe(cs):
-                    return np.zeros(2), int(Status.DEGRADED)
-                least = self._least_trust(cs, capped)
-                if least is not None:
-                    return least, int(Status.OK)
         G, b, fam = self._stack(cs)
         u, st = self._solve(self.u_ref, G, b, fam, self.w)
         if st != Status.OK and np.isfinite(self.u_ref).all():
@@ -760,53 +746,12 @@ class EdgeSolver:
                 return np.asarray(x, dtype=float), int(Status.RELAXED)
         return np.asarray(u, dtype=float), int(st)
 
-    def _standing_is_safe(self, cs: dict[int, list[float]]) -> bool:
-        """Zero is safe for this robot whatever its partners apply within their shares: zero
-        meets its individual rows, and every partner's share (at most ``b - c`` of a row whose
-        share here is ``c``: the split, the hedge and every absorption keep the two shares
-        within b) is within ``b_alone``, the room the row leaves one robot while the other
-        stands still (:func:`budgets.standstill`)."""
-        if (self.b_ind < 0.0).any():
-            return False
-        return all(
-            r.b - c <= r.b_alone
-            for j, rows in self.edges.items()
-            for r, c in zip(rows, cs[j], strict=True)
-        )
-
-    def _least_trust(
-        self, cs: dict[int, list[float]], capped: dict[int, list[float]]
-    ) -> np.ndarray | None:
-        """The command that uses as little of its rows beyond ``b_alone`` as it can: the
-        individual rows and the shares as split hard, the cut shares soft with an L1 price
-        that dominates tracking (as the pipelined schedule's). A partner whose command is late
-        then costs the row at most that excess for a period. None if the hard rows cannot all
-        hold (the caller's relaxation follows)."""
-        G, b, _ = self._stack(cs)
-        n_hard = len(b)
-        soft = [
-            (r.g_self, cap)
-            for j, rows in self.edges.items()
-            for r, c, cap in zip(rows, cs[j], capped[j], strict=True)
-            if cap < c
-        ]
-        if not soft or not np.isfinite(self.u_ref).all():
-            return None
-        G = np.vstack([G, np.array([g for g, _ in soft], dtype=float)])
-        b = np.concatenate([b, np.array([cap for _, cap in soft], dtype=float)])
-        price = np.full(len(b), 1e8)
-        price[n_hard:] = LEAST_TRUST_PRICE
-        sol = self.qp.relaxed(
-            self.u_ref, G, b, price / np.maximum(np.hypot(G[:, 0], G[:, 1]), 1e-9), self.w
-        )
-        if sol.status == Status.STOPPED:
-            return None
-        u = np.asarray(sol.u, dtype=float)
-        return u if (G[:n_hard] @ u + b[:n_hard] >= -FEASIBILITY_TOL).all() else None
-
     def _trusts(self, u: np.ndarray, cs: dict[int, list[float]]) -> bool:
         """The applied command uses more of a row than this robot alone may (``b_alone``): it
-        is certified only if every partner's command reaches its robot in time."""
+        is certified only if every partner's command reaches its robot in time (the
+        standstill-capped QP was infeasible). Reported as ``info["trusting"]``, as the
+        pipelined schedule reports its own; before, such a lockstep command counted as plain
+        OK (K5 HuIL's hub at start-up, on cm:2-3's boundary)."""
         if not self.standstill:
             return False
         return any(

@@ -96,7 +96,6 @@ from cbfmix.core.distributed import budgets, planar
 from cbfmix.core.distributed.admm import AdmmSolver
 from cbfmix.core.distributed.edge import (
     FEASIBILITY_TOL,
-    LEAST_TRUST_PRICE,
     STIFF_CAP,
     STIFF_TOL,
     _floats,
@@ -118,6 +117,7 @@ KIND = "pl"  # the one message kind of the pipelined schedule
 HISTORY = 8  # ticks of sent values / proposals kept
 RESET_TICKS = 5  # an edge silent for longer is reset
 SMALL = 10  # the certified u-step is solved in plain floats up to this many rows
+LEAST_TRUST_PRICE = 1e4  # per unit of a share used beyond b_alone (per unit |g|): above tracking
 ROOM_PRICE = 1e3  # a shortfall beyond a row's room costs this many times its handover price
 ROOM_PRICE_CAP = 1e7  # (per unit |g|) below the individual rows' 1e8
 
