@@ -178,31 +178,37 @@ def checkout_env(checkout: Path, farm: Path, env: dict) -> dict:
     return {**env, "PYTHONPATH": str(farm) + (os.pathsep + old if old else "")}
 
 
+def figures(s: dict) -> dict:
+    """One run's shares of robot-ticks [%] (OK, DEGRADED, missing), median rate, agents'
+    pose-to-command p50, CPU per agent per tick [ms] and violations (None where missing: a run
+    cut short may lack the rate and latency figures)."""
+    pa = s.get("per_agent", [])
+    st = s.get("statuses", {})
+    robot_ticks = max(1, s.get("steps", 0) * len(pa))
+    cpu = [a["cpu_percent"] for a in pa if a.get("cpu_percent") is not None]
+    rate = (s.get("control_rate_hz") or {}).get("median")
+    share = (lambda x: 100.0 * x / robot_ticks) if s.get("steps") else (lambda x: None)
+    return {
+        "ok": share(st.get("OK", 0)),
+        "deg": share(st.get("DEGRADED", 0)),
+        "miss": share(s.get("missing_commands", 0)),
+        "rate": rate,
+        "lat": ((s.get("latency_ms") or {}).get("pose_to_cmd_at_agent") or {}).get("p50"),
+        # CPU share x wall time / commanded ticks; the solver's own part is telemetry
+        # compute_us, the rest is transport, decoding and the loop
+        "cpu": np.mean(cpu) / 100.0 / rate * 1e3 if cpu and rate else None,
+        "viol": s.get("violations"),
+    }
+
+
 def medians(rows: list[dict]) -> dict:
     """Medians over rounds of the figures the comparison table shows (None where missing)."""
-
-    def med(vals):
-        vals = [v for v in vals if v is not None]
-        return float(np.median(vals)) if vals else None
-
-    def figs(s):
-        pa = s.get("per_agent", [])
-        st, n = s.get("statuses", {}), max(1, len(pa))
-        cpu = [a["cpu_percent"] for a in pa if a.get("cpu_percent") is not None]
-        rate = (s.get("control_rate_hz") or {}).get("median")
-        lat = ((s.get("latency_ms") or {}).get("pose_to_cmd_at_agent") or {}).get("p50")
-        return {
-            "ok": 100.0 * st.get("OK", 0) / max(1, s.get("steps", 0) * n)
-            if s.get("steps")
-            else None,
-            "rate": rate,
-            "lat": lat,
-            "cpu": np.mean(cpu) / 100.0 / rate * 1e3 if cpu and rate else None,
-            "viol": s.get("violations"),
-        }
-
-    got = [figs(s) for s in rows]
-    return {k: med([g[k] for g in got]) for k in ("ok", "rate", "lat", "cpu", "viol")}
+    got = [figures(s) for s in rows]
+    out = {}
+    for k in ("ok", "rate", "lat", "cpu", "viol"):
+        vals = [g[k] for g in got if g[k] is not None]
+        out[k] = float(np.median(vals)) if vals else None
+    return out
 
 
 def run_case(
@@ -286,24 +292,15 @@ def row(case: str, method: str, s: dict) -> str:
     r = s.get("control_rate_hz") or {"min": None, "median": None}
     lat = (s.get("latency_ms") or {}).get("pose_to_cmd") or {"p50": None, "p99": None}
     ag = (s.get("latency_ms") or {}).get("pose_to_cmd_at_agent", {})
-    st = s.get("statuses", {})
-    robot_ticks = max(1, s["steps"] * n)
-    ok = 100.0 * st.get("OK", 0) / robot_ticks
-    deg = 100.0 * st.get("DEGRADED", 0) / robot_ticks
-    miss = 100.0 * s.get("missing_commands", 0) / robot_ticks
-    # CPU per agent per tick: CPU share x wall time / commanded ticks; the solver's own part
-    # (telemetry compute_us); the rest is transport, decoding and the loop
-    per_tick = None
-    if cpu and r.get("median"):
-        per_tick = np.mean(cpu) / 100.0 / r["median"] * 1e3
+    fig = figures(s)
     solver = (s.get("compute_us_per_robot") or {}).get("p50")
     return (
         f"| {n} ({case}) | {LABELS.get(method, method)} | {_f(r['min'])} / {_f(r['median'])} |"
-        f" {_f(ok, 1)} % | {_f(miss, 1)} % / {_f(deg, 0)} % |"
+        f" {_f(fig['ok'], 1)} % | {_f(fig['miss'], 1)} % / {_f(fig['deg'], 0)} % |"
         f" {_f(ag.get('p50'), 2)} / {_f(ag.get('p99'))} |"
         f" {_f(lat['p50'], 2)} / {_f(lat['p99'])} |"
         f" {_f(np.median(p50s) if p50s else None, 2)} / {_f(max(p99s) if p99s else None)} |"
-        f" {_f(per_tick, 2)} ({_f(None if solver is None else solver / 1e3, 2)}) |"
+        f" {_f(fig['cpu'], 2)} ({_f(None if solver is None else solver / 1e3, 2)}) |"
         f" {_f(np.mean(cpu) if cpu else None, 0)} ({_f(max(cpu) if cpu else None, 0)}) |"
         f" {_f(np.mean(rss) if rss else None, 0)} / {_f(np.mean(pss) if pss else None, 0)} |"
         f" {s.get('violations', '-')} | {_f(s['_load_before'])} |"

@@ -282,7 +282,8 @@ def pipe_child(a: dict) -> None:
 
     i, nbrs, variant, ticks = a["i"], a["nbrs"], a["variant"], a["ticks"]
     quiet = variant in ("pipe-quiet", "pipe-inline")
-    lat_ms, missed, wakes = [], 0, 0
+    lat_ms: list[float] = []
+    missed = wakes = 0
     got: dict[int, int] = {}
     fifo = zenoh.handlers.FifoChannel
     with zenoh.open(_links(a)) as s:
@@ -295,16 +296,20 @@ def pipe_child(a: dict) -> None:
         def forward(sample) -> None:  # as agent/main.py: inline, a session-local put
             fwd.put(sample.payload, attachment=str(sample.key_expr))
 
-        def on_frame(sample) -> None:  # pipe-inline: the tick on Zenoh's receive thread
+        def publish(k: int, t_pub: float) -> None:
+            """This process's one publication for frame k, and the frame's latency to it."""
             nonlocal missed
+            pub.put(HEAD.pack(k, 0, i) + DATA * len(nbrs))
+            lat = time.monotonic() - t_pub
+            lat_ms.append(1e3 * lat)
+            missed += int(lat > PERIOD)
+
+        def on_frame(sample) -> None:  # pipe-inline: the tick on Zenoh's receive thread
             k, t_pub = FRAME.unpack_from(sample.payload.to_bytes())
             if k >= 0:
                 while (smp := inbox.try_recv()) is not None:
                     take(smp)
-                pub.put(HEAD.pack(k, 0, i) + DATA * len(nbrs))
-                lat = time.monotonic() - t_pub
-                lat_ms.append(1e3 * lat)
-                missed += int(lat > PERIOD)
+                publish(k, t_pub)
             else:
                 fwd.put(sample.payload, attachment=str(sample.key_expr))  # the end: wake the loop
 
@@ -343,11 +348,7 @@ def pipe_child(a: dict) -> None:
                 if f == -1:  # the router's end of run
                     done = True
                     continue
-                k, t_pub = f
-                pub.put(HEAD.pack(k, 0, i) + DATA * len(nbrs))
-                lat = time.monotonic() - t_pub
-                lat_ms.append(1e3 * lat)
-                missed += int(lat > PERIOD)
+                publish(*f)
         cpu_s, wall_s = time.process_time() - cpu0, time.monotonic() - w0
     delivered = sum(min(c, len(nbrs)) for c in got.values())
     dup = sum(max(0, c - len(nbrs)) for c in got.values())
