@@ -40,6 +40,10 @@ pose-to-command latency. ``pipe-wake`` forwards the frame into the one inbox cha
 neighbours' messages wake the loop as they come (``agent/main.py`` before the quiet inbox);
 ``pipe-quiet`` blocks on a channel of the frames only and reads the messages from a second one
 when the frame comes, as the pipelined agents do (``ZenohAgent.quiet_inbox``).
+``pipe-quiet-tls`` is ``pipe-quiet`` secured as ``new-nbrs-tls``; ``pipe-quiet-qos`` and
+``pipe-quiet-qos-tls`` the same on Zenoh's default unicast transport (QoS on, no low-latency
+mode: a put hands its message to Zenoh's transmit task instead of writing it on the caller's
+thread).
 
 Per row: ``tick`` (first publication to the last message of the last exchange, p50 / p99 over all
 processes' ticks), ``exchange`` p50, the share of ticks that missed their 20 ms, CPU per process
@@ -68,7 +72,10 @@ DATA = b"x" * 64  # one neighbour's data per exchange
 HEAD = struct.Struct("<iii")  # tick, exchange, source (new variants' payload header)
 VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-nbrs-tls", "new-client",
             "new-client-tls")  # fmt: skip
-PIPE_VARIANTS = ("pipe-wake", "pipe-quiet", "pipe-inline")  # the pipelined pattern (--pipelined)
+# the pipelined pattern (--pipelined); "-qos": Zenoh's default transport (QoS on, no
+# low-latency mode), "-tls": secured as cbfmix swarm secures its links
+PIPE_VARIANTS = ("pipe-wake", "pipe-quiet", "pipe-inline", "pipe-quiet-qos", "pipe-quiet-tls",
+                 "pipe-quiet-qos-tls")  # fmt: skip
 FRAME = struct.Struct("<id")  # tick, the frame's publication time (CLOCK_MONOTONIC)
 
 
@@ -86,8 +93,9 @@ def graphs() -> dict[str, list[tuple[int, int]]]:
 def config(variant: str, *, mode: str, listen: list[str], connect: list[str], a=None, role=""):
     import zenoh
 
-    if variant.startswith("pipe"):
-        variant = "new-nbrs"  # the pipelined pattern runs on new-nbrs's transport
+    qos = variant.startswith("pipe") and "-qos" in variant
+    if variant.startswith("pipe"):  # the pipelined pattern runs on new-nbrs's transport
+        variant = "new-nbrs-tls" if variant.endswith("-tls") else "new-nbrs"
 
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(mode))
@@ -97,7 +105,7 @@ def config(variant: str, *, mode: str, listen: list[str], connect: list[str], a=
     c.insert_json5("scouting/multicast/enabled", "false")
     c.insert_json5("scouting/gossip/enabled", json.dumps(not variant.startswith("new-nbrs")))
     c.insert_json5("transport/link/tx/lease", "1000")
-    if variant.startswith("new"):
+    if variant.startswith("new") and not qos:
         c.insert_json5("transport/unicast/lowlatency", "true")
         c.insert_json5("transport/unicast/qos/enabled", "false")
     if variant.endswith("-tls"):  # the run's identities and, at the router, its policy
@@ -117,8 +125,11 @@ def _floor_acl(a: dict) -> dict:
     forwards (as in cbfmix.security.grants)."""
     from cbfmix.security import Grant, acl_from_grants
 
-    grants = {f"agent-{i}": Grant(publish=(f"floor/{i}/**",), subscribe=(f"floor/*/to/**/{i}/**",))
-              for i in map(int, a["ports"])}  # fmt: skip
+    grants = {  # the inbox, and the frames of the pipelined pattern
+        f"agent-{i}": Grant(publish=(f"floor/{i}/**",),
+                            subscribe=(f"floor/*/to/**/{i}/**", "floor/frame"))
+        for i in map(int, a["ports"])
+    }  # fmt: skip
     grants["router"] = Grant(publish=("floor/**",), subscribe=("floor/**",))
     return acl_from_grants(grants, "floor")
 
@@ -266,14 +277,14 @@ def child(a: dict) -> None:
                       "wall_s": wall_s, "delivered": delivered, "dup": dup}))  # fmt: skip
 
 
-def _links(a: dict):
+def _links(a: dict, role: str = ""):
     """new-nbrs's links: the router, and one link per edge (the larger id connects)."""
-    i, nbrs = a["i"], a["nbrs"]
-    conn = [f"tcp/127.0.0.1:{a['router']}"] + [
-        f"tcp/127.0.0.1:{a['ports'][str(j)]}" for j in nbrs if j < i
+    i, nbrs, sch = a["i"], a["nbrs"], _scheme(a["variant"])
+    conn = [f"{sch}/127.0.0.1:{a['router']}"] + [
+        f"{sch}/127.0.0.1:{a['ports'][str(j)]}" for j in nbrs if j < i
     ]
-    listen = [f"tcp/127.0.0.1:{a['ports'][str(i)]}"]
-    return config(a["variant"], mode="peer", listen=listen, connect=conn)
+    listen = [f"{sch}/127.0.0.1:{a['ports'][str(i)]}"]
+    return config(a["variant"], mode="peer", listen=listen, connect=conn, a=a, role=role)
 
 
 def pipe_child(a: dict) -> None:
@@ -281,12 +292,12 @@ def pipe_child(a: dict) -> None:
     import zenoh
 
     i, nbrs, variant, ticks = a["i"], a["nbrs"], a["variant"], a["ticks"]
-    quiet = variant in ("pipe-quiet", "pipe-inline")
+    quiet = variant.startswith(("pipe-quiet", "pipe-inline"))
     lat_ms: list[float] = []
     missed = wakes = 0
     got: dict[int, int] = {}
     fifo = zenoh.handlers.FifoChannel
-    with zenoh.open(_links(a)) as s:
+    with zenoh.open(_links(a, role=f"agent-{i}")) as s:
         inbox = s.declare_subscriber(f"floor/*/to/**/{i}/**", fifo(4096))
         loop_key = f"floor/{i}/loop/*" if quiet else None
         wakeups = s.declare_subscriber(loop_key, fifo(4096)) if quiet else inbox

@@ -52,11 +52,14 @@ def test_benchmark_scenarios_are_valid_and_sized_as_documented():
     assert allp.safety.oa_pairs == "all" and allp.safety.max_speed is not None
 
 
-@pytest.mark.parametrize("variant", ["new-nbrs", "new-nbrs-tls", "pipe-quiet"])
+@pytest.mark.parametrize(
+    "variant", ["new-nbrs", "new-nbrs-tls", "pipe-quiet", "pipe-quiet-qos-tls"]
+)
 def test_transport_floor_benchmark_runs_its_smallest_case(variant):
     """bench_transport_floor.py: five processes really exchange their messages, also over
     mutual TLS with the access policy, and in the pipelined pattern, where the router publishes
-    the frames (no timings asserted: the machine is shared; under load the processes can start
+    the frames (secured too, on Zenoh's default transport: the policy must grant the frames; no
+    timings asserted: the machine is shared; under load the processes can start
     after the first deadlines and deliver nothing, so neither is the delivered count)."""
     spec = importlib.util.spec_from_file_location(
         "cbfmix_bench_floor", BENCH.with_name("bench_transport_floor.py")
