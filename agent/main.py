@@ -371,7 +371,7 @@ class ZenohAgent:
         wanted = dict.fromkeys(k for n in self.nodes for k in n.subscriptions())
         for key in wanted:  # once each: a frame is forwarded once for every node
             if not covers.includes(zenoh.KeyExpr(key)):
-                s.declare_subscriber(key, _inline(forward))
+                s.declare_subscriber(key, transport.inline(forward))
         self._waker = _Waker(wake, lambda: self._stop)
         for node in self.nodes:
             tokens.append(s.liveliness().declare_token(node.keys.alive("agent", node.rid)))
@@ -541,22 +541,6 @@ def _fine_timer_slack() -> None:
         ctypes.CDLL(None).prctl(PR_SET_TIMERSLACK, 1000, 0, 0, 0)  # 1 us instead of 50 us
     except Exception:  # noqa: BLE001 - not Linux: the default slack
         pass
-
-
-def _inline(fn):
-    """Run the (tiny) forwarding callback on Zenoh's receive thread: samples keep wire order.
-
-    With the default handler every subscriber has its own Python thread, and a clock published
-    right after the poses of the same instant overtook its own pose in about a quarter of the
-    ticks on a busy 2-core machine (measured); inline, the mocap bridge's pose-then-clock order
-    holds (the forwarded put lands in the inbox before the callback returns). Inline callbacks
-    also do not keep the process alive at exit (an open session with a Python callback
-    subscriber hangs interpreter exit).
-    """
-    try:
-        return zenoh.handlers.Callback(fn, indirect=False)
-    except TypeError:  # a binding without the (unstable) flag: the threaded default
-        return fn
 
 
 def run(args: argparse.Namespace) -> int:

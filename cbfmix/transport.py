@@ -63,6 +63,25 @@ def use_app_runtime(env: dict | None = None) -> str:
     return target.setdefault(RUNTIME_ENV, APP_RUNTIME)
 
 
+def inline(fn: Callable):
+    """A subscriber handler that runs ``fn`` on Zenoh's receive thread (for tiny callbacks that
+    only queue the sample or forward it).
+
+    With the default handler every subscriber has its own Python thread: each sample then costs
+    a thread hop and the GIL twice (the mocap bridge's truth callback thread took 200-500 us of
+    CPU per control tick in a k5 swarm, per-thread schedstat), and samples of different
+    subscribers can be delivered out of wire order (a clock published right after the poses of
+    the same instant overtook its own pose in about a quarter of the ticks on a busy 2-core
+    machine, measured). Inline callbacks also do not keep the process alive at exit (an open
+    session with a Python callback subscriber hangs interpreter exit). ``fn`` must never block:
+    it holds Zenoh's receive thread.
+    """
+    try:
+        return zenoh.handlers.Callback(fn, indirect=False)
+    except TypeError:  # a binding without the (unstable) flag: the threaded default
+        return fn
+
+
 def make_config(
     *,
     mode: str = "peer",

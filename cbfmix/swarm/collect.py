@@ -263,13 +263,7 @@ class Collector:
             return sum(1 for e in self.alive_events if not e.up)
 
     def subscribe(self, session) -> None:
-        import zenoh
-
-        def inline(fn):
-            try:
-                return zenoh.handlers.Callback(fn, indirect=False)
-            except TypeError:
-                return fn
+        from cbfmix.transport import inline
 
         k = self.keys
         self.subs.append(session.declare_subscriber(k.truth(), inline(self.on_truth)))
