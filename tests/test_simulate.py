@@ -249,6 +249,20 @@ def test_the_reaction_time_keeps_the_extra_agent_off_robots_whose_commands_are_l
     assert within["violations"] == 0 and within["min_h"]["extra"] > 0.5
 
 
+def test_the_shipped_s11_keeps_its_rows_with_commands_up_to_15_ms_late():
+    """S11 ships with safety.reaction_time 0.01: pipelined admm with commands landing up to
+    15 ms late breaks no row (its standstill-safe shares cover the partners, the margin the
+    agent). With the plain rows the same run breaks extra:1:2 (docs/safety-filter.md's table:
+    66 ticks over seeds 0-2 at 15 ms)."""
+    scn = load_scenario(SCENARIOS / "s11_k3_extra.yaml")
+    assert scn.safety.reaction_time == 0.01
+    s = simulate(scn, method="admm", duration=20, cmd_latency=0.015, seed=1, progress=False)
+    assert s.summary()["violations"] == 0, s.summary()["violated_rows"]
+    plain = dataclasses.replace(scn, safety=dataclasses.replace(scn.safety, reaction_time=0.0))
+    s = simulate(plain, method="admm", duration=20, cmd_latency=0.015, seed=1, progress=False)
+    assert any(r.startswith("extra:") for r in s.summary()["violated_rows"])
+
+
 @pytest.mark.parametrize("method", ["admm", "dual"])
 def test_cornered_robots_give_up_the_reaction_margin_before_the_wall(method):
     """S11, pipelined, reaction time 10 ms, commands up to 10 ms late (seed 1): robots the
@@ -331,15 +345,15 @@ def test_simulate_says_when_its_command_latency_is_beyond_the_reaction_time(tmp_
     time, or with no extra agent, nothing is said."""
     import yaml
 
-    s11 = ROOT / "config" / "scenarios" / "s11_k3_extra.yaml"
-    timed = yaml.safe_load(s11.read_text())
-    timed["safety"]["reaction_time"] = 0.01
-    (tmp_path / "timed.yaml").write_text(yaml.safe_dump(timed))
+    s11 = ROOT / "config" / "scenarios" / "s11_k3_extra.yaml"  # reaction_time 0.01
+    plain = yaml.safe_load(s11.read_text())
+    plain["safety"]["reaction_time"] = 0.0
+    (tmp_path / "plain.yaml").write_text(yaml.safe_dump(plain))
     run = ["simulate", "--duration", "0.1", "--quiet"]
     for path, latency, noted in [
-        (s11, "0.005", True),
-        (tmp_path / "timed.yaml", "0.01", False),
-        (tmp_path / "timed.yaml", "0.015", True),
+        (tmp_path / "plain.yaml", "0.005", True),
+        (s11, "0.01", False),
+        (s11, "0.015", True),
         (K5, "0.015", False),
     ]:
         assert main([*run, str(path), "--cmd-latency", latency]) == 0

@@ -6,8 +6,8 @@
 # What you should see: the triangle gathers as in S9 (CM always active). From t = 5 s the
 #   human walks up the right side of the arena, then left across the top towards the team,
 #   stops, and walks back. The team yields down and to the left. Robot 1 ends against the
-#   x_min wall, and OA and the arena come close (min h oa 0.009, arena 0.001). The closest
-#   approach of the human is 1.17 m (min h extra 0.37). No fallbacks.
+#   x_min wall, and OA and the arena come close (min h oa 0.019, arena 0.001). The closest
+#   approach of the human is 1.41 m (min h extra 0.98). No fallbacks.
 # Deviations from the thesis:
 #   - The extra-agent rows use the worst-case robust term b = alpha h - 2(|dx| v_x + |dy| v_y)
 #     with v = 0.5 m/s, the keyboard rate and so the true bound of a keyboard-driven agent.
@@ -19,6 +19,11 @@
 #   - safety.margin 0.001, for the same reason and with the same choice as S9: the CM rows
 #     start negative, and cm:2-3 would otherwise never be counted.
 #   - max_speed 1 m/s (the thesis had none). Never binds (peak 0.68 m/s).
+#   - safety.reaction_time 0.01: the extra-agent rows also hold for a robot whose command
+#     starts up to 10 ms into its period (it stands still until then while the agent keeps
+#     coming; docs/safety-filter.md, "Late commands and the extra agent"). With the plain rows
+#     (reaction_time 0) every method breaks extra:1:2 once commands land 15-20 ms late, and
+#     the team lets the human come to 1.17 m (min h extra 0.37).
 #   - True positions instead of mocap; exact single-integrator plant.
 name: s11_k3_extra
 description: "S11 K3 (CM 1 / OA 0.5, 2021 SML arena) yields to an extra human agent (r 1 m, robust v 0.5)"
@@ -36,6 +41,7 @@ safety:
   max_speed: 1.0
   tolerance: 0.01
   margin: 0.001
+  reaction_time: 0.01           # extra-agent rows that hold for a command up to 10 ms late
 extra_agents:
   - start: [1.5, -2.5]
     radius: 1.0
