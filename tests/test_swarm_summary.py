@@ -26,6 +26,7 @@ from cbfmix.swarm import (
     Telemetry,
     Truth,
     build_record,
+    cpu_per_tick,
     exit_status,
     format_swarm,
     human_summary,
@@ -239,6 +240,28 @@ def test_commands_later_than_one_period_are_counted_and_the_summary_says_so(scn)
     on_time = timing_summary(scn, collected(scn, 10), 10, 100.0, 100.2)
     assert on_time["latency_ms"]["pose_to_cmd"]["over_one_period"] == 0
     assert "control period" not in format_swarm({**on_time, "processes": {"agent": [1]}})
+
+
+def test_the_summary_says_where_the_machines_cpu_went_per_tick():
+    """Each process's CPU share over the run times one tick's wall time: 50 % of a core over
+    ticks of 20 ms is 10 ms a tick; agent processes are summed and shared by their robots
+    (one process may host several), the others listed largest first."""
+    res = {"agent-1": {"cpu_percent": 10.0}, "agents-2-3": {"cpu_percent": 20.0},
+           "sim": {"cpu_percent": 5.0}, "launcher": {"cpu_percent": 50.0},
+           "router": {"cpu_percent": None}}  # fmt: skip
+    cpu = cpu_per_tick(res, steps=500, wall_s=10.0, robots=3, cores=2)
+    assert cpu["tick_ms"] == pytest.approx(20.0)
+    assert cpu["agents"] == pytest.approx(6.0) and cpu["agent_per_robot"] == pytest.approx(2.0)
+    assert list(cpu["others"]) == ["launcher", "sim"]  # no figure, no entry
+    assert cpu["others"]["launcher"] == pytest.approx(10.0) and cpu["total"] == pytest.approx(17.0)
+    text = format_swarm({"cpu_ms_per_tick": cpu, "processes": {"agent": [1]}})
+    assert "CPU per control tick: agents 2.00 ms per robot (6.0 ms)" in text
+    assert "(launcher 10.00, sim 1.00); together 17.0 ms of the 40 ms 2 cores give a tick" in text
+    for bad in ({}, {"sim": {}}):
+        assert cpu_per_tick(bad, steps=500, wall_s=10.0, robots=3, cores=2) is None
+    assert cpu_per_tick(res, steps=0, wall_s=10.0, robots=3, cores=2) is None
+    assert cpu_per_tick(res, steps=500, wall_s=None, robots=3, cores=2) is None
+    assert "CPU per control tick" not in format_swarm({"processes": {"agent": [1]}})
 
 
 def test_the_human_commands_are_held_until_the_next_and_summarised(scn):

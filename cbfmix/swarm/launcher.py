@@ -54,6 +54,7 @@ from cbfmix.swarm.progress import StatusLine, progress_enabled, startup_line
 from cbfmix.swarm.summary import (
     build_record,
     command_summary,
+    cpu_per_tick,
     dropped_total,
     exit_status,
     format_swarm,
@@ -596,9 +597,14 @@ class Launcher(SwarmPlan):
             for f in ("cpu_percent", "rss_mb", "pss_mb"):
                 a[f] = r.get(f) / k if r.get(f) is not None else None
         rec.extra_summary.update(timing)
+        cpu = cpu_per_tick(
+            res, steps=self.ticks, wall_s=timing["control_rate_hz"]["wall_s"],
+            robots=self.scn.n, cores=os.cpu_count(),
+        )  # fmt: skip
         rec.extra_summary.update(
             {
                 "processes": self.processes(),
+                "cpu_ms_per_tick": cpu,
                 "agent_processes": [list(b) for b in self.hosts],
                 "per_agent": per_agent,
                 "resources": {

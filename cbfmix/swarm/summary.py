@@ -251,6 +251,36 @@ def timing_summary(
     }
 
 
+def cpu_per_tick(resources: dict, *, steps: int, wall_s: float | None, robots: int,
+                 cores: int | None) -> dict | None:  # fmt: skip
+    """Where the machine's CPU went, per control tick [ms]: each process's CPU share over the
+    run (``resources``, :func:`cbfmix.swarm.children.resources`) times the wall time of one
+    tick (the run's wall span over its ticks). Agents per robot (a process hosting k robots
+    counts k times), everything else per process; None without the figures."""
+    if not resources or not steps or not wall_s or wall_s <= 0 or robots < 1:
+        return None
+    tick_ms = 1e3 * wall_s / steps
+    ms = {
+        name: v["cpu_percent"] / 100.0 * tick_ms
+        for name, v in resources.items()
+        if isinstance(v.get("cpu_percent"), (int, float))
+    }
+    if not ms:
+        return None
+    agents = sum(v for k, v in ms.items() if k.startswith("agent"))
+    others = {
+        k: v for k, v in sorted(ms.items(), key=lambda kv: -kv[1]) if not k.startswith("agent")
+    }
+    return {
+        "agents": agents,
+        "agent_per_robot": agents / robots,
+        "others": others,
+        "total": agents + sum(others.values()),
+        "tick_ms": tick_ms,
+        "cores": cores,
+    }
+
+
 def _fmt(v, unit: str, digits: int = 1) -> str:
     return "n/a" if v is None else f"{v:.{digits}f} {unit}"
 
@@ -303,6 +333,16 @@ def format_swarm(s: dict) -> str:
             " their pose:\n        a command applies only within its own period, so those"
             " robots stood still\n        for it (safe, not responsive; docs/distributed.md,"
             " 'Command latency')"
+        )
+    cpu = s.get("cpu_ms_per_tick")
+    if cpu:  # where the machine's CPU went (what a slow stretch has to share)
+        others = ", ".join(f"{k} {v:.2f}" for k, v in cpu["others"].items())
+        cores = cpu.get("cores")
+        room = f" of the {cores * cpu['tick_ms']:.0f} ms {cores} cores give a tick" if cores else ""
+        lines.append(
+            f"  CPU per control tick: agents {cpu['agent_per_robot']:.2f} ms per robot"
+            f" ({cpu['agents']:.1f} ms), the other processes {sum(cpu['others'].values()):.1f}"
+            f" ms\n        ({others}); together {cpu['total']:.1f} ms{room}"
         )
     st, steps = s.get("statuses") or {}, s.get("steps") or 0
     n = len(s.get("per_agent") or []) or len(agents)  # robots (a process may host several)
