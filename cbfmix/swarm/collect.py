@@ -22,7 +22,13 @@ from typing import NamedTuple
 import numpy as np
 
 from cbfmix.protocol import Keys, ProtocolError, decode
-from cbfmix.swarm.config import CLOCK_AHEAD_S, STAMP_EPS, TRUTH_WALL_FUTURE, TRUTH_WALL_LATE
+from cbfmix.swarm.config import (
+    CLOCK_AHEAD_S,
+    STAMP_EPS,
+    TRUTH_RING,
+    TRUTH_WALL_FUTURE,
+    TRUTH_WALL_LATE,
+)
 
 UNTRUSTED_DETAILS = 10  # refused truth messages described in the summary (the rest counted)
 
@@ -200,7 +206,8 @@ def report_of(m: dict, recv: float) -> Telemetry:
 
 
 class Collector:
-    """Zenoh callbacks (inline, tiny: append to a deque) and the decoding of what they stored."""
+    """Zenoh callbacks (inline, tiny: append to a deque), the truth's ring, and the decoding of
+    what they stored (:meth:`drain`, on the caller's thread)."""
 
     def __init__(self, keys: Keys, scenario, nonce: str | None = None):
         self.keys = keys
@@ -217,6 +224,7 @@ class Collector:
         self.alive_events: list[AliveEvent] = []
         self._alive_lock = threading.Lock()
         self.subs: list = []
+        self._truth_ch = None  # subscribe(): the truth's ring, emptied by drain()
 
     # ---- callbacks (run on Zenoh's receive thread; keep them tiny)
     def on_sample(self, sample) -> None:
@@ -263,10 +271,19 @@ class Collector:
             return sum(1 for e in self.alive_events if not e.up)
 
     def subscribe(self, session) -> None:
+        import zenoh
+
         from cbfmix.transport import inline
 
         k = self.keys
-        self.subs.append(session.declare_subscriber(k.truth(), inline(self.on_truth)))
+        # the 200 Hz truth waits in a ring that drain() empties (no Python on Zenoh's thread
+        # for it: 7-16 % less of the launcher's CPU in three alternated k5 pairs); its receipt
+        # time is the drain's, which only the wall-stamp check (seconds) uses. Commands keep
+        # the inline callback: their receipt times are the latency at the launcher.
+        self._truth_ch = session.declare_subscriber(
+            k.truth(), zenoh.handlers.RingChannel(TRUTH_RING)
+        )
+        self.subs.append(self._truth_ch)
         for key in (k.cmd("*"), k.telemetry("*"), k.human("*"), k.clock()):
             self.subs.append(session.declare_subscriber(key, inline(self.on_sample)))
         self.subs.append(
@@ -283,6 +300,13 @@ class Collector:
         stall and end-of-run checks)."""
         n = 0
         d = self.data
+        ch = self._truth_ch
+        if ch is not None:
+            try:
+                while (smp := ch.try_recv()) is not None:
+                    self.on_truth(smp)
+            except Exception:  # noqa: BLE001 - the session is closed: nothing more comes
+                self._truth_ch = None
         for _ in range(len(self.q)):
             try:
                 key, payload, recv, *src = self.q.popleft()

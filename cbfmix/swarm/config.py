@@ -55,6 +55,9 @@ CLIENT_JSON5 = """{{
 }}
 """
 LOOP_SLEEP = 0.02  # [s] the launcher's loop; receipt times are taken in the callbacks
+# truth samples the launcher holds between two drains (20 s at 200 Hz); past that the oldest
+# are dropped and their ticks count as truth gaps in the summary
+TRUTH_RING = 4096
 EXIT_STALLED, EXIT_UNTRUSTED = 4, 5  # the verdict codes (cbfmix.record.exit_code)
 # Truth (the simulator's ground truth, the basis of the verdict) is checked before it is used;
 # a message that fails a check is refused and makes the run UNTRUSTED. Same machine, same
