@@ -278,6 +278,11 @@ class Launcher(SwarmPlan):
             self.writer = RecordWriter(self.args.record, header, geometry(self.scn))
         try:
             self._start_router(env)
+            # Zenoh's runtimes on two workers of one runtime, as in every child (before the
+            # first session: they read it once): 20-24 % less of the launcher's CPU on the
+            # tree (three alternated pairs, 20 s; the launcher's CPU over the simulator's went
+            # from 1.29-1.33 to 1.00-1.02)
+            transport.use_app_runtime()
             if self.zenoh_mode == "neighbours":  # a peer the simulator, mocap, agents link to
                 conf = transport.make_config(
                     listen=[f"{self.scheme}/127.0.0.1:{self.hub_ports['launcher']}"],
