@@ -400,6 +400,37 @@ def test_sigint_stops_the_swarm_within_2_s_exits_130_and_leaves_no_process(
     assert "scenario k5_huil  method half" in la.stdout()  # the partial run is summarised
 
 
+def zenoh_runtimes(pid: int) -> set[str]:
+    """The Zenoh runtimes a process's threads belong to (thread names ``app-0``, ``rx-1`` ...)."""
+    names = set()
+    for comm in Path(f"/proc/{pid}/task").glob("*/comm"):
+        try:
+            name = comm.read_text().strip()
+        except OSError:  # the thread ended
+            continue
+        base, _, num = name.rpartition("-")
+        if base in ("app", "rx", "tx", "acc", "net") and num.isdigit():
+            names.add(base)
+    return names
+
+
+def test_every_process_of_a_swarm_runs_zenoh_on_the_one_two_worker_runtime(
+    tmp_path, scratch_env, launches
+):
+    """The launcher too (it ran Zenoh's default runtimes, threads of their own for receive,
+    transmit, acceptor and net: a fifth more of its CPU on the tree); every child gets
+    ``transport.APP_RUNTIME`` in its environment. Launched without ``ZENOH_RUNTIME`` (the test
+    process may have set it: ``transport.use_app_runtime``)."""
+    env = {k: v for k, v in scratch_env.items() if k != "ZENOH_RUNTIME"}
+    la = Launch(tmp_path, str(K5), "--method", "half", "--duration", "30", env=env)
+    launches.append(la)
+    la.wait_for("running")
+    got = {pid: zenoh_runtimes(pid) for pid in [la.proc.pid, *la.all_pids()]}
+    la.proc.send_signal(signal.SIGINT)
+    assert la.wait(60) == 130, la.stderr()
+    assert len(got) >= 6 and all(rt == {"app"} for rt in got.values()), got
+
+
 ORPHAN_GONE_WITHIN = 5.0  # [s] each child polls its parent every 0.2 s, then stops cleanly
 
 
