@@ -705,3 +705,45 @@ def test_router_routes_between_two_clients_and_stops_on_sigterm(tmp_path):
             p.kill()
             p.wait()
         p.stderr.close()
+
+
+def test_the_sim_source_reads_truth_on_its_own_thread_and_drops_bad_messages(zenoh_hub):
+    """The mocap bridge's sim source: truth from another session comes out as a frame; garbage,
+    a wrong shape and an empty payload are dropped and counted (nothing else changes); with no
+    truth at all, next_frame returns None within its timeout plus one wake, and close() stops
+    the waker."""
+    from cbfmix.mocap_bridge.sim_source import WAKE_EVERY, SimSource
+
+    from cbfmix.scenario import load_scenario
+    from tests.processes.conftest import wait_matching
+
+    scn = load_scenario(Path(__file__).resolve().parents[2] / "config/scenarios/k5_huil.yaml")
+    keys = Keys()
+    src = SimSource(zenoh_hub.session, keys, scn)
+    other = zenoh_hub.open()
+    pub = other.declare_publisher(keys.truth())
+    assert wait_matching(pub)
+    n = scn.n
+
+    def truth(seq: int, p: list[float]) -> bytes:
+        return encode("truth", id=0, seq=seq, stamp=seq / 200, step=seq, p=p, yaw=[0.0] * n,
+                      extra=[], applied=[0.0] * (2 * n), refused={})  # fmt: skip
+
+    try:
+        for bad in (b"\x93garbage", truth(0, [0.0] * (2 * n - 1)), b""):
+            pub.put(bad)
+        pub.put(truth(1, [float(i) for i in range(2 * n)]))
+        f = src.next_frame(5.0)
+        assert f is not None and f.stamp == pytest.approx(1 / 200)
+        np.testing.assert_array_equal(f.p, np.arange(2 * n, dtype=float).reshape(n, 2))
+        assert sum(src.drops.as_dict().values()) == 3, src.drops.as_dict()
+        got: list = []  # nothing comes: a wake ends the wait (a thread: without one it hangs)
+        t0 = time.monotonic()
+        waiting = threading.Thread(target=lambda: got.append(src.next_frame(0.05)), daemon=True)
+        waiting.start()
+        waiting.join(0.05 + 10 * WAKE_EVERY)
+        assert got == [None] and src.wakes >= 1
+        assert time.monotonic() - t0 < 0.05 + 3 * WAKE_EVERY
+    finally:
+        src.close()
+    assert not src._waker.is_alive()
