@@ -31,7 +31,7 @@ Variants, side by side in one run (every session on 127.0.0.1, multicast scoutin
   CA, one certificate per process) and, in every process and the router, Zenoh's access
   control, default deny, each process granted its own publication and its inbox.
 
-``--pipelined`` adds the pattern of the pipelined schedule (``cbfmix swarm``'s default), on
+The ``pipe-*`` variants run the pattern of the pipelined schedule (``cbfmix swarm``'s default), on
 ``new-nbrs``'s transport: the router also plays the mocap bridge and publishes one frame per
 tick; each process waits for the frame, publishes one message to its graph neighbours at once
 and waits for nothing else (a tick uses the messages of earlier ticks). Its ``tick`` is the
@@ -72,7 +72,7 @@ DATA = b"x" * 64  # one neighbour's data per exchange
 HEAD = struct.Struct("<iii")  # tick, exchange, source (new variants' payload header)
 VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-nbrs-tls", "new-client",
             "new-client-tls")  # fmt: skip
-# the pipelined pattern (--pipelined); "-qos": Zenoh's default transport (QoS on, no
+# the pipelined pattern (one frame a tick); "-qos": Zenoh's default transport (QoS on, no
 # low-latency mode), "-tls": secured as cbfmix swarm secures its links
 PIPE_VARIANTS = ("pipe-wake", "pipe-quiet", "pipe-inline", "pipe-quiet-qos", "pipe-quiet-tls",
                  "pipe-quiet-qos-tls")  # fmt: skip
@@ -526,19 +526,18 @@ def main(argv=None) -> int:
         runs = [(int(x), v) for x in args.exchanges.split(",") for v in variants if v in VARIANTS]
         runs += [(1, v) for v in variants if v in PIPE_VARIANTS]  # one frame a tick
         for e, v in runs:
-            if True:
-                r = run_case(name, g[name], e, seconds, variant=v)
-                rows.append(r)
-                print(
-                    f"| {name} | {r['n']} | {e} | {v} | {r['tick_p50']:.2f} / {r['tick_p99']:.1f}"
-                    f" | {r['ex_p50']:.2f} | {100 * r['missed']:.1f} % | {r['cpu']:.0f} %"
-                    f" ({r['cpu_max']:.0f} %) | {r['router_cpu']:.0f} % | {r['us_per_msg']:.0f} us"
-                    f" | {100 * r['delivered'] / r['expected']:.1f} %"
-                    + (f" (+{r['dup']} dup)" if r["dup"] else "")
-                    + (f" ({r['stuck']} of {r['n']} processes stuck)" if r["stuck"] else "")
-                    + " |",
-                    flush=True,
-                )
+            r = run_case(name, g[name], e, seconds, variant=v)
+            rows.append(r)
+            print(
+                f"| {name} | {r['n']} | {e} | {v} | {r['tick_p50']:.2f} / {r['tick_p99']:.1f}"
+                f" | {r['ex_p50']:.2f} | {100 * r['missed']:.1f} % | {r['cpu']:.0f} %"
+                f" ({r['cpu_max']:.0f} %) | {r['router_cpu']:.0f} % | {r['us_per_msg']:.0f} us"
+                f" | {100 * r['delivered'] / r['expected']:.1f} %"
+                + (f" (+{r['dup']} dup)" if r["dup"] else "")
+                + (f" ({r['stuck']} of {r['n']} processes stuck)" if r["stuck"] else "")
+                + " |",
+                flush=True,
+            )
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
     return 0

@@ -1333,9 +1333,9 @@ def _check_reaction_time(
     whole period late never applies, so no row can hold against a moving agent then: the time
     must be below one period. The bound uses the speed box (how far the robot moves in a
     period) and the sampled-data rows, so a time above zero needs both. The default 0 keeps
-    the rows that assume a command applies from its pose's instant: the robust rows ask a
-    cornered team for more than the distributed methods can give (docs/safety-filter.md,
-    "Late commands and the extra agent", has the measurements). The time bounds the
+    the rows that assume a command applies from its pose's instant; a cornered robot that cannot
+    keep the margin falls back to them (docs/safety-filter.md, "Late commands and the extra
+    agent", has the measurements; S11 ships with 0.01). The time bounds the
     extra-agent rows only: without extra agents it would change nothing, and a reader would
     take it for a margin on every row, so it is refused (unless the extra agents themselves
     failed to parse, which has its own message).
