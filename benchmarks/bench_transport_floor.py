@@ -38,8 +38,10 @@ and waits for nothing else (a tick uses the messages of earlier ticks). Its ``ti
 frame's publication to the process's own publication, the floor of the agents'
 pose-to-command latency. ``pipe-wake`` forwards the frame into the one inbox channel, so the
 neighbours' messages wake the loop as they come (``agent/main.py`` before the quiet inbox);
-``pipe-quiet`` blocks on a channel of the frames only and reads the messages from a second one
-when the frame comes, as the pipelined agents do (``ZenohAgent.quiet_inbox``).
+``pipe-quiet`` blocks on a channel of the frames only (an inline callback forwards each frame
+into it) and reads the messages from a second one when the frame comes; ``pipe-direct`` is the
+same with the channel subscribed to the frame key itself, nothing forwarded, as the pipelined
+agents do (``ZenohAgent.quiet_inbox``).
 ``pipe-quiet-tls`` is ``pipe-quiet`` secured as ``new-nbrs-tls``; ``pipe-quiet-qos`` and
 ``pipe-quiet-qos-tls`` the same on Zenoh's default unicast transport (QoS on, no low-latency
 mode: a put hands its message to Zenoh's transmit task instead of writing it on the caller's
@@ -74,8 +76,8 @@ VARIANTS = ("old-floor", "old-agent", "new-mesh", "new-nbrs", "new-nbrs-tls", "n
             "new-client-tls")  # fmt: skip
 # the pipelined pattern (one frame a tick); "-qos": Zenoh's default transport (QoS on, no
 # low-latency mode), "-tls": secured as cbfmix swarm secures its links
-PIPE_VARIANTS = ("pipe-wake", "pipe-quiet", "pipe-inline", "pipe-quiet-qos", "pipe-quiet-tls",
-                 "pipe-quiet-qos-tls")  # fmt: skip
+PIPE_VARIANTS = ("pipe-wake", "pipe-quiet", "pipe-direct", "pipe-inline", "pipe-quiet-qos",
+                 "pipe-quiet-tls", "pipe-quiet-qos-tls")  # fmt: skip
 FRAME = struct.Struct("<id")  # tick, the frame's publication time (CLOCK_MONOTONIC)
 
 
@@ -292,16 +294,19 @@ def pipe_child(a: dict) -> None:
     import zenoh
 
     i, nbrs, variant, ticks = a["i"], a["nbrs"], a["variant"], a["ticks"]
-    quiet = variant.startswith(("pipe-quiet", "pipe-inline"))
+    quiet = variant.startswith(("pipe-quiet", "pipe-inline", "pipe-direct"))
+    direct = variant == "pipe-direct"  # the loop's channel subscribes to the frames themselves
     lat_ms: list[float] = []
     missed = wakes = 0
     got: dict[int, int] = {}
     fifo = zenoh.handlers.FifoChannel
     with zenoh.open(_links(a, role=f"agent-{i}")) as s:
         inbox = s.declare_subscriber(f"floor/*/to/**/{i}/**", fifo(4096))
-        loop_key = f"floor/{i}/loop/*" if quiet else None
+        loop_key = "floor/frame" if direct else f"floor/{i}/loop/*" if quiet else None
         wakeups = s.declare_subscriber(loop_key, fifo(4096)) if quiet else inbox
+        # where the loop finds a frame: the frame key itself (direct), or its forwarded copies
         fwd_key = f"floor/{i}/loop/frame" if quiet else f"floor/{i}/to/{i}/frame"
+        fwd_key = "floor/frame" if direct else fwd_key
         fwd = s.declare_publisher(fwd_key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
 
         def forward(sample) -> None:  # as agent/main.py: inline, a session-local put
@@ -330,7 +335,8 @@ def pipe_child(a: dict) -> None:
             priority=zenoh.Priority.INTERACTIVE_HIGH,
         )  # fmt: skip
         cb = on_frame if variant == "pipe-inline" else forward
-        s.declare_subscriber("floor/frame", zenoh.handlers.Callback(cb, indirect=False))
+        if not direct:
+            s.declare_subscriber("floor/frame", zenoh.handlers.Callback(cb, indirect=False))
 
         def take(smp):
             """Count a neighbour's message (None); a frame's (tick, publication time), or -1."""
