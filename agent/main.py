@@ -15,9 +15,14 @@ wakes the loop at the node's next deadline (and on stop) with a session-local pu
 what ``poll`` returns (one publisher per key, declared once at start) and blocks again.
 
 On the pipelined schedule the inbox is *quiet*: a tick uses only the solver messages of earlier
-ticks, so the loop blocks on a second channel (``Keys.wakeup(I)``: the forwarded frames and
-human commands, the timer) and reads the inbox with ``try_recv()`` when it wakes, and at least
-every ``QUIET_DRAIN``. A neighbour's message never wakes it (docs/protocol.md 3.6).
+ticks, so the loop blocks on the frames' own channel (a ``FifoChannel`` subscriber on
+``Keys.frame()``: nothing is forwarded, no Python runs on Zenoh's thread for any of the agent's
+traffic), where the timer wakes it with a session-local empty sample that carries an
+attachment (no mocap frame has one). The inbox and the human commands wait in channels of
+their own, read with ``try_recv()`` when the loop wakes, at least every ``QUIET_DRAIN``, and
+once more after the tick's publications (so that the next frame finds the messages that are
+already in decoded). A neighbour's message or a human command never wakes it
+(docs/protocol.md 3.6).
 
 Start-up: publishers, then subscribers, then the liveliness token ``{ns}/alive/agent/{id}``,
 so a process that sees the token knows the agent is subscribed. Shutdown (SIGINT, SIGTERM,
@@ -64,6 +69,7 @@ WAKE_EARLY = 0.00015  # [s]
 # Pipelined: the solver inbox is drained when the loop wakes for a frame, a human command or a
 # deadline, and at least this often, so that it never fills while the robot stands idle
 QUIET_DRAIN = 0.1  # [s]
+WAKE = b"wake"  # the attachment of the timer's empty samples
 PR_SET_TIMERSLACK = 29
 
 
@@ -237,7 +243,7 @@ class _Waker:
                     wait = IDLE_WAIT if self._due is None else self._due - WAKE_EARLY - now
                     self._cond.wait(min(wait, IDLE_WAIT))
             try:
-                self._pub.put(b"")
+                self._pub.put(b"", attachment=WAKE)
                 self.fired += 1
             except Exception:  # noqa: BLE001 - the session is closing
                 return
@@ -282,15 +288,15 @@ class ZenohAgent:
         self.quiet_inbox = all(n.pipelined for n in self.nodes)
         self.quiet_drain = quiet_drain
         self.wakeups = 0  # the loop's returns from its blocking recv()
-        if self.quiet_inbox:
-            self.wakeup_key = keys.wakeup(self.node.rid)
-            self.wake_key = keys.wakeup_wake(self.node.rid)
-            self.forward_key = keys.wakeup_forward(self.node.rid)
+        self.timer_wakes = 0  # of which the timer's (or a sample shaped like its wake)
+        if self.quiet_inbox:  # the loop blocks on the frames themselves; the timer puts there
+            self.wakeup_key = self.wake_key = keys.frame()
+            self.forward_key = None  # the other keys wait in channels of their own (quiet)
         else:
             self.wakeup_key = self.inbox_key
             self.wake_key = keys.wake(self.node.rid)
             self.forward_key = keys.forward(self.node.rid)
-        self.forwarded = 0  # samples that came through the inline forwarding callback
+        self.forwarded = 0  # samples that came through the inline forwarding callback (lockstep)
         self.unrouted = 0  # hosted: samples for no hosted node (not malformed: not ours)
         self._routes: dict[str, tuple[AgentNode, ...]] = {}
         self._subs = [(n, [zenoh.KeyExpr(k) for k in n.subscriptions()]) for n in self.nodes]
@@ -358,19 +364,27 @@ class ZenohAgent:
             for key in node.publications():
                 self._publisher(key)
         local = zenoh.Locality.SESSION_LOCAL
+        fifo = zenoh.handlers.FifoChannel
         wake = s.declare_publisher(self.wake_key, allowed_destination=local)
-        fwd = s.declare_publisher(self.forward_key, allowed_destination=local)
-        self._local |= {self.wake_key, self.forward_key}
-        inbox = s.declare_subscriber(self.inbox_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
-        wakeups, quiet = inbox, None
-        if self.quiet_inbox:
-            wakeups = s.declare_subscriber(self.wakeup_key, zenoh.handlers.FifoChannel(QUEUE_MAX))
-            quiet = inbox
+        self._local.add(self.wake_key)
+        inbox = s.declare_subscriber(self.inbox_key, fifo(QUEUE_MAX))
         covers = zenoh.KeyExpr(self.inbox_key)
-        forward = self._forwarder(fwd)
         wanted = dict.fromkeys(k for n in self.nodes for k in n.subscriptions())
-        for key in wanted:  # once each: a frame is forwarded once for every node
-            if not covers.includes(zenoh.KeyExpr(key)):
+        others = [k for k in wanted if not covers.includes(zenoh.KeyExpr(k))]
+        if self.quiet_inbox:
+            # pipelined: the loop blocks on the frames' own channel (no Python on Zenoh's
+            # thread, no local put between a frame and the loop); the solver messages and the
+            # human commands wait in channels the loop reads when a frame (or the timer) wakes it
+            wakeups = s.declare_subscriber(self.wakeup_key, fifo(QUEUE_MAX))
+            quiet = [inbox] + [
+                s.declare_subscriber(k, fifo(QUEUE_MAX)) for k in others if k != self.wakeup_key
+            ]
+        else:
+            wakeups, quiet = inbox, None
+            fwd = s.declare_publisher(self.forward_key, allowed_destination=local)
+            self._local.add(self.forward_key)
+            forward = self._forwarder(fwd)
+            for key in others:  # once each: a sample is forwarded once for every node
                 s.declare_subscriber(key, transport.inline(forward))
         self._waker = _Waker(wake, lambda: self._stop)
         for node in self.nodes:
@@ -406,7 +420,10 @@ class ZenohAgent:
 
     def _take(self, sample, batch: list) -> None:
         key = str(sample.key_expr)
-        if key == self.wake_key:
+        if key == self.wake_key and (not self.quiet_inbox or sample.attachment is not None):
+            # the timer's wake (pipelined: an empty sample with an attachment on the frame key,
+            # which no mocap frame has; one from elsewhere only wakes the loop, as the timer)
+            self.timer_wakes += 1
             return
         if key == self.forward_key:
             att = sample.attachment
@@ -470,8 +487,9 @@ class ZenohAgent:
                 except zenoh.ZError:  # the session was closed under us
                     break
             if quiet is not None:
-                while (smp := quiet.try_recv()) is not None:
-                    self._take(smp, batch)
+                for ch in quiet:
+                    while (smp := ch.try_recv()) is not None:
+                        self._take(smp, batch)
             woke = len(batch)
             if first is not None:
                 self._take(first, batch)
@@ -492,6 +510,22 @@ class ZenohAgent:
                         break
                     for key, payload in out:
                         self._put(key, payload)
+            if quiet is not None:
+                self._pre_drain(quiet)
+
+    def _pre_drain(self, quiet) -> None:
+        """Pipelined, after the tick's publications: ingest the neighbours' messages that are
+        already in, so that the next frame finds them decoded and stored (they are used only
+        from the next tick on, and would otherwise be decoded between that frame and its
+        command). Those that come later wait in the quiet inbox as before."""
+        batch: list[tuple[str, bytes]] = []
+        for ch in quiet:
+            while (smp := ch.try_recv()) is not None:
+                self._take(smp, batch)
+        if batch:
+            now = time.monotonic()
+            for key, payload in batch:
+                self._deliver(key, payload, now)
 
     def _fail_safe(self) -> None:
         """Zero command before anything is torn down."""

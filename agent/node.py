@@ -264,6 +264,7 @@ class AgentNode:
         self._deadline: float | None = None
         self._moving = False
         self._telemetry: TickReport | None = None
+        self._bundle_next: list | None = None  # pipelined: the tick's solver messages, sent next
         self.stamp = 0.0
         self.t0 = 0.0
         self.compute = 0.0
@@ -538,7 +539,7 @@ class AgentNode:
             self._error = f"agent error {type(exc).__name__}: {exc}"
             if self.errors <= 3:
                 print(f"cbfmix agent {self.rid}: tick {self.k}: {self._error}", file=sys.stderr)
-            self._telemetry = None
+            self._telemetry = self._bundle_next = None
             if (
                 self.phase == IDLE
                 and self.last_tick == self.k
@@ -550,6 +551,9 @@ class AgentNode:
             return self._finish(now, Status.STOPPED, None, why=self._error)
 
     def _poll(self, now: float) -> OUTPUT | None:
+        if self._bundle_next is not None:
+            msgs, self._bundle_next = self._bundle_next, None
+            return self._bundle(msgs)
         if self._telemetry is not None:
             rep, self._telemetry = self._telemetry, None
             return [self._telemetry_out(rep)]
@@ -673,8 +677,9 @@ class AgentNode:
         return self._messages(out)
 
     def _pipelined_step(self, now: float) -> OUTPUT:
-        """One solver call on the messages of earlier ticks; the command first, then one
-        message per neighbour for its next tick."""
+        """One solver call on the messages of earlier ticks; the command, and on the next poll
+        one message per neighbour for its next tick (so that the command is published before
+        the bundle is even encoded: only the command is on the pose-to-command path)."""
         inbox: list[Message] = []
         for t in sorted(t for t in self.msgs if t < self.k):
             inbox += self.msgs.pop(t)
@@ -682,7 +687,9 @@ class AgentNode:
         if got is None:
             return self._finish(now, Status.STOPPED, None, why=self._error)
         res, out = got
-        return self._finish(now, int(res.status), res) + self._bundle(out)
+        cmd = self._finish(now, int(res.status), res)
+        self._bundle_next = list(out) if out else None
+        return cmd
 
     def _enter_step(self, now: float) -> None:
         exp = None

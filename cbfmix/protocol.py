@@ -102,25 +102,14 @@ class Keys:
         return f"{self.ns}/agent/*/to/**"
 
     def wake(self, rid: int | str) -> str:
-        """Session-local only: agent ``rid``'s timer wakes its own loop (empty payload)."""
+        """Session-local only: agent ``rid``'s timer wakes its own loop (empty payload; on the
+        pipelined schedule the timer puts on :meth:`frame` instead, which that loop blocks on)."""
         return f"{self.ns}/agent/{rid}/to/{rid}/wake"
 
     def forward(self, rid: int | str) -> str:
-        """Session-local only: agent ``rid`` moves a sample of another key into its inbox (the
-        original key in the attachment)."""
+        """Session-local only, lockstep: agent ``rid`` moves a sample of another key into its
+        inbox (the original key in the attachment)."""
         return f"{self.ns}/agent/{rid}/to/{rid}/forward"
-
-    def wakeup(self, rid: int | str) -> str:
-        """Session-local only, the pipelined loop: what wakes agent ``rid``'s loop (its frames,
-        human commands and timer, forwarded; :meth:`wakeup_wake`, :meth:`wakeup_forward`).
-        Outside :meth:`inbox`, so a solver message never wakes a pipelined loop."""
-        return f"{self.ns}/agent/{rid}/wakeup/*"
-
-    def wakeup_wake(self, rid: int | str) -> str:
-        return f"{self.ns}/agent/{rid}/wakeup/timer"
-
-    def wakeup_forward(self, rid: int | str) -> str:
-        return f"{self.ns}/agent/{rid}/wakeup/forward"
 
     def truth(self) -> str:
         """Simulator ground truth (all robots and extra agents in one message)."""

@@ -984,6 +984,48 @@ def test_a_pipelined_agent_is_not_woken_by_solver_messages_and_reads_them_at_its
     assert not thread.is_alive()
 
 
+def test_a_pipelined_agent_blocks_on_the_frames_own_channel_and_takes_human_commands_at_them(
+    k5, zenoh_hub
+):
+    """The pipelined loop blocks on the frame key's own subscriber: no Python callback moves a
+    frame into its channel (``forwarded`` stays 0). Its timer puts an empty sample with an
+    attachment there, which no mocap frame has: one shaped like it from elsewhere only wakes
+    the loop. The human's commands wait in a channel of their own, wake nothing, and are taken
+    at the next frame."""
+    tap = Tap(zenoh_hub.session)
+    agent = ZenohAgent(
+        AgentNode(k5, 5, method="admm", schedule="pipelined", pose_timeout=30.0),
+        connect_cfg(zenoh_hub.endpoint),
+        quiet_drain=30.0,
+    )
+    assert agent.node.view.is_human
+    thread = threading.Thread(target=agent.serve, name="agent-5", daemon=True)
+    thread.start()
+    assert agent.ready.wait(WAIT), "agent did not start"
+    try:
+        assert agent.wakeup_key == KEYS.frame()
+        k0 = first_tick(tap, 5, lambda k: tap.put(*frame_msg(k, team_positions(k5, k))))
+        woken, timer = agent.wakeups, agent.timer_wakes
+        forger = zenoh_hub.session.declare_publisher(KEYS.frame())
+        forger.put(b"", attachment=b"wake")  # the timer's shape: a wake-up, nothing else
+        assert wait_until(lambda: agent.timer_wakes == timer + 1, WAIT)
+        assert agent.wakeups == woken + 1 and agent.node.drops.total == 0
+        assert tap.at(KEYS.cmd(5), k0 + 1, timeout=0.2) is None, "a wake is not a tick"
+        tap.put(*human_msg(5, k0, (0.05, -0.02)))
+        time.sleep(0.3)  # ample time to cross the hub
+        assert agent.node.human is None and agent.wakeups == woken + 1, "a human command woke it"
+        tap.put(*frame_msg(k0 + 1, team_positions(k5, k0 + 1)))
+        assert tap.at(KEYS.cmd(5), k0 + 1) is not None
+        assert agent.node.human is not None and agent.node.human[:2] == (0.05, -0.02)
+        assert agent.wakeups == woken + 2 and agent.forwarded == 0
+        forger.put(b"\x00")  # a frame without an attachment is a frame: refused, counted
+        assert wait_until(lambda: agent.node.drops.total == 1, WAIT)
+    finally:
+        agent.stop()
+        thread.join(WAIT)
+    assert not thread.is_alive()
+
+
 def test_a_pipelined_agent_standing_idle_still_drains_its_quiet_inbox(k5, zenoh_hub):
     """No frame comes (the robot is idle): the quiet inbox is still read every
     ``quiet_drain`` seconds, so a flood cannot fill it and stall Zenoh's receive thread."""

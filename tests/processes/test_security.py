@@ -244,6 +244,30 @@ def test_robot_2s_identity_publishes_only_within_its_grant(sessions):
         assert launcher.count(key) == (1 if key == K.truth() else 0), key
 
 
+def test_session_local_wakes_reach_their_own_loop_on_keys_outside_the_grant(sessions):
+    """The pipelined agent's timer wakes its loop with a session-local put on the frame key,
+    the mocap bridge's with one on the truth key: neither role may publish there, and access
+    control, which checks what crosses a link, leaves a put that never leaves the session
+    alone. Nothing of it reaches anyone else (the launcher hears everything granted)."""
+    launcher = Seen()
+    s_launcher = sessions("launcher")
+    s_launcher.declare_subscriber(f"{K.ns}/**", launcher.handler())
+    local = zenoh.Locality.SESSION_LOCAL
+    for role, key in (("agent-2", K.frame()), ("mocap", K.truth())):
+        s = sessions(role)
+        ch = s.declare_subscriber(key, zenoh.handlers.FifoChannel(16))
+        s.declare_publisher(key, allowed_destination=local).put(b"", attachment=b"wake")
+        got = None
+        end = time.monotonic() + WAIT
+        while got is None and time.monotonic() < end:
+            got = ch.try_recv()
+            time.sleep(0.01)
+        assert got is not None, f"{role}'s wake on {key} did not reach its own subscriber"
+        assert got.attachment is not None and got.attachment.to_bytes() == b"wake"
+    time.sleep(0.3)
+    assert launcher.count(K.frame()) == 0 and launcher.count(K.truth()) == 0
+
+
 def test_robot_2s_identity_cannot_declare_another_process_liveliness(sessions):
     seen: list[tuple[str, bool]] = []
     cv = threading.Condition()
