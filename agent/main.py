@@ -601,7 +601,11 @@ def run(args: argparse.Namespace) -> int:
         node.telemetry_h = logger is not None or bool(getattr(args, "telemetry_h", False))
         node.telemetry_every = int(getattr(args, "telemetry_every", 1))
     sys.setswitchinterval(0.0005)  # callbacks wait less for the GIL (5 ms by default)
-    agent = ZenohAgent(nodes, transport.session_config(args))
+    config = transport.session_config(args)
+    # nothing reads an agent's own timestamps: without them, whoever receives its commands
+    # stamps each on arrival (the launcher's pose-to-command latency, cbfmix.swarm.collect)
+    config.insert_json5("timestamping/enabled", "false")
+    agent = ZenohAgent(nodes, config)
     _say_what_it_waits_for(agent, agent.config)
     # --parent-pid: the parent's exit stops the agent as SIGTERM does (cbfmix.signals)
     watch = signals.watch_parent(

@@ -24,6 +24,7 @@ import numpy as np
 from cbfmix.protocol import Keys, ProtocolError, decode
 from cbfmix.swarm.config import (
     CLOCK_AHEAD_S,
+    CMD_RING,
     STAMP_EPS,
     TRUTH_RING,
     TRUTH_WALL_FUTURE,
@@ -111,6 +112,7 @@ class Collected:
     moving: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)
     untrusted: collections.Counter = field(default_factory=collections.Counter)  # by reason
     untrusted_first: list[dict] = field(default_factory=list)  # the first few, with details
+    cmd_unstamped: int = 0  # commands without a receipt timestamp, timed at the drain
 
 
 class TruthCheck:
@@ -225,6 +227,8 @@ class Collector:
         self._alive_lock = threading.Lock()
         self.subs: list = []
         self._truth_ch = None  # subscribe(): the truth's ring, emptied by drain()
+        self._cmd_ch = None  # subscribe(): the commands' ring, emptied by drain()
+        self._stampers: set[str] = set()  # whose Zenoh timestamps are receipt times here
 
     # ---- callbacks (run on Zenoh's receive thread; keep them tiny)
     def on_sample(self, sample) -> None:
@@ -278,13 +282,19 @@ class Collector:
         k = self.keys
         # the 200 Hz truth waits in a ring that drain() empties (no Python on Zenoh's thread
         # for it: 7-16 % less of the launcher's CPU in three alternated k5 pairs); its receipt
-        # time is the drain's, which only the wall-stamp check (seconds) uses. Commands keep
-        # the inline callback: their receipt times are the latency at the launcher.
+        # time is the drain's, which only the wall-stamp check (seconds) uses
         self._truth_ch = session.declare_subscriber(
             k.truth(), zenoh.handlers.RingChannel(TRUTH_RING)
         )
         self.subs.append(self._truth_ch)
-        for key in (k.cmd("*"), k.telemetry("*"), k.human("*"), k.clock()):
+        # the commands too. Their receipt times are the latency at the launcher: the agents'
+        # sessions do not timestamp what they publish, so Zenoh stamps each command as it
+        # arrives here, on its receive thread (or at the router that forwarded it, one hop
+        # earlier); a command stamped by anyone else is timed at the drain instead (counted)
+        self._stampers = {str(session.info.zid())} | {str(z) for z in session.info.routers_zid()}
+        self._cmd_ch = session.declare_subscriber(k.cmd("*"), zenoh.handlers.RingChannel(CMD_RING))
+        self.subs.append(self._cmd_ch)
+        for key in (k.telemetry("*"), k.human("*"), k.clock()):
             self.subs.append(session.declare_subscriber(key, inline(self.on_sample)))
         self.subs.append(
             session.liveliness().declare_subscriber(
@@ -307,6 +317,14 @@ class Collector:
                     self.on_truth(smp)
             except Exception:  # noqa: BLE001 - the session is closed: nothing more comes
                 self._truth_ch = None
+        ch = self._cmd_ch
+        if ch is not None:
+            try:
+                while (smp := ch.try_recv()) is not None:
+                    n += 1
+                    self._command_sample(smp)
+            except Exception:  # noqa: BLE001 - the session is closed: nothing more comes
+                self._cmd_ch = None
         for _ in range(len(self.q)):
             try:
                 key, payload, recv, *src = self.q.popleft()
@@ -318,14 +336,7 @@ class Collector:
                 if kind == "truth":
                     self._truth(payload, recv, src[0] if src else None)
                 elif kind == "cmd":
-                    m = decode("cmd", payload, key_ids=ids, valid_ids=self.valid)
-                    tick = m.get("tick")
-                    if isinstance(tick, int) and (m["id"], tick) not in d.cmd:
-                        pw = m.get("pose_wall")
-                        pw = float(pw) if isinstance(pw, (int, float)) else None
-                        d.cmd[(m["id"], tick)] = Command(m["vx"], m["vy"], m["status"], recv, pw)
-                        if "iterations" in m and (m["id"], tick) not in d.tel:
-                            d.tel[(m["id"], tick)] = report_of(m, recv)
+                    self._command(ids, payload, recv)
                 elif kind == "telemetry":
                     m = decode("telemetry", payload, key_ids=ids, valid_ids=self.valid)
                     key2 = (m["id"], m["tick"])
@@ -358,6 +369,34 @@ class Collector:
             except (ProtocolError, ValueError, TypeError) as exc:
                 d.refused[getattr(exc, "reason", type(exc).__name__)] += 1
         return n
+
+    def _command_sample(self, sample) -> None:
+        """A command from the ring, at its receipt time (:meth:`subscribe`)."""
+        ts = sample.timestamp
+        if ts is not None and str(ts.get_id()) in self._stampers:
+            recv = ts.get_time().timestamp()
+        else:
+            recv = time.time()
+            self.data.cmd_unstamped += 1
+        try:
+            kind, ids = self.keys.parse(str(sample.key_expr))
+            if kind != "cmd":
+                raise ProtocolError("bad key", str(sample.key_expr))
+            self._command(ids, sample.payload.to_bytes(), recv)
+        except (ProtocolError, ValueError, TypeError) as exc:
+            self.data.refused[getattr(exc, "reason", type(exc).__name__)] += 1
+
+    def _command(self, ids, payload: bytes, recv: float) -> None:
+        """Store a robot's first command of a tick (and the report it carries)."""
+        d = self.data
+        m = decode("cmd", payload, key_ids=ids, valid_ids=self.valid)
+        tick = m.get("tick")
+        if isinstance(tick, int) and (m["id"], tick) not in d.cmd:
+            pw = m.get("pose_wall")
+            pw = float(pw) if isinstance(pw, (int, float)) else None
+            d.cmd[(m["id"], tick)] = Command(m["vx"], m["vy"], m["status"], recv, pw)
+            if "iterations" in m and (m["id"], tick) not in d.tel:
+                d.tel[(m["id"], tick)] = report_of(m, recv)
 
     def _truth(self, payload: bytes, recv: float, source: str | None) -> None:
         """Check a truth message (:class:`TruthCheck`); store it, or count it as untrusted."""

@@ -58,6 +58,9 @@ LOOP_SLEEP = 0.02  # [s] the launcher's loop; receipt times are taken in the cal
 # truth samples the launcher holds between two drains (20 s at 200 Hz); past that the oldest
 # are dropped and their ticks count as truth gaps in the summary
 TRUTH_RING = 4096
+# commands the launcher holds between two drains: about a minute of the 21-robot tree's (a
+# full ring drops its oldest, which the summary then counts as missing)
+CMD_RING = 65536
 EXIT_STALLED, EXIT_UNTRUSTED = 4, 5  # the verdict codes (cbfmix.record.exit_code)
 # Truth (the simulator's ground truth, the basis of the verdict) is checked before it is used;
 # a message that fails a check is refused and makes the run UNTRUSTED. Same machine, same

@@ -237,6 +237,8 @@ def timing_summary(
                 # applied (a command applies only within its own period; docs/distributed.md,
                 # "Command latency")
                 "over_one_period": int(sum(1 for x in lat_all if x > period_ms)),
+                # timed at the launcher's drain (up to a loop late): no receipt timestamp
+                "unstamped": int(data.cmd_unstamped),
             },
             # at the agent: the pose's publication -> the command's (no observer in the path)
             "pose_to_cmd_at_agent": {
@@ -313,6 +315,11 @@ def format_swarm(s: dict) -> str:
         f"  pose-to-command latency: p50 {_fmt(lat.get('p50'), 'ms', 2)},"
         f" p99 {_fmt(lat.get('p99'), 'ms', 2)} ({lat.get('samples', 0)} commands, at the launcher)"
     )
+    if lat.get("unstamped"):
+        lines.append(
+            f"    of which {lat['unstamped']} without a receipt timestamp, timed up to one"
+            " launcher loop late (an agent session that timestamps its publications)"
+        )
     ag = s.get("latency_ms", {}).get("pose_to_cmd_at_agent", {})
     if ag.get("samples"):
         lines.append(
