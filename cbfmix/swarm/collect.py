@@ -1,8 +1,10 @@
 """Collection of a run's Zenoh traffic into typed records (the launcher's and the monitor's).
 
 :class:`Collector` subscribes to the truth, the commands, the telemetry, the human commands,
-the clock and the liveliness tokens. Its Zenoh callbacks only queue what arrives (with the
-receipt time); :meth:`Collector.drain` decodes the queue on the main thread into
+the clock and the liveliness tokens. The truth and the commands wait in ring channels (a
+command's receipt time is the timestamp Zenoh gives it as it arrives: the agents publish
+unstamped); the other callbacks only queue what arrives (with the receipt time).
+:meth:`Collector.drain` decodes all of it on the main thread into
 :class:`Collected`: one :class:`Truth` per control tick's sim step, one :class:`Command` and
 one :class:`Telemetry` per (robot, tick), the :class:`HumanCommand` list and the counts of
 what was refused. Truth is checked before it is used (:class:`TruthCheck`); refused truth is

@@ -54,7 +54,7 @@ CLIENT_JSON5 = """{{
   }},
 }}
 """
-LOOP_SLEEP = 0.02  # [s] the launcher's loop; receipt times are taken in the callbacks
+LOOP_SLEEP = 0.02  # [s] the launcher's loop; receipt times are taken as samples arrive
 # truth samples the launcher holds between two drains (20 s at 200 Hz); past that the oldest
 # are dropped and their ticks count as truth gaps in the summary
 TRUTH_RING = 4096
