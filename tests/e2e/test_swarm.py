@@ -190,6 +190,8 @@ def test_swarm_k5_run_is_safe_with_at_least_six_processes_and_exits_0(k5_run):
     assert all(isinstance(p, int) and p > 0 for p in pids) and len(set(pids)) == 9 >= 6
     lat = s["latency_ms"]["pose_to_cmd"]
     assert lat["p50"] is not None and 0 < lat["p50"] <= lat["p99"]
+    # every command was timed at its arrival: the agents publish without Zenoh timestamps
+    assert lat["unstamped"] == 0
     assert s["control_rate_hz"]["median"] > 10  # the loop ran (50 Hz nominal; load lowers it)
     assert (k5_run["rec"] / "trace.npz").exists() and (k5_run["rec"] / "logs" / "sim.log").exists()
     # the printed summary is simulate's plus the swarm lines
