@@ -69,7 +69,6 @@ WAKE_EARLY = 0.00015  # [s]
 # Pipelined: the solver inbox is drained when the loop wakes for a frame, a human command or a
 # deadline, and at least this often, so that it never fills while the robot stands idle
 QUIET_DRAIN = 0.1  # [s]
-WAKE = b"wake"  # the attachment of the timer's empty samples
 PR_SET_TIMERSLACK = 29
 
 
@@ -243,7 +242,7 @@ class _Waker:
                     wait = IDLE_WAIT if self._due is None else self._due - WAKE_EARLY - now
                     self._cond.wait(min(wait, IDLE_WAIT))
             try:
-                self._pub.put(b"", attachment=WAKE)
+                self._pub.put(b"", attachment=transport.WAKE)
                 self.fired += 1
             except Exception:  # noqa: BLE001 - the session is closing
                 return
@@ -420,9 +419,9 @@ class ZenohAgent:
 
     def _take(self, sample, batch: list) -> None:
         key = str(sample.key_expr)
-        if key == self.wake_key and (not self.quiet_inbox or sample.attachment is not None):
-            # the timer's wake (pipelined: an empty sample with an attachment on the frame key,
-            # which no mocap frame has; one from elsewhere only wakes the loop, as the timer)
+        if key == self.wake_key and (not self.quiet_inbox or transport.is_wake(sample)):
+            # the timer's wake (pipelined: on the frame key, transport.WAKE; one of that shape
+            # from elsewhere only wakes the loop, as the timer's)
             self.timer_wakes += 1
             return
         if key == self.forward_key:
@@ -487,9 +486,7 @@ class ZenohAgent:
                 except zenoh.ZError:  # the session was closed under us
                     break
             if quiet is not None:
-                for ch in quiet:
-                    while (smp := ch.try_recv()) is not None:
-                        self._take(smp, batch)
+                self._take_quiet(quiet, batch)
             woke = len(batch)
             if first is not None:
                 self._take(first, batch)
@@ -513,15 +510,19 @@ class ZenohAgent:
             if quiet is not None:
                 self._pre_drain(quiet)
 
+    def _take_quiet(self, quiet, batch: list) -> None:
+        """Pipelined: everything waiting in the quiet channels (the inbox first)."""
+        for ch in quiet:
+            while (smp := ch.try_recv()) is not None:
+                self._take(smp, batch)
+
     def _pre_drain(self, quiet) -> None:
         """Pipelined, after the tick's publications: ingest the neighbours' messages that are
         already in, so that the next frame finds them decoded and stored (they are used only
         from the next tick on, and would otherwise be decoded between that frame and its
         command). Those that come later wait in the quiet inbox as before."""
         batch: list[tuple[str, bytes]] = []
-        for ch in quiet:
-            while (smp := ch.try_recv()) is not None:
-                self._take(smp, batch)
+        self._take_quiet(quiet, batch)
         if batch:
             now = time.monotonic()
             for key, payload in batch:

@@ -82,6 +82,18 @@ def inline(fn: Callable):
         return fn
 
 
+# A loop that blocks on a channel (``recv()`` has no timeout) is woken by an empty
+# session-local sample carrying this attachment on a key the channel subscribes to (the
+# agents' timer on the frame key, the mocap bridge's on the truth key). No publisher of those
+# keys sends one: a sample of that shape from elsewhere can only cause a wake-up.
+WAKE = b"wake"
+
+
+def is_wake(sample) -> bool:
+    """Whether ``sample`` has the shape of a wake (:data:`WAKE`): an attachment, no payload."""
+    return sample.attachment is not None and not sample.payload.to_bytes()
+
+
 def make_config(
     *,
     mode: str = "peer",

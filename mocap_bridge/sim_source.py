@@ -16,11 +16,11 @@ import time
 import numpy as np
 from cbfmix.mocap_bridge.source import PoseFrame
 
+from cbfmix import transport
 from cbfmix.protocol import DropCounter, Keys, ProtocolError, decode
 from cbfmix.scenario import Scenario
 
 WAKE_EVERY = 0.1  # [s] the loop's longest wait for a truth message before it looks up
-WAKE = b"wake"  # the attachment of the wake samples (their payload is empty)
 
 
 class SimSource:
@@ -52,7 +52,7 @@ class SimSource:
     def _wake_loop(self) -> None:
         while not self._closed.wait(WAKE_EVERY):
             try:
-                self._wake.put(b"", attachment=WAKE)
+                self._wake.put(b"", attachment=transport.WAKE)
             except Exception:  # noqa: BLE001 - the session is closing
                 return
 
@@ -65,14 +65,13 @@ class SimSource:
                 smp = self._sub.recv()
             except Exception:  # noqa: BLE001 - the session is closed
                 return None
-            payload = smp.payload.to_bytes()
-            if not payload and smp.attachment is not None:  # a wake: the loop may look up
+            if transport.is_wake(smp):  # the loop may look up
                 self.wakes += 1
                 if time.monotonic() >= deadline:
                     return None
                 continue
             try:
-                return self.parse(payload, time.monotonic())
+                return self.parse(smp.payload.to_bytes(), time.monotonic())
             except ProtocolError as exc:
                 self.drops.drop(exc.reason)
 

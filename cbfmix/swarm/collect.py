@@ -310,23 +310,9 @@ class Collector:
         "until the queue is empty" never returned once the traffic outpaced the decoding (the
         21-robot tree under overload: the launcher's loop sat in here for 400 s, past its own
         stall and end-of-run checks)."""
-        n = 0
         d = self.data
-        ch = self._truth_ch
-        if ch is not None:
-            try:
-                while (smp := ch.try_recv()) is not None:
-                    self.on_truth(smp)
-            except Exception:  # noqa: BLE001 - the session is closed: nothing more comes
-                self._truth_ch = None
-        ch = self._cmd_ch
-        if ch is not None:
-            try:
-                while (smp := ch.try_recv()) is not None:
-                    n += 1
-                    self._command_sample(smp)
-            except Exception:  # noqa: BLE001 - the session is closed: nothing more comes
-                self._cmd_ch = None
+        self._ring("_truth_ch", self.on_truth)  # queued for the loop below (counted there)
+        n = self._ring("_cmd_ch", self._command_sample)
         for _ in range(len(self.q)):
             try:
                 key, payload, recv, *src = self.q.popleft()
@@ -370,6 +356,19 @@ class Collector:
                         d.clock_tick = max(d.clock_tick, int(m["tick"]))
             except (ProtocolError, ValueError, TypeError) as exc:
                 d.refused[getattr(exc, "reason", type(exc).__name__)] += 1
+        return n
+
+    def _ring(self, attr: str, take) -> int:
+        """Hand everything waiting in the ring channel ``self.<attr>`` to ``take``; once the
+        session is closed the ring raises, and is read no more. Returns how many it took."""
+        ch, n = getattr(self, attr), 0
+        if ch is not None:
+            try:
+                while (smp := ch.try_recv()) is not None:
+                    n += 1
+                    take(smp)
+            except Exception:  # noqa: BLE001 - the session is closed: nothing more comes
+                setattr(self, attr, None)
         return n
 
     def _command_sample(self, sample) -> None:
